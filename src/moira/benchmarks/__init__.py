@@ -1,0 +1,1 @@
+"""Task catalogues, routing evaluation, closed-loop and offline benchmarks, statistics, reports."""

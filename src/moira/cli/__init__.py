@@ -1,0 +1,1 @@
+"""The ``moira`` command line."""

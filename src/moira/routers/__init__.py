@@ -1,0 +1,5 @@
+"""Routers: choose an expert from text alone. ``make_router(name, pool, **config)`` builds one."""
+
+from moira.routers.base import Router, ScoringRouter, check_instruction, make_router, register_router, router_names
+
+__all__ = ["Router", "ScoringRouter", "check_instruction", "make_router", "register_router", "router_names"]

@@ -1,0 +1,187 @@
+"""The ``Router`` protocol, the router registry and the shared scoring → decision logic."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from moira.errors import InputError, UnknownNameError
+from moira.experts import ExpertPool
+from moira.types import RouteDecision
+
+
+@runtime_checkable
+class Router(Protocol):
+    """Chooses one expert of ``pool`` for an instruction, knowing experts only by their texts."""
+
+    #: e.g. "embedding/simple" or "prompt/score/simple"
+    name: str
+    pool: ExpertPool
+
+    def route(self, instruction: str, exclude_task: str | None = None) -> RouteDecision:
+        """Route one instruction. ``exclude_task`` hides that task's examples (leave-one-out)."""
+        ...
+
+    def route_batch(
+        self, instructions: Sequence[str], exclude_tasks: Sequence[str | None] | None = None
+    ) -> list[RouteDecision]:
+        """Route many instructions; the same decisions as ``route`` one by one."""
+        ...
+
+
+_REGISTRY: dict[str, Callable[..., Router]] = {}
+
+
+def register_router(name: str) -> Callable[[type], type]:
+    """Class decorator: make a router constructible by ``make_router(name, pool, **config)``."""
+
+    def deco(cls: type) -> type:
+        if name in _REGISTRY:
+            raise ValueError(f"router {name!r} is registered twice")
+        _REGISTRY[name] = cls
+        cls.registry_name = name
+        return cls
+
+    return deco
+
+
+def router_names() -> list[str]:
+    _import_builtin_routers()
+    return sorted(_REGISTRY)
+
+
+def make_router(name: str, pool: ExpertPool, **config: Any) -> Router:
+    """Build a registered router; an unknown name gets "did you mean" and the known names."""
+    _import_builtin_routers()
+    if name not in _REGISTRY:
+        raise UnknownNameError("router", name, _REGISTRY)
+    return _REGISTRY[name](pool, **config)
+
+
+def _import_builtin_routers() -> None:
+    # Importing the modules runs their @register_router lines.
+    import moira.routers.cascade  # noqa: F401
+    import moira.routers.embedding  # noqa: F401
+    import moira.routers.prompt  # noqa: F401
+
+
+def check_instruction(instruction: object) -> str:
+    """The instruction, stripped; an empty, whitespace-only or non-string one is refused."""
+    if not isinstance(instruction, str):
+        raise InputError(f"an instruction must be a string, got {type(instruction).__name__}")
+    text = instruction.strip()
+    if not text:
+        raise InputError(
+            "the instruction is empty: give the task in words, e.g. \"put the bowl on the plate\""
+        )
+    return text
+
+
+def softmax(x: np.ndarray, temperature: float = 1.0) -> np.ndarray:
+    """Row-wise softmax of ``x / temperature`` (stable; ``-inf`` entries get probability 0)."""
+    z = np.asarray(x, dtype=np.float64) / temperature
+    z = z - np.max(z, axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def make_decision(
+    pool: ExpertPool,
+    instruction: str,
+    scores: np.ndarray,
+    probabilities: np.ndarray,
+    latency_ms: float,
+    router: str,
+    threshold: float,
+    raw_output: str | None = None,
+    flags: Sequence[str] = (),
+    top: int | None = None,
+) -> RouteDecision:
+    """Turn one row of scores into a ``RouteDecision`` with ranking, confidence and abstention.
+
+    Args:
+        scores: (K,) router-native scores, in ``pool.ids`` order.
+        probabilities: (K,) a distribution over the same experts.
+        threshold: decisions with top probability below it abstain (to the pool's fallback, if any).
+        top: keep only the ``top`` best experts in the record (large synthetic pools); None keeps all.
+    """
+    ids = pool.ids
+    order = np.lexsort((-np.asarray(scores, dtype=np.float64), -np.asarray(probabilities)))
+    if top is not None:
+        order = order[:top]
+    best = ids[int(order[0])]
+    confidence = float(probabilities[int(order[0])])
+    abstained = confidence < threshold
+    flags = list(flags)
+    chosen = best
+    if abstained:
+        flags.append("abstained")
+        if pool.fallback is not None:
+            chosen = pool.fallback
+            flags.append("fallback")
+    return RouteDecision(
+        expert_id=chosen,
+        scores={ids[i]: float(scores[i]) for i in order},
+        probabilities={ids[i]: float(probabilities[i]) for i in order},
+        confidence=confidence,
+        abstained=abstained,
+        latency_ms=latency_ms,
+        router=router,
+        instruction=instruction,
+        predicted_id=best,
+        raw_output=raw_output,
+        flags=tuple(flags),
+    )
+
+
+class ScoringRouter:
+    """Base for routers that score every expert: subclasses implement ``score_batch``.
+
+    ``route``/``route_batch`` validate the input, time the call, rank, and apply abstention, so
+    every router's decisions are built the same way.
+    """
+
+    name: str = "router"
+    registry_name: str = "router"
+
+    def __init__(self, pool: ExpertPool, threshold: float | None = None, top: int | None = None):
+        if threshold is not None and not 0.0 <= threshold <= 1.0:
+            raise InputError(f"threshold must be in [0, 1], got {threshold}")
+        self.pool = pool
+        self.threshold = pool.manifest.confidence_threshold if threshold is None else threshold
+        self.top = top
+
+    def score_batch(
+        self, instructions: list[str], exclude_tasks: list[str | None]
+    ) -> tuple[np.ndarray, np.ndarray, list[str | None], list[list[str]]]:
+        """Return (scores (N, K), probabilities (N, K), raw outputs, flags) in ``pool.ids`` order."""
+        raise NotImplementedError
+
+    def route(self, instruction: str, exclude_task: str | None = None) -> RouteDecision:
+        return self.route_batch([instruction], [exclude_task])[0]
+
+    def route_batch(
+        self, instructions: Sequence[str], exclude_tasks: Sequence[str | None] | None = None
+    ) -> list[RouteDecision]:
+        texts = [check_instruction(t) for t in instructions]
+        if not texts:
+            return []
+        excl = list(exclude_tasks) if exclude_tasks is not None else [None] * len(texts)
+        if len(excl) != len(texts):
+            raise InputError(f"exclude_tasks has {len(excl)} entries for {len(texts)} instructions")
+        t0 = time.perf_counter()
+        scores, probs, raw, flags = self.score_batch(texts, excl)
+        per_item_ms = (time.perf_counter() - t0) * 1000.0 / len(texts)
+        return [
+            make_decision(
+                self.pool, texts[i], scores[i], probs[i], per_item_ms, self.name, self.threshold,
+                raw_output=raw[i], flags=flags[i], top=self.top,
+            )
+            for i in range(len(texts))
+        ]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, pool={self.pool.name!r})"
