@@ -78,7 +78,8 @@ class SentenceTransformerEncoder:
                 "pass a local folder, or a model already in the Hugging Face cache"
             ) from None
         self.name = f"st:{label}"
-        self.dim = int(self.model.get_sentence_embedding_dimension())
+        get_dim = getattr(self.model, "get_embedding_dimension", None) or self.model.get_sentence_embedding_dimension
+        self.dim = int(get_dim())
         self.batch_size = batch_size
 
     def encode(self, texts: Sequence[str]) -> Embeddings:

@@ -75,10 +75,14 @@ class EmbeddingRouter(ScoringRouter):
         self._task = np.asarray(task, dtype=object)
         self._backup = np.asarray(backup)
         self._has_tasks = any(t is not None for t in task)
+        # One text per expert, in pool order: the similarity row is already the score row.
+        self._one_per_expert = len(rows) == len(pool) and not self._backup.any()
 
     def score_batch(self, instructions, exclude_tasks):
         q = self.encoder.encode(instructions)  # (N, D)
         sim = q @ self._emb.T  # (N, R)
+        if self._one_per_expert:
+            return sim, softmax(sim, self.temperature), [None] * len(instructions), [[] for _ in instructions]
         K = len(self.pool)
         neg = np.float32(-np.inf)
         out = np.full((len(instructions), K), neg, dtype=np.float32)

@@ -1,0 +1,190 @@
+"""Routing evaluation: routing is multi-class classification, scored by macro-F1 (as in the paper).
+
+``evaluate_routing`` drives the router exactly as deployment does (one instruction per call, so
+the latencies are the per-query latencies a robot sees) and returns a ``RoutingResult``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from moira.benchmarks.tasksets import TaskItem
+from moira.errors import InputError
+from moira.routers.base import Router
+from moira.types import RouteDecision
+
+
+class ExpertScore(BaseModel):
+    precision: float
+    recall: float
+    f1: float
+    support: int
+
+
+class Confusion(BaseModel):
+    # Row = true expert, column = predicted expert, both in ``labels`` order.
+    labels: list[str]
+    matrix: list[list[int]]
+
+
+class Latency(BaseModel):
+    p50: float
+    p95: float
+    mean: float
+
+
+class RoutingRow(BaseModel):
+    instruction: str
+    expert: str
+    predicted: str
+    task: str | None
+    variant: str
+    confidence: float
+    abstained: bool
+    flags: list[str]
+
+
+class RoutingResult(BaseModel):
+    """One routing evaluation: the metrics, and every row they come from."""
+
+    router: str
+    pool: str
+    tasks: str
+    leave_one_out: bool
+    n: int
+    macro_f1: float
+    accuracy: float
+    abstained: int
+    per_expert: dict[str, ExpertScore]
+    confusion: Confusion
+    latency_ms: Latency
+    rows: list[RoutingRow]
+    config: dict[str, Any] = {}
+
+
+def metrics(
+    y_true: Sequence[str], y_pred: Sequence[str], labels: Sequence[str]
+) -> tuple[float, float, dict[str, ExpertScore], Confusion]:
+    """(macro-F1, accuracy, per-expert scores, confusion) over the pool's ``labels``.
+
+    Macro-F1 averages over the experts that occur as ground truth; a wrongly predicted expert
+    still costs precision. Undefined precision/recall (no predictions / no support) count as 0.
+    """
+    from sklearn.metrics import confusion_matrix, precision_recall_fscore_support
+
+    labels = list(labels)
+    present = [lab for lab in labels if lab in set(y_true)]
+    p, r, f, s = precision_recall_fscore_support(
+        y_true, y_pred, labels=labels, zero_division=0.0
+    )
+    per = {
+        lab: ExpertScore(precision=float(p[i]), recall=float(r[i]), f1=float(f[i]), support=int(s[i]))
+        for i, lab in enumerate(labels)
+    }
+    macro = float(np.mean([per[lab].f1 for lab in present])) if present else 0.0
+    acc = float(np.mean([a == b for a, b in zip(y_true, y_pred, strict=True)])) if y_true else 0.0
+    cm = confusion_matrix(y_true, y_pred, labels=labels)
+    return macro, acc, per, Confusion(labels=labels, matrix=cm.astype(int).tolist())
+
+
+def evaluate_routing(
+    router: Router,
+    items: Sequence[TaskItem],
+    leave_one_out: bool = False,
+    tasks_name: str = "",
+    progress: bool = True,
+) -> RoutingResult:
+    """Route every item and score the decisions.
+
+    Args:
+        router: any registered router.
+        items: instructions with their ground-truth expert.
+        leave_one_out: hide each item's own task from the router's examples (an unseen task).
+        tasks_name: the task set's name, for the record.
+        progress: draw a progress bar (on stderr).
+    """
+    if not items:
+        raise InputError("the task set is empty: nothing to evaluate")
+    if leave_one_out and all(it.task is None for it in items):
+        raise InputError("--leave-one-out needs task ids: the task set's rows have no 'task' field")
+    decisions: list[RouteDecision] = []
+    columns = (TextColumn("[bold]routing[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, disable=not progress, transient=True) as bar:
+        job = bar.add_task(router.name, total=len(items))
+        for it in items:
+            decisions.append(router.route(it.instruction, exclude_task=it.task if leave_one_out else None))
+            bar.advance(job)
+    y_true = [it.expert for it in items]
+    # Score the router's own pick: abstaining to a fallback is deployment policy, not a routing error
+    # the router made; abstentions are counted separately.
+    y_pred = [d.predicted_id for d in decisions]
+    macro, acc, per, conf = metrics(y_true, y_pred, router.pool.ids)
+    lat = np.asarray([d.latency_ms for d in decisions])
+    rows = [
+        RoutingRow(
+            instruction=it.instruction, expert=it.expert, predicted=d.predicted_id, task=it.task,
+            variant=it.variant, confidence=d.confidence, abstained=d.abstained, flags=list(d.flags),
+        )
+        for it, d in zip(items, decisions, strict=True)
+    ]
+    return RoutingResult(
+        router=router.name, pool=router.pool.name, tasks=tasks_name, leave_one_out=leave_one_out,
+        n=len(items), macro_f1=macro, accuracy=acc, abstained=sum(d.abstained for d in decisions),
+        per_expert=per, confusion=conf,
+        latency_ms=Latency(p50=float(np.percentile(lat, 50)), p95=float(np.percentile(lat, 95)), mean=float(lat.mean())),
+        rows=rows,
+    )
+
+
+def plot_confusion(result: RoutingResult, path: str | Path) -> Path:
+    """Draw the confusion matrix (counts, row = true expert) to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = result.confusion.labels
+    m = np.asarray(result.confusion.matrix)
+    size = max(4.0, 0.7 * len(labels) + 2.5)
+    fig, ax = plt.subplots(figsize=(size, size * 0.85))
+    ax.imshow(m, cmap="Blues")
+    ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right")
+    ax.set_yticks(range(len(labels)), labels)
+    ax.set_xlabel("predicted expert")
+    ax.set_ylabel("true expert")
+    top = m.max() if m.size else 0
+    for i in range(m.shape[0]):
+        for j in range(m.shape[1]):
+            ax.text(j, i, str(m[i, j]), ha="center", va="center", color="white" if m[i, j] > top / 2 else "black")
+    ax.set_title(f"{result.router} on {result.pool} ({result.tasks}{', LOO' if result.leave_one_out else ''})\n"
+                 f"macro-F1 {result.macro_f1:.3f}, n={result.n}")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def default_task_set(pool) -> str:
+    """The catalogue that holds the pool's tasks (the pool's own task set)."""
+    from moira.benchmarks.tasksets import catalog, catalog_names
+    from moira.errors import TaskSetError
+
+    owned = set(pool.task_owner)
+    best, best_n = None, 0
+    for name in catalog_names():
+        n = sum(t.id in owned for t in catalog(name))
+        if n > best_n:
+            best, best_n = name, n
+    if best is None:
+        raise TaskSetError(
+            f"no built-in catalogue has tasks of pool {pool.name!r}; pass --tasks with a .jsonl task file"
+        )
+    return best

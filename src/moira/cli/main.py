@@ -1,0 +1,272 @@
+"""moira: route instructions to experts, evaluate routing, inspect pools, run benchmarks.
+
+\b
+Examples:
+    moira route --pool libero-spatial-goal "put the black bowl on the plate"
+    moira route --pool libero-suites --router prompt --json "turn on the stove"
+    moira eval routing --pool libero-suites --tasks libero --perturbed --plot confusion.png
+    moira eval routing --pool gr1-embodiments --tasks my_tasks.jsonl --descriptions examples --leave-one-out
+    moira pools list
+    moira pools show libero-suites --json
+    moira bench routing --json
+    moira demo
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from moira.cli.common import err_console, handle_errors, print_json, quiet_libraries, router_config
+
+app = typer.Typer(
+    name="moira", help=__doc__, no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+pools_app = typer.Typer(help="List and show expert pools.", no_args_is_help=True)
+eval_app = typer.Typer(help="Evaluate routing and control.", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks: latency, memory, closed-loop success.", no_args_is_help=True)
+app.add_typer(pools_app, name="pools")
+app.add_typer(eval_app, name="eval")
+app.add_typer(bench_app, name="bench")
+
+PoolOpt = Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")]
+RouterOpt = Annotated[str, typer.Option("--router", "-r", help="embedding | prompt | cascade.")]
+DescOpt = Annotated[
+    str | None, typer.Option("--descriptions", "-d", help="simple | abstract | examples | all (router default if unset).")
+]
+ModeOpt = Annotated[str | None, typer.Option(help="Prompt-router mode: score | generate | channel.")]
+ModelOpt = Annotated[str | None, typer.Option(help="Model folder (sentence-transformers for embedding, causal LM for prompt).")]
+EndpointOpt = Annotated[
+    str | None, typer.Option(help="OpenAI-compatible LM server base URL (vLLM, llama.cpp, Ollama), e.g. http://localhost:8080/v1.")
+]
+ThresholdOpt = Annotated[float | None, typer.Option(help="Abstain below this confidence (default: the pool's).")]
+ShortlistOpt = Annotated[int | None, typer.Option(help="Cascade: how many experts the embedding stage shortlists.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else on stdout.")]
+
+
+def _router(pool_name: str, router: str, descriptions, mode, model, endpoint, threshold, shortlist):
+    from moira.experts import load_pool
+    from moira.routers import make_router
+
+    quiet_libraries()
+    pool = load_pool(pool_name)
+    cfg = router_config(router, descriptions, mode, model, endpoint, threshold, shortlist)
+    return pool, make_router(router, pool, **cfg)
+
+
+@app.command()
+@handle_errors
+def route(
+    instruction: Annotated[str, typer.Argument(help="The task instruction, in words.")],
+    pool: PoolOpt = "libero-suites",
+    router: RouterOpt = "embedding",
+    descriptions: DescOpt = None,
+    mode: ModeOpt = None,
+    model: ModelOpt = None,
+    endpoint: EndpointOpt = None,
+    threshold: ThresholdOpt = None,
+    shortlist: ShortlistOpt = None,
+    json: JsonOpt = False,
+) -> None:
+    """Route one instruction and print the decision."""
+    from moira.routers import check_instruction
+
+    check_instruction(instruction)  # refuse an empty instruction before loading any model
+    _, r = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
+    d = r.route(instruction)
+    if json:
+        print_json(d.to_dict())
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"{d.router}: {d.instruction!r}")
+    for col in ("expert", "score", "probability"):
+        t.add_column(col)
+    for eid, s in list(d.scores.items())[:10]:
+        mark = " ← chosen" if eid == d.expert_id else ""
+        t.add_row(eid + mark, f"{s:.4f}", f"{d.probabilities[eid]:.3f}")
+    con = Console()
+    con.print(t)
+    con.print(
+        f"expert: [bold]{d.expert_id}[/]  confidence {d.confidence:.3f}  abstained {d.abstained}  "
+        f"latency {d.latency_ms:.1f} ms" + (f"  flags {list(d.flags)}" if d.flags else "")
+    )
+
+
+@eval_app.command("routing")
+@handle_errors
+def eval_routing(
+    pool: PoolOpt = "libero-suites",
+    tasks: Annotated[
+        str | None,
+        typer.Option(help="Catalogue name (libero, gr1, metaworld), a .jsonl task file, or a LeRobot dataset folder; default: the pool's catalogue."),
+    ] = None,
+    perturbed: Annotated[bool, typer.Option(help="Use the rephrased (perturbed) instructions.")] = False,
+    language: Annotated[str, typer.Option(help="LIBERO instruction string: task (Task.language) | bddl.")] = "task",
+    leave_one_out: Annotated[bool, typer.Option(help="Hide each instruction's own task from the examples.")] = False,
+    router: RouterOpt = "embedding",
+    descriptions: DescOpt = None,
+    mode: ModeOpt = None,
+    model: ModelOpt = None,
+    endpoint: EndpointOpt = None,
+    threshold: ThresholdOpt = None,
+    shortlist: ShortlistOpt = None,
+    plot: Annotated[Path | None, typer.Option(help="Write the confusion matrix to this PNG.")] = None,
+    json: JsonOpt = False,
+) -> None:
+    """Route a task set and report macro-F1, accuracy, per-expert scores, confusion and latency."""
+    from moira.benchmarks.routing_eval import default_task_set, evaluate_routing, plot_confusion
+    from moira.benchmarks.tasksets import load_task_set
+
+    p, r = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
+    name = tasks or default_task_set(p)
+    items = load_task_set(name, p, perturbed=perturbed, language=language)
+    label = f"{name}{'/perturbed' if perturbed else ''}{'/bddl' if language == 'bddl' else ''}"
+    res = evaluate_routing(r, items, leave_one_out=leave_one_out, tasks_name=label, progress=True)
+    res.config = router_config(router, descriptions, mode, model, endpoint, threshold, shortlist) | {
+        "router": router, "pool": pool, "tasks": name, "perturbed": perturbed, "language": language,
+    }
+    if plot is not None:
+        plot_confusion(res, plot)
+        err_console.print(f"confusion matrix → {plot}")
+    if json:
+        print_json(res.model_dump(mode="json"))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    t = Table(title=f"{res.router} on {res.pool} / {label}{' (leave-one-out)' if leave_one_out else ''}")
+    for col in ("expert", "precision", "recall", "f1", "support"):
+        t.add_column(col, justify="right" if col != "expert" else "left")
+    for eid, s in res.per_expert.items():
+        t.add_row(eid, f"{s.precision:.3f}", f"{s.recall:.3f}", f"{s.f1:.3f}", str(s.support))
+    con.print(t)
+    con.print(
+        f"macro-F1 [bold]{res.macro_f1:.3f}[/]  accuracy {res.accuracy:.3f}  n {res.n}  abstained {res.abstained}  "
+        f"latency p50 {res.latency_ms.p50:.1f} ms  p95 {res.latency_ms.p95:.1f} ms"
+    )
+    wrong = [row for row in res.rows if row.predicted != row.expert]
+    for row in wrong[:10]:
+        con.print(f"  ✗ {row.instruction!r}: {row.expert} → {row.predicted}", highlight=False)
+    if len(wrong) > 10:
+        con.print(f"  … and {len(wrong) - 10} more misrouted")
+
+
+@pools_app.command("list")
+@handle_errors
+def pools_list(json: JsonOpt = False) -> None:
+    """List the built-in pools."""
+    from moira.experts import builtin_pool_names, load_pool
+
+    rows = []
+    for name in builtin_pool_names():
+        p = load_pool(name)
+        rows.append({"name": name, "experts": p.ids, "fallback": p.fallback,
+                     "backbone": p.manifest.backbone.kind if p.manifest.backbone else None,
+                     "description": p.manifest.description})
+    if json:
+        print_json({"pools": rows})
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title="built-in pools")
+    for col in ("name", "experts", "backbone", "fallback"):
+        t.add_column(col)
+    for r in rows:
+        t.add_row(r["name"], ", ".join(r["experts"]), r["backbone"] or "-", r["fallback"] or "-")
+    Console().print(t)
+
+
+@pools_app.command("show")
+@handle_errors
+def pools_show(
+    pool: Annotated[str, typer.Argument(help="Built-in pool name or a pool.yaml path.")], json: JsonOpt = False
+) -> None:
+    """Show a pool's manifest (experts, descriptions, tasks)."""
+    from moira.experts import load_pool
+
+    p = load_pool(pool)
+    data = p.to_dict()
+    if json:
+        print_json(data)
+        return
+    import yaml
+    from rich.console import Console
+
+    Console().print(yaml.safe_dump(data, sort_keys=False, allow_unicode=True), highlight=False, markup=False)
+
+
+@bench_app.command("routing")
+@handle_errors
+def bench_routing(
+    routers: Annotated[str, typer.Option(help="Comma-separated routers to measure.")] = "embedding,prompt,cascade",
+    embedding_sizes: Annotated[str, typer.Option(help="Pool sizes K for the embedding router.")] = "2,10,100,1000,10000",
+    lm_sizes: Annotated[str, typer.Option(help="Pool sizes K for the prompt and cascade routers.")] = "2,8,32",
+    queries: Annotated[int, typer.Option(help="Timed queries per router and size.")] = 20,
+    json: JsonOpt = False,
+) -> None:
+    """Latency of each router as the pool grows (synthetic experts), medians and ratios in one run."""
+    from moira.benchmarks.routing_bench import bench_routing as run
+
+    quiet_libraries()
+    res = run(
+        routers=[r.strip() for r in routers.split(",") if r.strip()],
+        embedding_sizes=_ints(embedding_sizes, "--embedding-sizes"),
+        lm_sizes=_ints(lm_sizes, "--lm-sizes"),
+        queries=queries,
+    )
+    if json:
+        print_json(res)
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title="routing latency vs pool size (per query)")
+    for col in ("router", "K", "p50 ms", "p95 ms"):
+        t.add_column(col)
+    for row in res["rows"]:
+        t.add_row(row["router"], str(row["K"]), f"{row['p50_ms']:.2f}", f"{row['p95_ms']:.2f}")
+    con = Console()
+    con.print(t)
+    for k, v in res["summary"].items():
+        con.print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
+
+
+def _ints(text: str, flag: str) -> list[int]:
+    from moira.errors import InputError
+
+    try:
+        vals = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise InputError(f"{flag} takes comma-separated whole numbers, got {text!r}") from None
+    if not vals or min(vals) < 2:
+        raise InputError(f"{flag} needs pool sizes of at least 2, got {text!r}")
+    return vals
+
+
+@app.command()
+@handle_errors
+def demo(
+    routers: Annotated[str, typer.Option(help="Comma-separated routers to demonstrate.")] = "embedding,prompt",
+) -> None:
+    """The main job on bundled defaults: route instructions (and run the experts where a simulator pool exists)."""
+    from rich.console import Console
+
+    from moira.cli.demo import routing_demo
+
+    quiet_libraries()
+    routing_demo(Console(), tuple(r.strip() for r in routers.split(",") if r.strip()))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
