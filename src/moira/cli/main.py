@@ -250,6 +250,25 @@ def _ints(text: str, flag: str) -> list[int]:
     return vals
 
 
+@bench_app.command("routing-table")
+@handle_errors
+def bench_routing_table(
+    out: Annotated[Path, typer.Option(help="Folder for results.json and table.md.")] = Path("runs/routing-table"),
+    pools: Annotated[str, typer.Option(help="Comma-separated pools.")] = "libero-spatial-goal,libero-suites,gr1-embodiments",
+    lm: Annotated[bool, typer.Option(help="Include the prompt and cascade router rows (slow on CPU).")] = True,
+) -> None:
+    """The paper's Table 4 in our form: macro-F1 per router configuration, pool and instruction set."""
+    from moira.benchmarks.routing_table import EMBEDDING_ROWS, LM_ROWS, run_table
+
+    quiet_libraries()
+    rows = EMBEDDING_ROWS + (LM_ROWS if lm else [])
+    res = run_table(rows, tuple(p.strip() for p in pools.split(",") if p.strip()), out=out)
+    from rich.console import Console
+
+    Console().print((out / "table.md").read_text(), markup=False, highlight=False)
+    err_console.print(f"{len(res['cells'])} cells → {out / 'results.json'}")
+
+
 @app.command()
 @handle_errors
 def demo(
