@@ -1,0 +1,93 @@
+# Built-in pool libero-spatial-goal. Task lists generated from the LIBERO
+# catalogue (task ids, example instructions = Task.language) plus hand-written descriptions.
+# Descriptions: simple = literal actions and objects; abstract = intent only, no object names.
+# Experts are the paper's LIBERO LoRA specialists on pi0-base; no adapter weights ship here.
+name: libero-spatial-goal
+description: 'The paper''s LIBERO setting: one specialist for LIBERO-Spatial, one for LIBERO-Goal (LoRA on pi0-base).'
+backbone:
+  kind: pi0-base
+experts:
+- id: libero_spatial
+  name: LIBERO-Spatial specialist
+  descriptions:
+    simple: Picks up the black bowl from a described location (next to the ramekin, on the cookie box, between the
+      plate and the ramekin, table center) and places it on the plate.
+    abstract: Relocates the same single item to one fixed destination, choosing which instance to take by where
+      it currently sits relative to nearby landmarks; reasoning about positions and spatial relations.
+  tasks:
+  - pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_next_to_the_plate_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_next_to_the_ramekin_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_on_the_ramekin_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_on_the_wooden_cabinet_and_place_it_on_the_plate
+  examples:
+  - instruction: pick up the black bowl between the plate and the ramekin and place it on the plate
+    task: pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate
+  - instruction: pick up the black bowl from table center and place it on the plate
+    task: pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate
+  - instruction: pick up the black bowl in the top drawer of the wooden cabinet and place it on the plate
+    task: pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate
+  - instruction: pick up the black bowl next to the cookie box and place it on the plate
+    task: pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate
+  - instruction: pick up the black bowl next to the plate and place it on the plate
+    task: pick_up_the_black_bowl_next_to_the_plate_and_place_it_on_the_plate
+  - instruction: pick up the black bowl next to the ramekin and place it on the plate
+    task: pick_up_the_black_bowl_next_to_the_ramekin_and_place_it_on_the_plate
+  - instruction: pick up the black bowl on the cookie box and place it on the plate
+    task: pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate
+  - instruction: pick up the black bowl on the ramekin and place it on the plate
+    task: pick_up_the_black_bowl_on_the_ramekin_and_place_it_on_the_plate
+  - instruction: pick up the black bowl on the stove and place it on the plate
+    task: pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate
+  - instruction: pick up the black bowl on the wooden cabinet and place it on the plate
+    task: pick_up_the_black_bowl_on_the_wooden_cabinet_and_place_it_on_the_plate
+  tags:
+  - libero
+  - libero_spatial
+- id: libero_goal
+  name: LIBERO-Goal specialist
+  descriptions:
+    simple: Opens the top or middle drawer of the cabinet and puts the bowl inside, puts the bowl on the plate,
+      stove or cabinet, puts cream cheese in the bowl and the wine bottle on the rack or cabinet, turns on the stove.
+    abstract: 'Reaches whichever of many different end states is requested inside one unchanging scene: operating
+      appliances and furniture or arranging items at varied destinations; reasoning about the goal.'
+  tasks:
+  - open_the_middle_drawer_of_the_cabinet
+  - open_the_top_drawer_and_put_the_bowl_inside
+  - push_the_plate_to_the_front_of_the_stove
+  - put_the_bowl_on_the_plate
+  - put_the_bowl_on_the_stove
+  - put_the_bowl_on_top_of_the_cabinet
+  - put_the_cream_cheese_in_the_bowl
+  - put_the_wine_bottle_on_the_rack
+  - put_the_wine_bottle_on_top_of_the_cabinet
+  - turn_on_the_stove
+  examples:
+  - instruction: open the middle drawer of the cabinet
+    task: open_the_middle_drawer_of_the_cabinet
+  - instruction: open the top drawer and put the bowl inside
+    task: open_the_top_drawer_and_put_the_bowl_inside
+  - instruction: push the plate to the front of the stove
+    task: push_the_plate_to_the_front_of_the_stove
+  - instruction: put the bowl on the plate
+    task: put_the_bowl_on_the_plate
+  - instruction: put the bowl on the stove
+    task: put_the_bowl_on_the_stove
+  - instruction: put the bowl on top of the cabinet
+    task: put_the_bowl_on_top_of_the_cabinet
+  - instruction: put the cream cheese in the bowl
+    task: put_the_cream_cheese_in_the_bowl
+  - instruction: put the wine bottle on the rack
+    task: put_the_wine_bottle_on_the_rack
+  - instruction: put the wine bottle on top of the cabinet
+    task: put_the_wine_bottle_on_top_of_the_cabinet
+  - instruction: turn on the stove
+    task: turn_on_the_stove
+  tags:
+  - libero
+  - libero_goal
