@@ -1,0 +1,249 @@
+"""``disk-swap``: one backbone, the active adapter read from its safetensors file on demand.
+
+A swap is one ``readinto`` of the whole weights file into a reused (pinned, on CUDA) host buffer,
+a header check against the validated layout, and zero-copy tensor views into that buffer — on
+CUDA one host→device copy of the packed bytes. So it costs about one raw read of the file, which
+``moira bench serving`` measures beside it. A bounded host-memory LRU keeps recently used
+adapters' bytes, so returning to one of them skips the disk; ``prefetch(expert_id)`` reads an
+adapter into the LRU in a background thread while the current one keeps serving (the router
+decides before the episode starts, so the next expert is often known early).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from moira.errors import AdapterError, InputError
+from moira.serving.adapters import AdapterLayout, read_packed, sha256_file, tensor_view
+from moira.serving.base import Inputs, Outputs, RegimeBase, call_backbone, register_regime
+from moira.serving.multi_lora import set_submodule
+
+
+class SwapLoraLinear(nn.Module):
+    """An ``nn.Linear`` plus at most one adapter's factors, set by reference."""
+
+    def __init__(self, base: nn.Linear):
+        super().__init__()
+        self.base = base
+        # PEFT layout: a (r, in), b (out, r); views into the regime's packed buffer, or None.
+        self.a: torch.Tensor | None = None
+        self.b: torch.Tensor | None = None
+        self.scaling = 0.0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.base(x)
+        if self.a is None:
+            return y
+        return y + F.linear(F.linear(x, self.a), self.b) * self.scaling  # PEFT: lora_B(lora_A(x)) * scaling
+
+
+@register_regime("disk-swap")
+class DiskSwapRegime(RegimeBase):
+    """One backbone and one active adapter, loaded from disk on demand.
+
+    Args:
+        backbone: wrapped in place (every module any adapter targets gets a swap slot).
+        adapters: expert id → PEFT adapter folder.
+        device: where the backbone and the active adapter live.
+        checksums: expert id → sha256 of the weights file (checked at registration).
+        lru_size: how many recently used adapters' bytes stay in host memory (0: every switch reads
+            the file). The bound counts the active adapter too.
+        verify: ``"header"`` (a swap checks size and header against the validated file) or
+            ``"sha256"`` (also hashes the bytes read, catching silent corruption of tensor data).
+        pin_memory: page-locked host buffers on CUDA (ignored on CPU).
+    """
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        adapters: Mapping[str, str | Path],
+        device: str | torch.device = "cpu",
+        checksums: Mapping[str, str | None] | None = None,
+        lru_size: int = 4,
+        verify: str = "header",
+        pin_memory: bool = True,
+    ):
+        if lru_size < 0:
+            raise InputError(f"lru_size must be >= 0, got {lru_size}")
+        if verify not in ("header", "sha256"):
+            raise InputError(f"verify must be 'header' or 'sha256', got {verify!r}")
+        super().__init__(backbone, adapters, device=device, checksums=checksums)
+        self.lru_size, self.verify = lru_size, verify
+        self.pin = pin_memory and self.device.type == "cuda"
+        self.backbone = backbone.to(self.device).eval()
+        self.layers: dict[str, SwapLoraLinear] = {}
+        self._originals: dict[str, nn.Linear] = {}
+        self._digests: dict[str, str] = {}
+        for eid, lay in self.layouts.items():
+            self._register(eid, lay)
+        self._cache: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self._spares: list[torch.Tensor] = []
+        self._active_host: torch.Tensor | None = None
+        self._active_dev: torch.Tensor | None = None
+        self._pending: dict[str, Future] = {}
+        self._pool: ThreadPoolExecutor | None = None
+        self.hits = self.misses = self.prefetches = 0
+
+    # -- registration ----------------------------------------------------------------------------
+    def _register(self, expert_id: str, layout: AdapterLayout) -> None:
+        for m in layout.modules:
+            if m.module not in self.layers:
+                base = self.backbone.get_submodule(m.module)
+                layer = SwapLoraLinear(base)
+                set_submodule(self.backbone, m.module, layer)
+                self.layers[m.module] = layer
+                self._originals[m.module] = base
+        if self.verify == "sha256":
+            self._digests[expert_id] = sha256_file(layout.weights)
+
+    # -- host buffers -------------------------------------------------------------------------------
+    def _spare(self, nbytes: int) -> torch.Tensor | None:
+        for i, buf in enumerate(self._spares):
+            if buf.numel() >= nbytes:
+                return self._spares.pop(i)
+        return None
+
+    def _retire(self, buf: torch.Tensor | None) -> None:
+        """Keep one retired buffer for reuse (reusing touched memory avoids page faults)."""
+        if buf is None or any(buf is c for c in self._cache.values()) or buf is self._active_host:
+            return
+        self._spares = sorted([*self._spares, buf], key=lambda t: -t.numel())[:1]
+
+    def _read(self, expert_id: str) -> torch.Tensor:
+        layout = self.layouts[expert_id]
+        buf = self._spare(layout.file_bytes)
+        try:
+            buf = read_packed(layout, buffer=buf, pin=self.pin)
+        except AdapterError:
+            self._retire(buf)
+            raise
+        if self.verify == "sha256":
+            got = hashlib.sha256(memoryview(buf[: layout.file_bytes].numpy())).hexdigest()
+            if got != self._digests[expert_id]:
+                self._retire(buf)
+                raise AdapterError(f"{layout.weights}: checksum changed since registration; the file is corrupt — refusing it")
+        return buf
+
+    def _remember(self, expert_id: str, buf: torch.Tensor) -> None:
+        if self.lru_size == 0:
+            return
+        self._cache[expert_id] = buf
+        self._cache.move_to_end(expert_id)
+        while len(self._cache) > self.lru_size:
+            _, old = self._cache.popitem(last=False)
+            self._retire(old)
+
+    def _host_bytes(self, expert_id: str) -> torch.Tensor:
+        """The adapter's file bytes in host memory: from the LRU, a finished prefetch, or disk."""
+        fut = self._pending.pop(expert_id, None)
+        if fut is not None:
+            try:
+                fut.result()
+            except AdapterError:
+                pass  # read it again below and refuse with the message of this activation
+        if expert_id in self._cache:
+            self.hits += 1
+            self._cache.move_to_end(expert_id)
+            return self._cache[expert_id]
+        self.misses += 1
+        return self._read(expert_id)
+
+    # -- the regime -------------------------------------------------------------------------------
+    def _install(self, expert_id: str) -> None:
+        layout = self.layouts[expert_id]
+        host = self._host_bytes(expert_id)  # raises AdapterError before anything changes
+        if self.device.type == "cuda":
+            dev = torch.empty(layout.file_bytes, dtype=torch.uint8, device=self.device)
+            dev.copy_(host[: layout.file_bytes], non_blocking=self.pin)
+            torch.cuda.current_stream(self.device).synchronize()  # the switch is over when the bytes are there
+        else:
+            dev = host
+        for layer in self.layers.values():
+            layer.a, layer.b, layer.scaling = None, None, 0.0
+        for m in layout.modules:
+            layer = self.layers[m.module]
+            dtype = layer.base.weight.dtype
+            layer.a, layer.b, layer.scaling = tensor_view(dev, m.a, dtype), tensor_view(dev, m.b, dtype), m.scaling
+        previous = self._active_host
+        self._active_host, self._active_dev = host, (dev if dev is not host else None)
+        self._remember(expert_id, host)
+        self._retire(previous)
+
+    def _forward(self, inputs: Inputs) -> Outputs:
+        return call_backbone(self.backbone, inputs)
+
+    def prefetch(self, expert_id: str) -> Future:
+        """Read ``expert_id``'s adapter into the host LRU in a background thread.
+
+        The current expert keeps serving meanwhile; a later ``activate`` waits for the read if it is
+        still running. A refused file surfaces at that ``activate`` (or from the returned future).
+
+        Raises:
+            InputError: when ``lru_size`` is 0 (there is nowhere to keep the bytes).
+        """
+        self._check_known(expert_id)
+        if self.lru_size == 0:
+            raise InputError("prefetch needs a host LRU; build the disk-swap regime with lru_size >= 1")
+        with self._lock:
+            if expert_id in self._cache or expert_id in self._pending:
+                fut: Future = Future()
+                fut.set_result(None)
+                return self._pending.get(expert_id, fut)
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="moira-prefetch")
+            self.prefetches += 1
+            layout = self.layouts[expert_id]
+
+            def job() -> None:
+                buf = read_packed(layout, pin=self.pin)
+                with self._lock:
+                    self._remember(expert_id, buf)
+
+            fut = self._pool.submit(job)
+            self._pending[expert_id] = fut
+            return fut
+
+    def _held_objects(self) -> list[Any]:
+        held: list[Any] = [self.backbone, *self._cache.values(), *self._spares]
+        if self._active_host is not None:
+            held.append(self._active_host)
+        if self._active_dev is not None:
+            held.append(self._active_dev)
+        return held
+
+    def _adapters_held(self) -> int:
+        return len(set(self._cache) | ({self.active} if self.active else set()))
+
+    def _extra_stats(self) -> dict[str, Any]:
+        host = [*self._cache.values(), *self._spares] + ([self._active_host] if self._active_host is not None else [])
+        from moira.serving.adapters import module_bytes
+
+        return {
+            "lru_size": self.lru_size,
+            "lru_hits": self.hits,
+            "lru_misses": self.misses,
+            "prefetches": self.prefetches,
+            "host_buffer_bytes": module_bytes(*host),
+            "pinned": self.pin,
+        }
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        for name, base in self._originals.items():
+            set_submodule(self.backbone, name, base)
+        self._originals.clear()
+        self.layers.clear()
+        self._cache.clear()
+        self._spares.clear()
+        self._active_host = self._active_dev = None

@@ -1,0 +1,224 @@
+"""``multi-lora``: one backbone, every adapter resident, switching by reference, mixed batches fused.
+
+Each targeted ``nn.Linear`` is wrapped by a :class:`MultiLoraLinear` that holds the A and B factors
+of *all* adapters stacked, ranks zero-padded to the largest (zero rows and columns add exact zeros,
+so padding does not change results), and a per-adapter scaling (alpha / r, or alpha / sqrt(r) for
+rsLoRA). All wrappers share one :class:`Selector`:
+
+* a switch sets ``selector.index`` — one attribute, whatever the number of adapters;
+* a mixed-expert batch sets ``selector.rows`` (one adapter slot per sample) and every wrapper
+  computes ``base(x) + scale[rows] * bmm(bmm(x, A[rows]), B[rows])`` with gathered factors: one
+  forward pass for the whole batch, in the spirit of Punica's SGMV / S-LoRA's MBGMM, written with
+  ``index_select`` + ``torch.bmm`` instead of custom kernels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from moira.errors import InputError
+from moira.serving.adapters import AdapterLayout, read_packed, tensor_view
+from moira.serving.base import (
+    Inputs,
+    Outputs,
+    RegimeBase,
+    batch_size,
+    call_backbone,
+    groups,
+    register_regime,
+    to_device,
+)
+
+
+class Selector:
+    """The adapter choice every wrapper of one regime reads (shared, so a switch is one assignment)."""
+
+    __slots__ = ("index", "rows")
+
+    def __init__(self) -> None:
+        # Slot of the active adapter for the whole batch, or None: the plain backbone.
+        self.index: int | None = None
+        # (B,) long tensor of per-sample slots for a mixed batch; overrides ``index`` when set.
+        self.rows: torch.Tensor | None = None
+
+
+class MultiLoraLinear(nn.Module):
+    """An ``nn.Linear`` plus the stacked LoRA factors of N adapters.
+
+    Args:
+        base: the wrapped layer (its weights are shared, not copied).
+        selector: the regime's shared adapter choice.
+        n: number of adapter slots.
+        rank: the padded rank (largest rank of any adapter at this layer).
+    """
+
+    def __init__(self, base: nn.Linear, selector: Selector, n: int, rank: int):
+        super().__init__()
+        self.base = base
+        self.selector = selector
+        w = base.weight
+        # A stored transposed, (N, in, r), and B as (N, r, out): x @ A @ B with no transposes at run time.
+        self.register_buffer("lora_a", torch.zeros(n, base.in_features, rank, dtype=w.dtype, device=w.device))
+        self.register_buffer("lora_b", torch.zeros(n, rank, base.out_features, dtype=w.dtype, device=w.device))
+        self.register_buffer("scale", torch.zeros(n, dtype=w.dtype, device=w.device))
+        # Per slot: the real rank at this layer (0: the adapter does not target it) and its scaling.
+        self.ranks: list[int] = [0] * n
+        self.scales: list[float] = [0.0] * n
+
+    def set_slot(self, i: int, a: torch.Tensor, b: torch.Tensor, scaling: float) -> None:
+        """Copy one adapter's PEFT-layout factors (a: (r, in), b: (out, r)) into slot ``i``."""
+        r = a.shape[0]
+        self.lora_a[i].zero_()
+        self.lora_b[i].zero_()
+        self.lora_a[i, :, :r].copy_(a.t())
+        self.lora_b[i, :r, :].copy_(b.t())
+        self.scale[i] = scaling
+        self.ranks[i], self.scales[i] = r, float(scaling)
+
+    def grow(self, n: int, rank: int) -> None:
+        """Enlarge to ``n`` slots and padded rank ``rank`` (existing slots keep their values)."""
+        n0, _, r0 = self.lora_a.shape
+        if n == n0 and rank == r0:
+            return
+        a = self.lora_a.new_zeros(n, self.base.in_features, max(rank, r0))
+        b = self.lora_b.new_zeros(n, max(rank, r0), self.base.out_features)
+        a[:n0, :, :r0] = self.lora_a
+        b[:n0, :r0, :] = self.lora_b
+        s = self.scale.new_zeros(n)
+        s[:n0] = self.scale
+        self.lora_a, self.lora_b, self.scale = a, b, s
+        self.ranks += [0] * (n - n0)
+        self.scales += [0.0] * (n - n0)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.base(x)
+        rows = self.selector.rows
+        if rows is not None:
+            xb = x.reshape(x.shape[0], -1, x.shape[-1])  # (B, T, in): per-sample adapter on dim 0
+            a = self.lora_a.index_select(0, rows)  # (B, in, r)
+            b = self.lora_b.index_select(0, rows)  # (B, r, out)
+            d = torch.bmm(torch.bmm(xb, a), b) * self.scale.index_select(0, rows).view(-1, 1, 1)
+            return y + d.reshape(y.shape)
+        i = self.selector.index
+        if i is None or not self.ranks[i]:
+            return y
+        r = self.ranks[i]
+        return y + ((x @ self.lora_a[i, :, :r]) @ self.lora_b[i, :r, :]) * self.scales[i]
+
+    def extra_repr(self) -> str:
+        n, _, r = self.lora_a.shape
+        return f"adapters={n}, padded_rank={r}"
+
+
+def set_submodule(root: nn.Module, name: str, new: nn.Module) -> None:
+    """Replace the module at dotted ``name`` inside ``root``."""
+    parent_name, _, child = name.rpartition(".")
+    parent = root.get_submodule(parent_name) if parent_name else root
+    setattr(parent, child, new)
+
+
+@register_regime("multi-lora")
+class MultiLoraRegime(RegimeBase):
+    """One backbone with every adapter stacked in its layers; see the module docstring.
+
+    Args:
+        backbone: wrapped in place (targeted ``nn.Linear`` modules replaced; weights shared).
+        adapters: expert id → PEFT adapter folder.
+        device: where the backbone and the stacked adapters live.
+        checksums: expert id → sha256 of the weights file.
+    """
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        adapters: Mapping[str, str | Path],
+        device: str | torch.device = "cpu",
+        checksums: Mapping[str, str | None] | None = None,
+    ):
+        super().__init__(backbone, adapters, device=device, checksums=checksums)
+        self.backbone = backbone.to(self.device).eval()
+        self.selector = Selector()
+        self.slots: dict[str, int] = {}
+        self.layers: dict[str, MultiLoraLinear] = {}
+        self._originals: dict[str, nn.Linear] = {}
+        n = len(self.layouts)
+        ranks: dict[str, int] = {}
+        for lay in self.layouts.values():
+            for m in lay.modules:
+                ranks[m.module] = max(ranks.get(m.module, 0), m.rank)
+        for name, r in ranks.items():
+            self._wrap(name, n, r)
+        for i, (eid, lay) in enumerate(self.layouts.items()):
+            self._fill(i, lay)
+            self.slots[eid] = i
+
+    def _wrap(self, name: str, n: int, rank: int) -> None:
+        base = self.backbone.get_submodule(name)
+        layer = MultiLoraLinear(base, self.selector, n, rank)
+        set_submodule(self.backbone, name, layer)
+        self._originals[name] = base
+        self.layers[name] = layer
+
+    def _fill(self, slot: int, layout: AdapterLayout) -> None:
+        buf = read_packed(layout)  # one read of the whole file; tensors are views into it
+        for m in layout.modules:
+            layer = self.layers[m.module]
+            dtype = layer.lora_a.dtype
+            a = tensor_view(buf, m.a, dtype).to(self.device)
+            b = tensor_view(buf, m.b, dtype).to(self.device)
+            layer.set_slot(slot, a, b, m.scaling)
+
+    def _register(self, expert_id: str, layout: AdapterLayout) -> None:
+        n = len(self.slots) + 1
+        for m in layout.modules:
+            if m.module not in self.layers:
+                self._wrap(m.module, n, m.rank)
+        for name, layer in self.layers.items():
+            need = next((m.rank for m in layout.modules if m.module == name), 0)
+            layer.grow(n, max(need, layer.lora_a.shape[2]))
+        self._fill(n - 1, layout)
+        self.slots[expert_id] = n - 1
+
+    def _install(self, expert_id: str) -> None:
+        self.selector.index = self.slots[expert_id]
+
+    def _forward(self, inputs: Inputs) -> Outputs:
+        return call_backbone(self.backbone, inputs)
+
+    def infer_batch(self, inputs: Inputs, expert_ids: Sequence[str]) -> Outputs:
+        """One forward pass; sample ``i`` uses ``expert_ids[i]``'s adapter (gathered factors, bmm)."""
+        n = batch_size(inputs)
+        if len(expert_ids) != n:
+            raise InputError(f"expert_ids has {len(expert_ids)} entries for a batch of {n}")
+        g = groups(expert_ids)
+        for e in g:
+            self._check_known(e)
+        if len(g) == 1:
+            return self.infer(inputs, expert_ids[0])
+        rows = torch.tensor([self.slots[e] for e in expert_ids], dtype=torch.long).to(self.device, non_blocking=True)
+        with self._lock, torch.inference_mode():
+            self.selector.rows = rows
+            try:
+                return call_backbone(self.backbone, to_device(inputs, self.device))
+            finally:
+                self.selector.rows = None
+
+    def _held_objects(self) -> list[Any]:
+        return [self.backbone]
+
+    def _extra_stats(self) -> dict[str, Any]:
+        padded = max((layer.lora_a.shape[2] for layer in self.layers.values()), default=0)
+        return {"wrapped_layers": len(self.layers), "padded_rank": padded}
+
+    def close(self) -> None:
+        """Put the original ``nn.Linear`` modules back; the regime is unusable afterwards."""
+        for name, base in self._originals.items():
+            set_submodule(self.backbone, name, base)
+        self._originals.clear()
+        self.layers.clear()
+        self.selector.index = None
