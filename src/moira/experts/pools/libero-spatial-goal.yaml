@@ -10,10 +10,10 @@ experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist
   descriptions:
-    simple: Picks up the black bowl from a described location (next to the ramekin, on the cookie box, between the
-      plate and the ramekin, table center) and places it on the plate.
-    abstract: Relocates the same single item to one fixed destination, choosing which instance to take by where
-      it currently sits relative to nearby landmarks; reasoning about positions and spatial relations.
+    simple: Picks up the black bowl from a given spot, such as next to the ramekin, on the cookie box or at table
+      center, and places the black bowl on the plate; the black bowl always goes to the plate.
+    abstract: 'Spatial reasoning: locates the one item described by its position relative to surrounding landmarks,
+      lifts it from there and sets it down at the same fixed target every time.'
   tasks:
   - pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate
   - pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate

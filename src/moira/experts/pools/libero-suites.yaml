@@ -1,0 +1,177 @@
+# Built-in pool libero-suites. Task lists generated from the LIBERO
+# catalogue (task ids, example instructions = Task.language) plus hand-written descriptions.
+# Descriptions: simple = literal actions and objects; abstract = intent only, no object names.
+# Experts are the paper's LIBERO LoRA specialists on pi0-base; no adapter weights ship here.
+name: libero-suites
+description: 'One specialist per main LIBERO suite: Spatial, Object, Goal and LIBERO-10 (long-horizon).'
+backbone:
+  kind: pi0-base
+experts:
+- id: libero_spatial
+  name: LIBERO-Spatial specialist
+  descriptions:
+    simple: Picks up the black bowl from a given spot, such as next to the ramekin, on the cookie box or at table
+      center, and places the black bowl on the plate; the black bowl always goes to the plate.
+    abstract: 'Spatial reasoning: locates the one item described by its position relative to surrounding landmarks,
+      lifts it from there and sets it down at the same fixed target every time.'
+  tasks:
+  - pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_next_to_the_plate_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_next_to_the_ramekin_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_on_the_ramekin_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate
+  - pick_up_the_black_bowl_on_the_wooden_cabinet_and_place_it_on_the_plate
+  examples:
+  - instruction: pick up the black bowl between the plate and the ramekin and place it on the plate
+    task: pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate
+  - instruction: pick up the black bowl from table center and place it on the plate
+    task: pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate
+  - instruction: pick up the black bowl in the top drawer of the wooden cabinet and place it on the plate
+    task: pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate
+  - instruction: pick up the black bowl next to the cookie box and place it on the plate
+    task: pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate
+  - instruction: pick up the black bowl next to the plate and place it on the plate
+    task: pick_up_the_black_bowl_next_to_the_plate_and_place_it_on_the_plate
+  - instruction: pick up the black bowl next to the ramekin and place it on the plate
+    task: pick_up_the_black_bowl_next_to_the_ramekin_and_place_it_on_the_plate
+  - instruction: pick up the black bowl on the cookie box and place it on the plate
+    task: pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate
+  - instruction: pick up the black bowl on the ramekin and place it on the plate
+    task: pick_up_the_black_bowl_on_the_ramekin_and_place_it_on_the_plate
+  - instruction: pick up the black bowl on the stove and place it on the plate
+    task: pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate
+  - instruction: pick up the black bowl on the wooden cabinet and place it on the plate
+    task: pick_up_the_black_bowl_on_the_wooden_cabinet_and_place_it_on_the_plate
+  tags:
+  - libero
+  - libero_spatial
+- id: libero_object
+  name: LIBERO-Object specialist
+  descriptions:
+    simple: Picks up one grocery item (alphabet soup, bbq sauce, butter, chocolate pudding, cream cheese, ketchup,
+      milk, orange juice, salad dressing or tomato sauce) and places it in the basket.
+    abstract: Recognises which one of many different packaged products is requested and collects it into the same
+      container; the destination never changes, only the identity of the item to fetch does.
+  tasks:
+  - pick_up_the_alphabet_soup_and_place_it_in_the_basket
+  - pick_up_the_bbq_sauce_and_place_it_in_the_basket
+  - pick_up_the_butter_and_place_it_in_the_basket
+  - pick_up_the_chocolate_pudding_and_place_it_in_the_basket
+  - pick_up_the_cream_cheese_and_place_it_in_the_basket
+  - pick_up_the_ketchup_and_place_it_in_the_basket
+  - pick_up_the_milk_and_place_it_in_the_basket
+  - pick_up_the_orange_juice_and_place_it_in_the_basket
+  - pick_up_the_salad_dressing_and_place_it_in_the_basket
+  - pick_up_the_tomato_sauce_and_place_it_in_the_basket
+  examples:
+  - instruction: pick up the alphabet soup and place it in the basket
+    task: pick_up_the_alphabet_soup_and_place_it_in_the_basket
+  - instruction: pick up the bbq sauce and place it in the basket
+    task: pick_up_the_bbq_sauce_and_place_it_in_the_basket
+  - instruction: pick up the butter and place it in the basket
+    task: pick_up_the_butter_and_place_it_in_the_basket
+  - instruction: pick up the chocolate pudding and place it in the basket
+    task: pick_up_the_chocolate_pudding_and_place_it_in_the_basket
+  - instruction: pick up the cream cheese and place it in the basket
+    task: pick_up_the_cream_cheese_and_place_it_in_the_basket
+  - instruction: pick up the ketchup and place it in the basket
+    task: pick_up_the_ketchup_and_place_it_in_the_basket
+  - instruction: pick up the milk and place it in the basket
+    task: pick_up_the_milk_and_place_it_in_the_basket
+  - instruction: pick up the orange juice and place it in the basket
+    task: pick_up_the_orange_juice_and_place_it_in_the_basket
+  - instruction: pick up the salad dressing and place it in the basket
+    task: pick_up_the_salad_dressing_and_place_it_in_the_basket
+  - instruction: pick up the tomato sauce and place it in the basket
+    task: pick_up_the_tomato_sauce_and_place_it_in_the_basket
+  tags:
+  - libero
+  - libero_object
+- id: libero_goal
+  name: LIBERO-Goal specialist
+  descriptions:
+    simple: Opens the top or middle drawer of the cabinet and puts the bowl inside, puts the bowl on the plate,
+      stove or cabinet, puts cream cheese in the bowl and the wine bottle on the rack or cabinet, turns on the stove.
+    abstract: 'Reaches whichever of many different end states is requested inside one unchanging scene: operating
+      appliances and furniture or arranging items at varied destinations; reasoning about the goal.'
+  tasks:
+  - open_the_middle_drawer_of_the_cabinet
+  - open_the_top_drawer_and_put_the_bowl_inside
+  - push_the_plate_to_the_front_of_the_stove
+  - put_the_bowl_on_the_plate
+  - put_the_bowl_on_the_stove
+  - put_the_bowl_on_top_of_the_cabinet
+  - put_the_cream_cheese_in_the_bowl
+  - put_the_wine_bottle_on_the_rack
+  - put_the_wine_bottle_on_top_of_the_cabinet
+  - turn_on_the_stove
+  examples:
+  - instruction: open the middle drawer of the cabinet
+    task: open_the_middle_drawer_of_the_cabinet
+  - instruction: open the top drawer and put the bowl inside
+    task: open_the_top_drawer_and_put_the_bowl_inside
+  - instruction: push the plate to the front of the stove
+    task: push_the_plate_to_the_front_of_the_stove
+  - instruction: put the bowl on the plate
+    task: put_the_bowl_on_the_plate
+  - instruction: put the bowl on the stove
+    task: put_the_bowl_on_the_stove
+  - instruction: put the bowl on top of the cabinet
+    task: put_the_bowl_on_top_of_the_cabinet
+  - instruction: put the cream cheese in the bowl
+    task: put_the_cream_cheese_in_the_bowl
+  - instruction: put the wine bottle on the rack
+    task: put_the_wine_bottle_on_the_rack
+  - instruction: put the wine bottle on top of the cabinet
+    task: put_the_wine_bottle_on_top_of_the_cabinet
+  - instruction: turn on the stove
+    task: turn_on_the_stove
+  tags:
+  - libero
+  - libero_goal
+- id: libero_10
+  name: LIBERO-10 (long-horizon) specialist
+  descriptions:
+    simple: 'Long-horizon pairs of steps: put both items in the basket, put both moka pots on the stove, put the
+      white mug and the yellow and white mug on plates, put the book in the back compartment of the caddy.'
+    abstract: 'Carries out long-horizon chores made of two chained sub-goals in varied rooms: handling two items
+      in turn, or storing something and then closing its compartment, planning the sequence.'
+  tasks:
+  - KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it
+  - KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it
+  - KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it
+  - KITCHEN_SCENE8_put_both_moka_pots_on_the_stove
+  - LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket
+  - LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket
+  - LIVING_ROOM_SCENE2_put_both_the_cream_cheese_box_and_the_butter_in_the_basket
+  - LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug_on_the_right_plate
+  - LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate_and_put_the_chocolate_pudding_to_the_right_of_the_plate
+  - STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy
+  examples:
+  - instruction: turn on the stove and put the moka pot on it
+    task: KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it
+  - instruction: put the black bowl in the bottom drawer of the cabinet and close it
+    task: KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it
+  - instruction: put the yellow and white mug in the microwave and close it
+    task: KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it
+  - instruction: put both moka pots on the stove
+    task: KITCHEN_SCENE8_put_both_moka_pots_on_the_stove
+  - instruction: put both the alphabet soup and the cream cheese box in the basket
+    task: LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket
+  - instruction: put both the alphabet soup and the tomato sauce in the basket
+    task: LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket
+  - instruction: put both the cream cheese box and the butter in the basket
+    task: LIVING_ROOM_SCENE2_put_both_the_cream_cheese_box_and_the_butter_in_the_basket
+  - instruction: put the white mug on the left plate and put the yellow and white mug on the right plate
+    task: LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug_on_the_right_plate
+  - instruction: put the white mug on the plate and put the chocolate pudding to the right of the plate
+    task: LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate_and_put_the_chocolate_pudding_to_the_right_of_the_plate
+  - instruction: pick up the book and place it in the back compartment of the caddy
+    task: STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy
+  tags:
+  - libero
+  - libero_10
