@@ -129,7 +129,7 @@ put_the_wine_bottle_on_top_of_the_cabinet:
   - move the wine bottle onto the top of the cabinet
 turn_on_the_stove:
   - switch on the stove
-  - turn the stove on
+  - activate the stove
   - power on the stove
 
 # --- libero_10: long-horizon tasks with two sub-goals ---
