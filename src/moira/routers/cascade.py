@@ -1,0 +1,122 @@
+"""Cascade router: the embedding router shortlists, the prompt router decides.
+
+Embedding similarity is cheap at any pool size (one encoder pass per query, a matrix product over
+cached description embeddings); an LM is better at telling close experts apart but costs grow with
+the number of experts it reads. The cascade keeps the LM's quality at the embedding router's
+scale: MiniLM picks the ``shortlist`` best experts, a ``PromptRouter`` over just those (a sub-pool,
+built once per distinct shortlist and cached) chooses among them.
+
+The decision covers all K experts: shortlisted experts carry the LM's probabilities (they sum to
+1), every other expert probability 0. ``scores`` are the embedding cosines for every expert, so the
+ranking is "shortlisted by LM probability, then the rest by cosine" (ties in probability broken by
+cosine).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from moira.encoders import TextEncoder
+from moira.errors import InputError
+from moira.experts import ExpertPool
+from moira.routers.base import ScoringRouter, register_router
+from moira.routers.embedding import EmbeddingRouter
+from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptRouter, make_backend
+
+
+@register_router("cascade")
+class CascadeRouter(ScoringRouter):
+    """Embedding shortlist, then a prompt-LM choice among the shortlisted experts.
+
+    Args:
+        pool: the experts.
+        shortlist: how many experts the embedding router passes on (m; default 4).
+        descriptions: description kind for both stages (``simple``, ``abstract`` or ``all``).
+        embedding_descriptions: the shortlist stage's kind when it should differ (e.g. ``examples``,
+            which is strong on trained tasks).
+        encoder: a ``TextEncoder`` for the shortlist stage (default the bundled MiniLM).
+        embedding_model: a sentence-transformers folder instead of the bundled MiniLM.
+        model, backend, endpoint, api_model, api_key, timeout: the LM (see ``PromptRouter``); one
+            backend is shared by every sub-router.
+        max_subrouters: how many shortlists keep a built prompt router (LRU).
+        threshold: abstention threshold on the top probability (default: the pool's).
+        top: keep only the ``top`` experts in each decision record.
+        **prompt_options: passed to every ``PromptRouter`` (``mode``, ``calibrate``, ``shots``, ...).
+    """
+
+    def __init__(
+        self,
+        pool: ExpertPool,
+        shortlist: int = 4,
+        descriptions: str = "simple",
+        embedding_descriptions: str | None = None,
+        encoder: TextEncoder | None = None,
+        embedding_model: str | Path | None = None,
+        model: str | Path | None = None,
+        backend: Any = None,
+        endpoint: str | None = None,
+        api_model: str | None = None,
+        api_key: str | None = None,
+        timeout: float = 30.0,
+        max_subrouters: int = 256,
+        threshold: float | None = None,
+        top: int | None = None,
+        **prompt_options: Any,
+    ):
+        super().__init__(pool, threshold=threshold, top=top)
+        if shortlist < 1:
+            raise InputError(f"shortlist must be >= 1, got {shortlist}")
+        if descriptions not in PROMPT_DESCRIPTIONS:
+            raise InputError(f"descriptions must be one of {list(PROMPT_DESCRIPTIONS)} for the cascade router, "
+                             f"got {descriptions!r} (embedding_descriptions= sets the shortlist stage's kind)")
+        self.shortlist = min(shortlist, len(pool))
+        self.descriptions = descriptions
+        self.embedding = EmbeddingRouter(pool, descriptions=embedding_descriptions or descriptions,
+                                         encoder=encoder, model=embedding_model)
+        self.lm = make_backend(backend, model=model, endpoint=endpoint, api_model=api_model, api_key=api_key,
+                               timeout=timeout)
+        self.prompt_options = {"descriptions": descriptions, **prompt_options}
+        self.max_subrouters = max_subrouters
+        self._subs: OrderedDict[tuple[int, ...], PromptRouter] = OrderedDict()
+        mode = prompt_options.get("mode", "channel")
+        self.name = f"cascade/{mode}/{descriptions}/m{self.shortlist}"
+        # Build one sub-router now, so bad prompt options fail at construction, not at first query.
+        self._sub(tuple(range(self.shortlist)))
+
+    def _sub(self, members: tuple[int, ...]) -> PromptRouter:
+        """The prompt router over the experts at ``members`` (indices into pool.ids, pool order)."""
+        hit = self._subs.get(members)
+        if hit is not None:
+            self._subs.move_to_end(members)
+            return hit
+        experts = self.pool.experts
+        sub_pool = self.pool.with_experts([experts[k] for k in members], name=f"{self.pool.name}-shortlist")
+        router = PromptRouter(sub_pool, backend=self.lm, threshold=0.0, **self.prompt_options)
+        self._subs[members] = router
+        while len(self._subs) > self.max_subrouters:
+            self._subs.popitem(last=False)
+        return router
+
+    def score_batch(self, instructions, exclude_tasks):
+        emb, _, _, _ = self.embedding.score_batch(instructions, exclude_tasks)  # (N, K) cosines
+        N, K = emb.shape
+        m = self.shortlist
+        probs = np.zeros((N, K))
+        raw: list[str | None] = [None] * N
+        flags: list[list[str]] = [[] for _ in range(N)]
+        # Group queries by (shortlist, excluded task) so each sub-router runs once per group.
+        groups: dict[tuple[tuple[int, ...], str | None], list[int]] = {}
+        for i in range(N):
+            best = np.argsort(-emb[i], kind="stable")[:m]
+            groups.setdefault((tuple(sorted(int(k) for k in best)), exclude_tasks[i]), []).append(i)
+        for (members, ex), rows in groups.items():
+            sub = self._sub(members)
+            _, p, r, f = sub.score_batch([instructions[i] for i in rows], [ex] * len(rows))
+            for j, i in enumerate(rows):
+                probs[i, list(members)] = p[j]
+                raw[i], flags[i] = r[j], list(f[j])
+        return emb.astype(np.float64), probs, raw, flags

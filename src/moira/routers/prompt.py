@@ -1,0 +1,362 @@
+"""Prompted-LM router: a causal LM reads the experts' meta-descriptions and picks one.
+
+Three modes (``mode=``):
+
+- ``channel`` (default): noisy-channel scoring (Min et al., 2022). Each expert's score is the
+  mean per-token log P(instruction | "a robot skill that <description>. An example
+  instruction:"); the probabilities are the Bayes posterior under a uniform prior, softmax of the
+  summed log-likelihoods. Each expert's prefix is cached and the K continuations run as one batch.
+  Robust to the label and position biases of tiny LMs, because no label is ever generated; its
+  cost grows with K, which the ``cascade`` router bounds.
+- ``score``: a labelled expert list plus few-shot examples, then "Instruction: ...\\nAnswer:"; the
+  log-probability of each expert's label token gives the distribution. The static part (system
+  text, expert list, examples) is run once and its key-value cache reused, so a query costs about
+  the same at 2 and at 32 experts. Debiasing: ``calibrate`` (content-free calibration, Zhao et al.
+  2021: divide out the label distribution the prompt gives to "N/A", "" and "[MASK]") and
+  ``permutations`` (average over that many cyclic rotations of the expert order, each with its own
+  cached prefix).
+- ``generate``: the paper's form: few-shot examples with a one-sentence reason, the model writes a
+  reason and an answer, parsed robustly (``parse_answer``). **Unparseable rule**: when no
+  rotation's answer parses, the decision is flagged ``"unparseable"`` and takes ``score`` mode's
+  distribution on the same prompt (so routing still works, at score mode's quality).
+
+Which default and why: measured on ``libero-spatial-goal`` with the bundled SmolLM2-135M, plain
+label scoring collapses onto one expert; see the README's routing table for what calibration and
+rotations buy, and for channel mode reaching the target.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from moira.errors import InputError
+from moira.experts import ExpertPool
+from moira.routers.base import ScoringRouter, register_router
+from moira.routers.lm import LMBackend, TransformersLM, default_lm
+from moira.routers.templates import PromptTemplate, as_clause, get_template, make_labels, render_expert_list
+
+MODES = ("channel", "score", "generate")
+PROMPT_DESCRIPTIONS = ("simple", "abstract", "all")
+# Content-free inputs of Zhao et al. (2021); channel mode skips the empty one (nothing to score).
+CONTENT_FREE = ("N/A", "", "[MASK]")
+
+_backends: dict[tuple, LMBackend] = {}
+
+
+def make_backend(
+    backend: str | LMBackend | None = None,
+    model: str | Path | None = None,
+    endpoint: str | None = None,
+    api_model: str | None = None,
+    api_key: str | None = None,
+    timeout: float = 30.0,
+) -> LMBackend:
+    """The LM a prompt router talks to: an ``LMBackend`` passes through; ``"openai"`` (or any
+    ``endpoint``) is an OpenAI-compatible server; otherwise a local transformers model (``model``
+    path, default the bundled SmolLM2-135M-Instruct), one instance per process and path."""
+    if backend is not None and not isinstance(backend, str):
+        return backend
+    if backend not in (None, "transformers", "openai"):
+        from moira.errors import UnknownNameError
+
+        raise UnknownNameError("LM backend", str(backend), ["openai", "transformers"])
+    if backend == "openai" or (backend is None and endpoint):
+        if not endpoint:
+            raise InputError("backend='openai' needs endpoint=URL, e.g. http://localhost:8000/v1")
+        from moira.routers.lm_openai import OpenAIBackend
+
+        key: tuple = ("openai", endpoint, api_model, api_key, timeout)
+        if key not in _backends:
+            _backends[key] = OpenAIBackend(endpoint, model=api_model or (str(model) if model else None),
+                                           api_key=api_key, timeout=timeout)
+        return _backends[key]
+    key = ("transformers", str(model) if model else None)
+    if key not in _backends:
+        _backends[key] = default_lm() if model is None else TransformersLM(model)
+    return _backends[key]
+
+
+# -- answer parsing ------------------------------------------------------------------------------
+_CUE = re.compile(r"(?i:answer|expert|option|choice)\s*(?i:is|:|=|-)?\s*[\(\[\"']?\s*([A-Z]{1,2}|\d{1,3})\b")
+_LONE = re.compile(r"(?<![\w'])[\(\[]?([A-Z]{1,2}|\d{1,3})[\)\]]?(?=\s*[.)\]:,;!]|\s*$)")
+
+
+def parse_answer(text: str, labels: Sequence[str], names: Sequence[Sequence[str]]) -> int | None:
+    """The position (in ``labels``) of the expert a generated answer names, or None.
+
+    Tried in order, each rule taking the last match in the text:
+    1. a label or 1-based number after a cue word ("Answer: B", "expert 2", "the answer is (A)");
+    2. an expert's id or name, when exactly one expert is named;
+    3. a label standing alone at the end of a clause ("... so B." / "(B)").
+
+    Args:
+        text: the generated text.
+        labels: the answer labels in prompt order.
+        names: for each label, the expert's id and name (matched case-insensitively).
+    """
+    def pick(token: str) -> int | None:
+        if token in labels:
+            return labels.index(token)
+        if token.isdigit() and 1 <= int(token) <= len(labels):
+            return int(token) - 1
+        return None
+
+    for m in reversed(list(_CUE.finditer(text))):
+        hit = pick(m.group(1))
+        if hit is not None:
+            return hit
+    low = text.lower()
+    named = {j for j, ns in enumerate(names)
+             if any(re.search(rf"(?<![\w]){re.escape(n.lower())}(?![\w])", low) for n in ns if n)}
+    if len(named) == 1:
+        return named.pop()
+    for m in reversed(list(_LONE.finditer(text))):
+        hit = pick(m.group(1))
+        if hit is not None:
+            return hit
+    return None
+
+
+def _log_normalise(lp: np.ndarray) -> np.ndarray:
+    m = lp.max(axis=-1, keepdims=True)
+    return lp - (m + np.log(np.exp(lp - m).sum(axis=-1, keepdims=True)))
+
+
+@register_router("prompt")
+class PromptRouter(ScoringRouter):
+    """A causal LM prompted with the experts' meta-descriptions.
+
+    Args:
+        pool: the experts.
+        mode: ``channel`` (default), ``score`` or ``generate`` (see the module docstring).
+        descriptions: ``simple``, ``abstract`` or ``all`` (both, joined).
+        model: a local model folder or ``.gguf`` file; default the bundled SmolLM2-135M-Instruct.
+        backend: ``"transformers"``, ``"openai"`` or an ``LMBackend`` object (tests, sharing one
+            loaded model between routers). Default: ``openai`` when ``endpoint`` is set.
+        endpoint: an OpenAI-compatible server URL (vLLM, llama.cpp server, Ollama).
+        api_model: the model name the server serves (default: the first in ``/v1/models``).
+        api_key: bearer token for the server, if it wants one.
+        timeout: seconds per HTTP request.
+        shots: few-shot examples per expert in ``score`` / ``generate`` prompts (from the pool's
+            ``examples``; leave-one-out drops the excluded task's).
+        calibrate: content-free calibration (``score``, ``generate``'s fallback; in ``channel``
+            mode it subtracts each expert's mean log-likelihood of the content-free inputs).
+        permutations: cyclic rotations of the expert order averaged over (``score``, ``generate``).
+        content_free: the content-free inputs for ``calibrate``.
+        template: a prompt template name or object (``moira.routers.templates``).
+        max_new_tokens: generation budget in ``generate`` mode.
+        threshold: abstention threshold on the top probability (default: the pool's).
+        top: keep only the ``top`` experts in each decision record.
+    """
+
+    def __init__(
+        self,
+        pool: ExpertPool,
+        mode: str = "channel",
+        descriptions: str = "simple",
+        model: str | Path | None = None,
+        backend: str | LMBackend | None = None,
+        endpoint: str | None = None,
+        api_model: str | None = None,
+        api_key: str | None = None,
+        timeout: float = 30.0,
+        shots: int = 2,
+        calibrate: bool = True,
+        permutations: int | None = None,
+        content_free: Sequence[str] = CONTENT_FREE,
+        template: str | PromptTemplate = "default",
+        max_new_tokens: int = 48,
+        threshold: float | None = None,
+        top: int | None = None,
+    ):
+        super().__init__(pool, threshold=threshold, top=top)
+        if mode not in MODES:
+            raise InputError(f"mode must be one of {list(MODES)}, got {mode!r}")
+        if descriptions not in PROMPT_DESCRIPTIONS:
+            hint = " (few-shot examples come in through shots=N)" if descriptions == "examples" else ""
+            raise InputError(f"descriptions must be one of {list(PROMPT_DESCRIPTIONS)} for the prompt router, "
+                             f"got {descriptions!r}{hint}")
+        if shots < 0:
+            raise InputError(f"shots must be >= 0, got {shots}")
+        if max_new_tokens < 1:
+            raise InputError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
+        if permutations is None:
+            permutations = min(len(pool), 2) if mode != "channel" else 1
+        if permutations < 1:
+            raise InputError(f"permutations must be >= 1, got {permutations}")
+        self.mode = mode
+        self.descriptions = descriptions
+        self.shots = shots
+        self.calibrate = calibrate
+        self.permutations = min(permutations, len(pool))
+        self.content_free = tuple(content_free)
+        self.template = get_template(template)
+        self.max_new_tokens = max_new_tokens
+        self.lm = make_backend(backend, model=model, endpoint=endpoint, api_model=api_model,
+                               api_key=api_key, timeout=timeout)
+        self.name = f"prompt/{mode}/{descriptions}"
+        K = len(pool)
+        self.labels = make_labels(K, self.template.labels)
+        self._desc = [self._description(e) for e in pool]
+        self._names = [(e.id, e.name) for e in pool]
+        # Rotations of the expert order: rotation r lists expert (j + shift_r) % K under label j.
+        shifts = sorted({int(round(r * K / self.permutations)) % K for r in range(self.permutations)})
+        self._orders = [[(j + s) % K for j in range(K)] for s in shifts]
+        self._cf_cache: dict[str, np.ndarray] = {}
+        self._channel_prefixes = [self.template.channel.format(description=as_clause(d)) for d in self._desc]
+        self._channel_cf: np.ndarray | None = None
+
+    def _description(self, e: Any) -> str:
+        d = e.descriptions
+        text = {"simple": d.simple, "abstract": d.abstract}.get(self.descriptions)
+        return " ".join((text or f"{d.simple.rstrip('. ')}; {d.abstract}").split())
+
+    def describe(self) -> dict[str, Any]:
+        """The settings that shape this router's decisions (for result files)."""
+        return {"mode": self.mode, "descriptions": self.descriptions, "lm": self.lm.name, "shots": self.shots,
+                "calibrate": self.calibrate, "permutations": len(self._orders), "template": self.template.name}
+
+    # -- prompts -----------------------------------------------------------------------------------
+    def _shot_list(self, order: Sequence[int], exclude: str | None) -> list[tuple[str, int]]:
+        """(instruction, label position) few-shot pairs, round-robin over experts in ``order``."""
+        per: list[list[str]] = []
+        for k in order:
+            ex = [x.instruction for x in self.pool.experts[k].examples if exclude is None or x.task != exclude]
+            per.append(ex[: self.shots])
+        out = []
+        for i in range(self.shots):
+            for pos, ex in enumerate(per):
+                if i < len(ex):
+                    out.append((ex[i], pos))
+        return out
+
+    def score_prefix(self, order: Sequence[int], exclude: str | None = None) -> str:
+        """The static part of the ``score`` prompt for one expert ordering."""
+        t = self.template
+        text = t.system + "\n\n" + render_expert_list(t, self.labels, [self._desc[k] for k in order])
+        shots = self._shot_list(order, exclude)
+        if shots:
+            text += t.examples_intro
+            text += "".join(t.example.format(instruction=x, label=self.labels[p]) for x, p in shots)
+        else:
+            text += "\n"
+        return text
+
+    def generate_prefix(self, order: Sequence[int], exclude: str | None = None) -> str:
+        """The static part of the user message in ``generate`` mode (the system text goes apart)."""
+        t = self.template
+        text = render_expert_list(t, self.labels, [self._desc[k] for k in order])
+        shots = self._shot_list(order, exclude)
+        text += t.examples_intro
+        for x, p in shots:
+            reason = t.cot_reason.format(instruction=x.rstrip(" ."), label=self.labels[p],
+                                         description=as_clause(self._desc[order[p]]))
+            text += t.cot_example.format(instruction=x, reason=reason, label=self.labels[p])
+        return text
+
+    # -- modes ---------------------------------------------------------------------------------------
+    def _content_free_logprobs(self, prefix: str) -> np.ndarray:
+        """(K,) log of the mean label distribution the prompt gives to content-free inputs."""
+        if prefix not in self._cf_cache:
+            qs = [self.template.query.format(instruction=c) for c in self.content_free]
+            lp = _log_normalise(self.lm.label_logprobs(prefix, qs, self.labels))
+            self._cf_cache[prefix] = np.log(np.exp(lp).mean(axis=0))
+        return self._cf_cache[prefix]
+
+    def _score(self, texts: list[str], exclude: str | None) -> np.ndarray:
+        """(N, K) expert probabilities of score mode, averaged over rotations."""
+        K = len(self.pool)
+        probs = np.zeros((len(texts), K))
+        qs = [self.template.query.format(instruction=t) for t in texts]
+        for order in self._orders:
+            prefix = self.score_prefix(order, exclude)
+            lp = _log_normalise(self.lm.label_logprobs(prefix, qs, self.labels))
+            if self.calibrate:
+                lp = _log_normalise(lp - self._content_free_logprobs(prefix))
+            probs[:, order] += np.exp(lp) / len(self._orders)
+        return probs
+
+    def _channel_logliks(self, text: str) -> list[np.ndarray]:
+        return self.lm.continuation_logprobs(self._channel_prefixes, " " + text)
+
+    def _channel(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        K = len(self.pool)
+        scores = np.zeros((len(texts), K))
+        probs = np.zeros((len(texts), K))
+        bias = np.zeros(K)
+        if self.calibrate:
+            if self._channel_cf is None:
+                cf = [c for c in self.content_free if c.strip()]
+                rows = [[float(np.mean(x)) for x in self._channel_logliks(c)] for c in cf]
+                self._channel_cf = np.mean(rows, axis=0) if rows else np.zeros(K)
+            bias = self._channel_cf
+        for i, t in enumerate(texts):
+            ll = self._channel_logliks(t)
+            n = len(ll[0])
+            mean = np.array([float(np.mean(x)) for x in ll]) - bias
+            scores[i] = mean
+            z = mean * n  # the summed log-likelihood: posterior under a uniform prior
+            probs[i] = np.exp(z - z.max()) / np.exp(z - z.max()).sum()
+        return scores, probs
+
+    def _generate(self, texts: list[str], exclude: str | None) -> tuple[np.ndarray, list[str], list[list[str]]]:
+        K = len(self.pool)
+        votes = np.zeros((len(texts), K))
+        raws: list[list[str]] = [[] for _ in texts]
+        stop = ("\nInstruction:", "\n\n")
+        for order in self._orders:
+            prefix = self.generate_prefix(order, exclude)
+            labels = self.labels
+            names = [self._names[k] for k in order]
+            for i, t in enumerate(texts):
+                out = self.lm.generate(self.template.system, prefix, self.template.cot_query.format(instruction=t),
+                                       max_new_tokens=self.max_new_tokens, stop=stop)
+                raws[i].append(out)
+                pos = parse_answer(out, labels, names)
+                if pos is not None:
+                    votes[i, order[pos]] += 1
+        flags: list[list[str]] = [[] for _ in texts]
+        probs = np.zeros((len(texts), K))
+        lost = [i for i in range(len(texts)) if votes[i].sum() == 0]
+        if lost:
+            # The documented rule: no rotation parsed -> score mode's distribution, flagged.
+            fallback = self._score([texts[i] for i in lost], exclude)
+            for j, i in enumerate(lost):
+                probs[i] = fallback[j]
+                flags[i] = ["unparseable", "fallback:score"]
+        for i in range(len(texts)):
+            if votes[i].sum() > 0:
+                probs[i] = votes[i] / votes[i].sum()
+        raw = [" || ".join(r) for r in raws]
+        return probs, raw, flags
+
+    def score_batch(self, instructions, exclude_tasks):
+        N, K = len(instructions), len(self.pool)
+        scores = np.zeros((N, K))
+        probs = np.zeros((N, K))
+        raw: list[str | None] = [None] * N
+        flags: list[list[str]] = [[] for _ in range(N)]
+        if self.mode == "channel":
+            scores, probs = self._channel(list(instructions))
+            return scores, probs, raw, flags
+        # The static prompt depends on the excluded task (leave-one-out): group rows by it.
+        groups: dict[str | None, list[int]] = {}
+        for i, ex in enumerate(exclude_tasks):
+            groups.setdefault(ex, []).append(i)
+        for ex, rows in groups.items():
+            texts = [instructions[i] for i in rows]
+            if self.mode == "score":
+                p = self._score(texts, ex)
+                f = [[] for _ in rows]
+                r: list[str | None] = [None] * len(rows)
+            else:
+                p, r, f = self._generate(texts, ex)  # type: ignore[assignment]
+            for j, i in enumerate(rows):
+                probs[i], raw[i], flags[i] = p[j], r[j], f[j]
+        scores = np.log(np.maximum(probs, 1e-12))  # finite, so JSON output stays valid
+        return scores, probs, raw, flags
