@@ -12,6 +12,7 @@ decides before the episode starts, so the next expert is often known early).
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections import OrderedDict
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -23,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from moira.errors import AdapterError, InputError
-from moira.serving.adapters import AdapterLayout, read_packed, sha256_file, tensor_view
+from moira.serving.adapters import AdapterLayout, module_bytes, read_packed, sha256_file, tensor_view
 from moira.serving.base import Inputs, Outputs, RegimeBase, call_backbone, register_regime
 from moira.serving.multi_lora import set_submodule
 
@@ -90,6 +91,9 @@ class DiskSwapRegime(RegimeBase):
         self._active_host: torch.Tensor | None = None
         self._active_dev: torch.Tensor | None = None
         self._pending: dict[str, Future] = {}
+        # Guards the LRU and the spare buffers only, never held while waiting: the prefetch thread
+        # takes it to file what it read while an activation (holding the regime lock) waits for it.
+        self._cache_lock = threading.Lock()
         self._pool: ThreadPoolExecutor | None = None
         self.hits = self.misses = self.prefetches = 0
 
@@ -107,13 +111,17 @@ class DiskSwapRegime(RegimeBase):
 
     # -- host buffers -------------------------------------------------------------------------------
     def _spare(self, nbytes: int) -> torch.Tensor | None:
-        for i, buf in enumerate(self._spares):
-            if buf.numel() >= nbytes:
-                return self._spares.pop(i)
-        return None
+        with self._cache_lock:
+            for i, buf in enumerate(self._spares):
+                if buf.numel() >= nbytes and buf is not self._active_host:
+                    return self._spares.pop(i)
+            return None
 
     def _retire(self, buf: torch.Tensor | None) -> None:
-        """Keep one retired buffer for reuse (reusing touched memory avoids page faults)."""
+        """Keep one retired buffer for reuse (reusing touched memory avoids page faults).
+
+        Called with ``_cache_lock`` held, or from ``_read`` before the buffer was shared.
+        """
         if buf is None or any(buf is c for c in self._cache.values()) or buf is self._active_host:
             return
         self._spares = sorted([*self._spares, buf], key=lambda t: -t.numel())[:1]
@@ -124,16 +132,19 @@ class DiskSwapRegime(RegimeBase):
         try:
             buf = read_packed(layout, buffer=buf, pin=self.pin)
         except AdapterError:
-            self._retire(buf)
+            with self._cache_lock:
+                self._retire(buf)
             raise
         if self.verify == "sha256":
             got = hashlib.sha256(memoryview(buf[: layout.file_bytes].numpy())).hexdigest()
             if got != self._digests[expert_id]:
-                self._retire(buf)
+                with self._cache_lock:
+                    self._retire(buf)
                 raise AdapterError(f"{layout.weights}: checksum changed since registration; the file is corrupt — refusing it")
         return buf
 
     def _remember(self, expert_id: str, buf: torch.Tensor) -> None:
+        """File a buffer in the LRU, evicting the least recently used (``_cache_lock`` held)."""
         if self.lru_size == 0:
             return
         self._cache[expert_id] = buf
@@ -150,10 +161,11 @@ class DiskSwapRegime(RegimeBase):
                 fut.result()
             except AdapterError:
                 pass  # read it again below and refuse with the message of this activation
-        if expert_id in self._cache:
-            self.hits += 1
-            self._cache.move_to_end(expert_id)
-            return self._cache[expert_id]
+        with self._cache_lock:
+            if expert_id in self._cache:
+                self.hits += 1
+                self._cache.move_to_end(expert_id)
+                return self._cache[expert_id]
         self.misses += 1
         return self._read(expert_id)
 
@@ -173,10 +185,11 @@ class DiskSwapRegime(RegimeBase):
             layer = self.layers[m.module]
             dtype = layer.base.weight.dtype
             layer.a, layer.b, layer.scaling = tensor_view(dev, m.a, dtype), tensor_view(dev, m.b, dtype), m.scaling
-        previous = self._active_host
-        self._active_host, self._active_dev = host, (dev if dev is not host else None)
-        self._remember(expert_id, host)
-        self._retire(previous)
+        with self._cache_lock:
+            previous = self._active_host
+            self._active_host, self._active_dev = host, (dev if dev is not host else None)
+            self._remember(expert_id, host)
+            self._retire(previous)
 
     def _forward(self, inputs: Inputs) -> Outputs:
         return call_backbone(self.backbone, inputs)
@@ -193,7 +206,7 @@ class DiskSwapRegime(RegimeBase):
         self._check_known(expert_id)
         if self.lru_size == 0:
             raise InputError("prefetch needs a host LRU; build the disk-swap regime with lru_size >= 1")
-        with self._lock:
+        with self._lock, self._cache_lock:
             if expert_id in self._cache or expert_id in self._pending:
                 fut: Future = Future()
                 fut.set_result(None)
@@ -205,7 +218,7 @@ class DiskSwapRegime(RegimeBase):
 
             def job() -> None:
                 buf = read_packed(layout, pin=self.pin)
-                with self._lock:
+                with self._cache_lock:
                     self._remember(expert_id, buf)
 
             fut = self._pool.submit(job)
@@ -213,7 +226,8 @@ class DiskSwapRegime(RegimeBase):
             return fut
 
     def _held_objects(self) -> list[Any]:
-        held: list[Any] = [self.backbone, *self._cache.values(), *self._spares]
+        with self._cache_lock:
+            held: list[Any] = [self.backbone, *self._cache.values(), *self._spares]
         if self._active_host is not None:
             held.append(self._active_host)
         if self._active_dev is not None:
@@ -221,12 +235,13 @@ class DiskSwapRegime(RegimeBase):
         return held
 
     def _adapters_held(self) -> int:
-        return len(set(self._cache) | ({self.active} if self.active else set()))
+        with self._cache_lock:
+            return len(set(self._cache) | ({self.active} if self.active else set()))
 
     def _extra_stats(self) -> dict[str, Any]:
-        host = [*self._cache.values(), *self._spares] + ([self._active_host] if self._active_host is not None else [])
-        from moira.serving.adapters import module_bytes
-
+        with self._cache_lock:
+            host = [*self._cache.values(), *self._spares]
+            host += [self._active_host] if self._active_host is not None else []
         return {
             "lru_size": self.lru_size,
             "lru_hits": self.hits,
