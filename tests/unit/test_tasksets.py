@@ -159,6 +159,8 @@ def test_gr1_catalog_tasks_and_rephrasings():
 # -- registry ------------------------------------------------------------------------------------
 def test_registry_names_and_unknown():
     assert catalog_names()[:2] == ["libero", "gr1"]
+    # modules that register catalogues are imported on first lookup
+    assert "metaworld" in catalog_names()
     assert task_set_names() == catalog_names()
     with pytest.raises(UnknownNameError, match="Did you mean 'libero'"):
         catalog("libro")

@@ -102,6 +102,25 @@ class TaskItem:
 # -- the catalogue registry ----------------------------------------------------------------------
 _LOADERS: dict[str, Callable[[], list[TaskInfo]]] = {}
 _CACHE: dict[str, list[TaskInfo]] = {}
+# Modules that register a catalogue when imported; imported on first lookup so that a caller can
+# name "metaworld" without importing its module first. A missing module is skipped.
+_CATALOG_MODULES: tuple[str, ...] = ("moira.benchmarks.metaworld_tasks",)
+_modules_imported = False
+
+
+def _import_catalog_modules() -> None:
+    global _modules_imported
+    if _modules_imported:
+        return
+    _modules_imported = True
+    import importlib
+
+    for module in _CATALOG_MODULES:
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name != module:  # the module exists but one of its imports is missing
+                raise
 
 
 def register_catalog(name: str, loader: Callable[[], list[TaskInfo]]) -> None:
@@ -117,7 +136,8 @@ def register_catalog(name: str, loader: Callable[[], list[TaskInfo]]) -> None:
 
 
 def catalog_names() -> list[str]:
-    """The registered catalogue names, in registration order ("libero", "gr1", ...)."""
+    """The registered catalogue names, in registration order ("libero", "gr1", "metaworld", ...)."""
+    _import_catalog_modules()
     return list(_LOADERS)
 
 
@@ -127,6 +147,7 @@ def catalog(name: str) -> list[TaskInfo]:
     Raises:
         UnknownNameError: no catalogue of that name is registered.
     """
+    _import_catalog_modules()
     if name not in _LOADERS:
         raise UnknownNameError("task catalogue", name, _LOADERS)
     if name not in _CACHE:
@@ -543,7 +564,8 @@ def load_task_set(
         pool: the experts; a catalogue contributes every task the pool owns (trained and held out).
         perturbed: one row per hand-written rephrasing instead of the original instruction.
         language: ``task`` (the benchmark's instruction, default) or ``bddl`` (LIBERO's
-            ``(:language ...)`` strings).
+            ``(:language ...)`` strings; where that line differs from ``Task.language`` only in
+            case or a final full stop, the task's instruction is sent).
         task_id: for a LeRobot dataset, the task id when the folder name does not carry it.
 
     Raises:
@@ -558,6 +580,7 @@ def load_task_set(
         raise InputError("perturbed rephrasings exist for the task instructions only; drop language='bddl'")
     path = Path(name_or_path)
     key = str(name_or_path)
+    _import_catalog_modules()
     if key not in _LOADERS:
         if path.suffix in {".jsonl", ".json"}:
             if perturbed or language != "task":
