@@ -75,6 +75,13 @@ def quiet_libraries() -> None:
     import warnings
 
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    # On a shared, loaded machine torch's spinning worker threads can make a 30 ms query take
+    # 300 ms; MOIRA_NUM_THREADS pins the intra-op thread count (benchmarks report it).
+    threads = os.environ.get("MOIRA_NUM_THREADS")
+    if threads:
+        import torch
+
+        torch.set_num_threads(int(threads))
     warnings.filterwarnings("ignore", category=FutureWarning)
     try:
         from transformers.utils import logging as hf_logging

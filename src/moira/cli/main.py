@@ -33,7 +33,9 @@ app.add_typer(eval_app, name="eval")
 app.add_typer(bench_app, name="bench")
 
 PoolOpt = Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")]
-RouterOpt = Annotated[str, typer.Option("--router", "-r", help="embedding | prompt | cascade.")]
+RouterOpt = Annotated[
+    str | None, typer.Option("--router", "-r", help="embedding | prompt | cascade (default: the pool's recommended router).")
+]
 DescOpt = Annotated[
     str | None, typer.Option("--descriptions", "-d", help="simple | abstract | examples | all (router default if unset).")
 ]
@@ -53,8 +55,9 @@ def _router(pool_name: str, router: str, descriptions, mode, model, endpoint, th
 
     quiet_libraries()
     pool = load_pool(pool_name)
+    router = router or pool.manifest.routing.router
     cfg = router_config(router, descriptions, mode, model, endpoint, threshold, shortlist)
-    return pool, make_router(router, pool, **cfg)
+    return pool, make_router(router, pool, **cfg), cfg
 
 
 @app.command()
@@ -62,7 +65,7 @@ def _router(pool_name: str, router: str, descriptions, mode, model, endpoint, th
 def route(
     instruction: Annotated[str, typer.Argument(help="The task instruction, in words.")],
     pool: PoolOpt = "libero-suites",
-    router: RouterOpt = "embedding",
+    router: RouterOpt = None,
     descriptions: DescOpt = None,
     mode: ModeOpt = None,
     model: ModelOpt = None,
@@ -75,7 +78,7 @@ def route(
     from moira.routers import check_instruction
 
     check_instruction(instruction)  # refuse an empty instruction before loading any model
-    _, r = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
+    _, r, _ = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
     d = r.route(instruction)
     if json:
         print_json(d.to_dict())
@@ -108,7 +111,7 @@ def eval_routing(
     perturbed: Annotated[bool, typer.Option(help="Use the rephrased (perturbed) instructions.")] = False,
     language: Annotated[str, typer.Option(help="LIBERO instruction string: task (Task.language) | bddl.")] = "task",
     leave_one_out: Annotated[bool, typer.Option(help="Hide each instruction's own task from the examples.")] = False,
-    router: RouterOpt = "embedding",
+    router: RouterOpt = None,
     descriptions: DescOpt = None,
     mode: ModeOpt = None,
     model: ModelOpt = None,
@@ -122,13 +125,13 @@ def eval_routing(
     from moira.benchmarks.routing_eval import default_task_set, evaluate_routing, plot_confusion
     from moira.benchmarks.tasksets import load_task_set
 
-    p, r = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
+    p, r, cfg = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
     name = tasks or default_task_set(p)
     items = load_task_set(name, p, perturbed=perturbed, language=language)
     label = f"{name}{'/perturbed' if perturbed else ''}{'/bddl' if language == 'bddl' else ''}"
     res = evaluate_routing(r, items, leave_one_out=leave_one_out, tasks_name=label, progress=True)
-    res.config = router_config(router, descriptions, mode, model, endpoint, threshold, shortlist) | {
-        "router": router, "pool": pool, "tasks": name, "perturbed": perturbed, "language": language,
+    res.config = cfg | {
+        "router": res.router, "pool": pool, "tasks": name, "perturbed": perturbed, "language": language,
     }
     if plot is not None:
         plot_confusion(res, plot)

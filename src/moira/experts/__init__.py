@@ -1,6 +1,14 @@
 """Expert pools: the manifest format, validation and the built-in pools."""
 
-from moira.experts.manifest import AdapterRef, BackboneRef, Descriptions, Example, ExpertSpec, PoolManifest
+from moira.experts.manifest import (
+    AdapterRef,
+    BackboneRef,
+    Descriptions,
+    Example,
+    ExpertSpec,
+    PoolManifest,
+    RoutingDefaults,
+)
 from moira.experts.pool import DESCRIPTION_KINDS, ExpertPool, builtin_pool_names, load_pool
 
 __all__ = [
@@ -12,6 +20,7 @@ __all__ = [
     "ExpertPool",
     "ExpertSpec",
     "PoolManifest",
+    "RoutingDefaults",
     "builtin_pool_names",
     "load_pool",
 ]

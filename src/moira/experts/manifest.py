@@ -119,6 +119,17 @@ class ExpertSpec(_Strict):
         return self
 
 
+class RoutingDefaults(_Strict):
+    """The routing configuration a pool recommends (what ``make_router(None, pool)`` builds)."""
+
+    # Registered router name used when none is asked for.
+    router: str = "embedding"
+    # Which texts that router compares with: simple | abstract | examples | all.
+    descriptions: Literal["simple", "abstract", "examples", "all"] = "simple"
+    # Further make_router keyword arguments for that router (e.g. temperature, mode).
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
 class PoolManifest(_Strict):
     """A pool: its experts, the shared backbone, the fallback and the abstention threshold."""
 
@@ -129,6 +140,8 @@ class PoolManifest(_Strict):
     fallback: str | None = None
     # Decisions whose confidence (top probability) is below this are flagged as abstained.
     confidence_threshold: float = Field(default=0.0, ge=0.0, le=1.0)
+    # The router configuration measured best for this pool (see README's routing table).
+    routing: RoutingDefaults = Field(default_factory=RoutingDefaults)
     experts: list[ExpertSpec] = Field(min_length=1)
     meta: dict[str, Any] = Field(default_factory=dict)
 

@@ -53,11 +53,19 @@ def router_names() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make_router(name: str, pool: ExpertPool, **config: Any) -> Router:
-    """Build a registered router; an unknown name gets "did you mean" and the known names."""
+def make_router(name: str | None, pool: ExpertPool, **config: Any) -> Router:
+    """Build a registered router; an unknown name gets "did you mean" and the known names.
+
+    ``name=None`` builds the pool's recommended router (``routing`` in its manifest). When ``name``
+    is that router, the manifest's descriptions and options are its defaults; ``config`` overrides.
+    """
     _import_builtin_routers()
+    defaults = pool.manifest.routing
+    name = defaults.router if name is None else name
     if name not in _REGISTRY:
         raise UnknownNameError("router", name, _REGISTRY)
+    if name == defaults.router:
+        config = {"descriptions": defaults.descriptions, **defaults.options, **config}
     return _REGISTRY[name](pool, **config)
 
 

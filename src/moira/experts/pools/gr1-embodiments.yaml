@@ -9,6 +9,10 @@ description: 'The paper''s GR1 setting: one LoRA specialist on GR00T-N1-2B per G
   waist, full upper body).'
 backbone:
   kind: gr00t-n1-2b
+# Measured best (README routing table): MiniLM over the simple descriptions.
+routing:
+  router: embedding
+  descriptions: simple
 experts:
 - id: gr1_arms_only
   name: GR1 arms-only specialist

@@ -6,6 +6,11 @@ name: libero-spatial-goal
 description: 'The paper''s LIBERO setting: one specialist for LIBERO-Spatial, one for LIBERO-Goal (LoRA on pi0-base).'
 backbone:
   kind: pi0-base
+# Measured best (README routing table): MiniLM over the descriptions and the trained tasks'
+# instructions, max similarity. Simple descriptions alone separate these suites less well.
+routing:
+  router: embedding
+  descriptions: all
 experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist

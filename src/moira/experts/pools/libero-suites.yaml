@@ -6,6 +6,11 @@ name: libero-suites
 description: 'One specialist per main LIBERO suite: Spatial, Object, Goal and LIBERO-10 (long-horizon).'
 backbone:
   kind: pi0-base
+# Measured best (README routing table): MiniLM over the descriptions and the trained tasks'
+# instructions, max similarity. Simple descriptions alone separate these suites less well.
+routing:
+  router: embedding
+  descriptions: all
 experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist
