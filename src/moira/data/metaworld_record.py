@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from moira.data.lerobot import Episode, write_lerobot_v3
-from moira.data.metaworld_env import ACTION_DIM, DEFAULT_MAX_STEPS, STATE_DIM, make_env, scripted_policy
+from moira.data.metaworld_env import ACTION_DIM, DEFAULT_MAX_STEPS, STATE_DIM, new_env, reset_to, scripted_policy
 from moira.errors import InputError
 
 STATE_NAMES = (
@@ -78,9 +78,9 @@ class TaskRecordStats:
         return self.successes / max(self.attempts, 1)
 
 
-def record_episode(env, policy, max_steps: int, noise: float, rng: np.random.Generator, extra_steps: int = 0):
-    """One scripted episode → (states (T, 39), clean actions (T, 4), success)."""
-    obs, _ = env.reset()
+def record_episode(env, policy, obs: np.ndarray, max_steps: int, noise: float, rng: np.random.Generator,
+                   extra_steps: int = 0):
+    """One scripted episode from ``obs`` (a freshly reset env) → (states (T, 39), clean actions (T, 4), success)."""
     states, actions = [], []
     success, after = False, 0
     for _ in range(max_steps):
@@ -123,14 +123,15 @@ def record_metaworld(config: RecordConfig, progress: bool = True) -> tuple[Path,
         job = bar.add_task("", total=len(tasks) * config.episodes_per_task)
         for t_i, task in enumerate(tasks):
             bar.update(job, description=task)
-            env = make_env(task, config.seed)
+            env = new_env(task)
             policy = scripted_policy(task)
             rng = np.random.default_rng([config.seed, t_i, 17])
             text = config.instructions.get(task, catalogue[task].instruction)
             kept, attempts, lengths = 0, 0, []
             while kept < config.episodes_per_task and attempts < config.episodes_per_task * config.max_attempts_factor:
                 attempts += 1
-                s, a, ok = record_episode(env, policy, config.max_steps, config.noise, rng, config.extra_steps)
+                obs = reset_to(env, task, config.seed, attempts - 1)
+                s, a, ok = record_episode(env, policy, obs, config.max_steps, config.noise, rng, config.extra_steps)
                 if ok:
                     kept += 1
                     lengths.append(len(s))

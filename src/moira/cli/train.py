@@ -1,0 +1,54 @@
+"""`moira train ...`: rebuild trained artefacts from seeds.
+
+Examples::
+
+    moira data record metaworld --out data/metaworld --episodes 12 --seed 0
+    moira train metaworld --dataset data/metaworld --out src/moira/experts/pools/metaworld --seed 0
+    moira train metaworld --dataset data/metaworld --out /tmp/pool --adapter-steps 500   # a quick try
+
+Mount with ``app.add_typer(moira.cli.train.app, name="train")``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(help="Train backbones and LoRA experts.", no_args_is_help=True)
+
+
+@app.command("metaworld")
+def train_metaworld_cmd(
+    dataset: Path = typer.Option(..., help="LeRobot dataset from `moira data record metaworld`."),
+    out: Path = typer.Option(..., help="Pool folder to write (pool.yaml, backbone, adapters/)."),
+    seed: int = typer.Option(0, help="Seed of every random choice."),
+    backbone_steps: int = typer.Option(1500, help="Backbone pretraining steps (thin on purpose)."),
+    backbone_demos: int = typer.Option(2, help="Demonstrations per task for the backbone."),
+    adapter_steps: int = typer.Option(2000, help="Steps per adapter (each specialist and the joint one)."),
+    lora_rank: int = typer.Option(16, help="LoRA rank."),
+    horizon: int = typer.Option(4, help="Action-chunk length H."),
+    record_episodes: int = typer.Option(0, help="If > 0 and DATASET does not exist, record this many demos per task first."),
+) -> None:
+    """Train the Meta-World backbone, one LoRA adapter per family and the joint generalist."""
+    from rich.console import Console
+
+    from moira.errors import MoiraError
+    from moira.policies.metaworld_mlp import MetaWorldMLPConfig
+    from moira.train.metaworld import TrainConfig, train_pool
+
+    console = Console(stderr=True)
+    try:
+        if record_episodes > 0 and not (dataset / "meta" / "info.json").is_file():
+            from moira.data.metaworld_record import RecordConfig, print_record_stats, record_metaworld
+
+            _, stats = record_metaworld(RecordConfig(out=dataset, episodes_per_task=record_episodes, seed=seed))
+            print_record_stats(stats, console)
+        cfg = TrainConfig(dataset=dataset, out=out, seed=seed, backbone_steps=backbone_steps,
+                          backbone_demos_per_task=backbone_demos, adapter_steps=adapter_steps, lora_rank=lora_rank,
+                          lora_alpha=2 * lora_rank, model=MetaWorldMLPConfig(horizon=horizon))
+        path = train_pool(cfg, console=console)
+    except MoiraError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"wrote pool {path / 'pool.yaml'}")

@@ -1,0 +1,1 @@
+"""Training: the Meta-World backbone and its LoRA experts, rebuilt from seeds."""

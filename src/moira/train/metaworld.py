@@ -1,0 +1,314 @@
+"""Train the Meta-World pool: a thin generalist backbone, one LoRA adapter per family, a joint adapter.
+
+The recipe mirrors the paper's: the backbone is pretrained broadly and thinly (every trained task,
+``backbone_demos_per_task`` demonstrations, a short schedule) so it is a weak generalist, like
+pi0-base; each specialist is a PEFT LoRA adapter fine-tuned only on its family's trained tasks;
+the joint generalist adapter is fine-tuned on the union of those tasks with the **same** step
+budget as one specialist. Held-out tasks are seen by nothing (``backbone_sees_held_out=False``).
+
+Usage::
+
+    from moira.train.metaworld import TrainConfig, train_pool
+    pool_dir = train_pool(TrainConfig(dataset="data/mw", out="pools/metaworld"))
+
+Everything is seeded: the same dataset and config give the same files (on the same torch build).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+from torch import nn
+
+from moira.data.lerobot import Episode, read_lerobot
+from moira.errors import ConfigError, InputError
+from moira.policies.metaworld_mlp import LORA_TARGETS, MetaWorldMLP, MetaWorldMLPConfig, TextCache, save_backbone
+
+GENERALIST_ID = "mw_generalist"
+
+# Router-facing texts, written by hand: simple = literal actions and objects, abstract = intent.
+DESCRIPTIONS: dict[str, dict[str, str]] = {
+    "articulate": {
+        "name": "Articulated open/close specialist",
+        "simple": "opens and closes doors, drawers, windows, faucets and box lids, and turns a door's lock knob to lock or unlock it",
+        "abstract": "changes the state of hinged, sliding or rotating fixtures between open and closed by moving them along their joint",
+    },
+    "press": {
+        "name": "Press/pull/turn specialist",
+        "simple": "presses buttons from the front or from above, presses or pulls handles up and down, pulls a lever and turns a dial",
+        "abstract": "actuates controls by applying force in one direction: pushing in, pressing down, lifting up or rotating a control",
+    },
+    "grasp": {
+        "name": "Pick-and-place specialist",
+        "simple": "picks up a puck, block, ball, nut, peg, hammer or stick and places, inserts, dunks or uses it at a target",
+        "abstract": "grasps an object or tool, lifts and carries it, and releases, fits or applies it at a goal location",
+    },
+    "push": {
+        "name": "Push/slide/reach specialist",
+        "simple": "moves the gripper to a goal point, or pushes, slides, sweeps or kicks a puck, plate, mug, block or ball to a target",
+        "abstract": "relocates the end effector or drives an object across the table surface by contact without lifting it",
+    },
+}
+GENERALIST_DESCRIPTIONS = {
+    "name": "Joint generalist",
+    "simple": "does any Meta-World tabletop task: opening, pressing, pulling, picking, placing, pushing, sliding and reaching",
+    "abstract": "a single policy tuned on every skill at once, used when no specialist clearly fits the instruction",
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything `moira train metaworld` needs; the seed rebuilds every artefact."""
+
+    # A LeRobot dataset recorded by `moira data record metaworld`.
+    dataset: str | Path
+    # Output pool folder (pool.yaml, backbone.safetensors, adapters/<id>/).
+    out: str | Path
+    # Seeds parameter init, batch order and everything else.
+    seed: int = 0
+    # Backbone: demonstrations per task, optimisation steps (thin on purpose: a weak generalist).
+    backbone_demos_per_task: int = 2
+    backbone_steps: int = 1500
+    backbone_lr: float = 1e-3
+    # Whether the backbone may see held-out tasks (False: held-out tasks are seen by nothing).
+    backbone_sees_held_out: bool = False
+    # Every adapter (each specialist and the joint one) gets exactly this many steps.
+    adapter_steps: int = 2000
+    adapter_lr: float = 3e-3
+    # Demonstrations per task for adapters (None: all recorded).
+    adapter_demos_per_task: int | None = None
+    # LoRA rank and alpha (alpha / rank scales the update).
+    lora_rank: int = 16
+    lora_alpha: int = 32
+    batch_size: int = 256
+    # Backbone sizes (horizon = action-chunk length).
+    model: MetaWorldMLPConfig = field(default_factory=MetaWorldMLPConfig)
+
+    def __post_init__(self) -> None:
+        for k in ("backbone_demos_per_task", "backbone_steps", "adapter_steps", "lora_rank", "lora_alpha", "batch_size"):
+            if getattr(self, k) < 1:
+                raise InputError(f"TrainConfig.{k} must be >= 1, got {getattr(self, k)}")
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def demos_by_task(dataset: str | Path) -> dict[str, list[Episode]]:
+    """A recorded dataset's episodes grouped by Meta-World env name."""
+    from moira.benchmarks.metaworld_tasks import metaworld_tasks
+
+    data = read_lerobot(dataset)
+    env_of = {t.instruction: t.id for t in metaworld_tasks()}
+    env_of.update(data.info.get("moira", {}).get("env_of_task", {}))
+    out: dict[str, list[Episode]] = {}
+    for ep in data.episodes():
+        if ep.task not in env_of:
+            raise ConfigError(f"{dataset}: task string {ep.task!r} is not a Meta-World catalogue instruction")
+        out.setdefault(env_of[ep.task], []).append(ep)
+    return out
+
+
+@dataclass
+class Samples:
+    """Training pairs: state, instruction row, target chunk (padded by repeating the last action)."""
+
+    states: torch.Tensor  # (N, S)
+    text_rows: torch.Tensor  # (N,) index into texts
+    texts: torch.Tensor  # (T, D)
+    targets: torch.Tensor  # (N, H, A)
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+
+def make_samples(episodes: Sequence[Episode], horizon: int, text: TextCache) -> Samples:
+    """Every step of every episode → (state, instruction, next ``horizon`` actions)."""
+    if not episodes:
+        raise ConfigError("no episodes to train on")
+    names = list(dict.fromkeys(e.task for e in episodes))
+    row_of = {t: i for i, t in enumerate(names)}
+    S, R, Y = [], [], []
+    for e in episodes:
+        T = len(e.actions)
+        idx = np.minimum(np.arange(T)[:, None] + np.arange(horizon)[None, :], T - 1)
+        S.append(e.states)
+        Y.append(e.actions[idx])
+        R.append(np.full(T, row_of[e.task]))
+    return Samples(
+        torch.as_tensor(np.concatenate(S)), torch.as_tensor(np.concatenate(R)),
+        torch.as_tensor(text(names)), torch.as_tensor(np.concatenate(Y)),
+    )
+
+
+def fit(model: nn.Module, samples: Samples, steps: int, lr: float, batch_size: int, seed: int,
+        progress: Any = None, job: Any = None) -> float:
+    """Minimise the chunk MSE with AdamW and a cosine schedule; returns the last 100 steps' mean loss."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=lr * 0.05)
+    g = torch.Generator().manual_seed(seed)
+    model.train()
+    losses = []
+    for step in range(steps):
+        i = torch.randint(0, len(samples), (batch_size,), generator=g)
+        pred = model(state=samples.states[i], text=samples.texts[samples.text_rows[i]])
+        loss = torch.mean((pred - samples.targets[i]) ** 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+        if progress is not None and step % 50 == 49:
+            progress.update(job, advance=50, loss=f"{np.mean(losses[-50:]):.4f}")
+    model.eval()
+    return float(np.mean(losses[-100:]))
+
+
+def lora_config(rank: int, alpha: int):
+    """The PEFT LoRA config every Meta-World adapter uses."""
+    from peft import LoraConfig
+
+    return LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=0.0, target_modules=list(LORA_TARGETS), bias="none")
+
+
+def fit_adapter(backbone: MetaWorldMLP, samples: Samples, cfg: TrainConfig, seed: int, out_dir: Path,
+                progress: Any = None, job: Any = None) -> float:
+    """Fit one LoRA adapter on a frozen copy of ``backbone`` and save it in PEFT's format."""
+    from peft import get_peft_model
+
+    torch.manual_seed(seed)
+    model = get_peft_model(copy.deepcopy(backbone), lora_config(cfg.lora_rank, cfg.lora_alpha))
+    loss = fit(model, samples, cfg.adapter_steps, cfg.adapter_lr, cfg.batch_size, seed, progress, job)
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    model.save_pretrained(str(out_dir))
+    (out_dir / "README.md").unlink(missing_ok=True)  # PEFT's model-card template: noise in package data
+    return loss
+
+
+def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, console: Any = None) -> Path:
+    """Train backbone + adapters from ``cfg.dataset`` and write a complete pool folder at ``cfg.out``.
+
+    Args:
+        cfg: the recipe.
+        encoder: the frozen text encoder (default: the bundled MiniLM).
+        progress: show rich progress bars.
+
+    Returns:
+        The pool folder (load it with ``moira.experts.load_pool``).
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from moira.benchmarks.metaworld_tasks import families, held_out_tasks, task_by_id
+
+    # One intra-op thread: the batches are small, and on a shared machine extra threads only spin.
+    torch.set_num_threads(1)
+    if encoder is None:
+        from moira.encoders import default_encoder
+
+        encoder = default_encoder()
+    if encoder.dim != cfg.model.text_dim:
+        raise ConfigError(f"the text encoder gives {encoder.dim}-D embeddings but the model expects text_dim={cfg.model.text_dim}")
+    text = TextCache(encoder)
+    demos = demos_by_task(cfg.dataset)
+    fams, held = families(), held_out_tasks()
+    held_all = {t for ts in held.values() for t in ts}
+    catalogue = task_by_id()
+    trained = {f: [t for t in ts if t not in held_all and t in demos] for f, ts in fams.items()}
+    missing = sorted(t for ts in fams.values() for t in ts if t not in held_all and t not in demos)
+    empty = [f for f, ts in trained.items() if not ts]
+    if empty:
+        raise ConfigError(
+            f"{cfg.dataset}: no demonstrations of any trained task of famil{'y' if len(empty) == 1 else 'ies'} {empty}; "
+            "record every task (`moira data record metaworld`), or at least one trained task per family"
+        )
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    net = MetaWorldMLP(cfg.model)
+    bb_tasks = [t for t in demos if cfg.backbone_sees_held_out or t not in held_all]
+    bb_eps = [e for t in bb_tasks for e in demos[t][: cfg.backbone_demos_per_task]]
+    all_states = np.concatenate([e.states for t in bb_tasks for e in demos[t]])
+    net.set_normalisation(all_states.mean(0), all_states.std(0))
+    n_ad = cfg.adapter_demos_per_task
+
+    def ad_eps(tasks: Sequence[str]) -> list[Episode]:
+        return [e for t in tasks for e in (demos[t][:n_ad] if n_ad else demos[t])]
+
+    jobs = [("backbone", cfg.backbone_steps)] + [(f, cfg.adapter_steps) for f in fams] + [("joint", cfg.adapter_steps)]
+    losses: dict[str, float] = {}
+    with Progress(TextColumn("[bold]train[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), disable=not progress, console=console) as bar:
+        ids = {name: bar.add_task(name, total=steps, loss="-") for name, steps in jobs}
+        losses["backbone"] = fit(net, make_samples(bb_eps, cfg.model.horizon, text), cfg.backbone_steps,
+                                 cfg.backbone_lr, cfg.batch_size, cfg.seed, bar, ids["backbone"])
+        for p in net.parameters():
+            p.requires_grad_(False)
+        save_backbone(net, out / "backbone.safetensors")
+        for k, f in enumerate(fams):
+            losses[f] = fit_adapter(net, make_samples(ad_eps(trained[f]), cfg.model.horizon, text), cfg,
+                                    cfg.seed + 1 + k, out / "adapters" / f"mw_{f}", bar, ids[f])
+        union = [t for f in fams for t in trained[f]]
+        losses["joint"] = fit_adapter(net, make_samples(ad_eps(union), cfg.model.horizon, text), cfg,
+                                      cfg.seed + 100, out / "adapters" / GENERALIST_ID, bar, ids["joint"])
+
+    experts = []
+    for k, f in enumerate(fams):
+        d = DESCRIPTIONS.get(f, {"name": f"{f} specialist", "simple": f, "abstract": f})
+        path = out / "adapters" / f"mw_{f}"
+        experts.append({
+            "id": f"mw_{f}", "name": d["name"],
+            "descriptions": {"simple": d["simple"], "abstract": d["abstract"]},
+            "examples": [{"instruction": catalogue[t].instruction, "task": t} for t in trained[f]],
+            "tasks": trained[f], "held_out_tasks": held[f],
+            "adapter": {"path": f"adapters/mw_{f}", "format": "peft", "sha256": sha256_file(path / "adapter_model.safetensors")},
+            "tags": ["specialist", f],
+            "meta": {"seed": cfg.seed + 1 + k, "steps": cfg.adapter_steps, "final_loss": round(losses[f], 6),
+                     "episodes": len(ad_eps(trained[f]))},
+        })
+    gpath = out / "adapters" / GENERALIST_ID
+    experts.append({
+        "id": GENERALIST_ID, "name": GENERALIST_DESCRIPTIONS["name"],
+        "descriptions": {"simple": GENERALIST_DESCRIPTIONS["simple"], "abstract": GENERALIST_DESCRIPTIONS["abstract"]},
+        "tasks": [], "held_out_tasks": [],
+        "adapter": {"path": f"adapters/{GENERALIST_ID}", "format": "peft", "sha256": sha256_file(gpath / "adapter_model.safetensors")},
+        "tags": ["generalist"],
+        "meta": {"seed": cfg.seed + 100, "steps": cfg.adapter_steps, "final_loss": round(losses["joint"], 6),
+                 "trained_tasks": [t for f in fams for t in trained[f]], "episodes": len(ad_eps(union))},
+    })
+    cfg_dict = asdict(cfg)
+    cfg_dict["dataset"], cfg_dict["out"] = str(cfg.dataset), str(cfg.out)
+    manifest = {
+        "name": "metaworld",
+        "description": "Meta-World v3: four skill-family LoRA specialists and a joint generalist on one language-conditioned MLP backbone",
+        "backbone": {"kind": "metaworld-mlp", "path": "backbone.safetensors", "sha256": sha256_file(out / "backbone.safetensors"),
+                     "config": asdict(cfg.model)},
+        "fallback": GENERALIST_ID,
+        "confidence_threshold": 0.0,
+        "experts": experts,
+        "meta": {"train_config": cfg_dict, "backbone_loss": round(losses["backbone"], 6),
+                 "backbone_tasks": bb_tasks, "missing_tasks": missing,
+                 "rebuild": f"moira data record metaworld --out DATA --episodes {max(len(v) for v in demos.values())} && "
+                            f"moira train metaworld --dataset DATA --out {cfg.out} --seed {cfg.seed}",
+                 "dataset_info": {k: v for k, v in read_lerobot(cfg.dataset).info.get("moira", {}).items() if k != "env_of_task"}},
+    }
+    (out / "pool.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False, width=120))
+    from moira.experts import load_pool
+
+    load_pool(out)  # validate what we wrote
+    (out / "train_log.json").write_text(json.dumps({"losses": losses}, indent=2))
+    return out

@@ -1,0 +1,100 @@
+"""Training the Meta-World pool on a synthetic dataset: the artefacts are complete, checksummed and load
+with plain PEFT. No simulator; the text encoder is the hashing test double."""
+
+import hashlib
+
+import numpy as np
+import pytest
+import torch
+
+from moira.benchmarks.metaworld_offline import open_loop_mse
+from moira.benchmarks.metaworld_tasks import families, held_out_tasks, task_by_id
+from moira.data.lerobot import Episode, read_lerobot, write_lerobot_v3
+from moira.encoders import HashingEncoder
+from moira.errors import ConfigError
+from moira.experts import load_pool
+from moira.policies.metaworld_mlp import MetaWorldMLPConfig, MetaWorldPolicy, TextCache, load_backbone
+from moira.train.metaworld import TrainConfig, train_pool
+
+ENC = HashingEncoder(384)
+
+
+def _dataset(tmp_path, per_family=1):
+    rng = np.random.default_rng(0)
+    held = {t for ts in held_out_tasks().values() for t in ts}
+    cat = task_by_id()
+    eps = []
+    for fam, ts in families().items():
+        for t in [t for t in ts if t not in held][:per_family]:
+            for _ in range(2):
+                eps.append(Episode(cat[t].instruction, rng.normal(size=(12, 39)).astype(np.float32),
+                                   rng.uniform(-1, 1, size=(12, 4)).astype(np.float32)))
+    return write_lerobot_v3(tmp_path / "ds", eps)
+
+
+@pytest.fixture(scope="module")
+def pool_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("mw")
+    cfg = TrainConfig(dataset=_dataset(tmp), out=tmp / "pool", backbone_steps=3, adapter_steps=3, batch_size=8,
+                      lora_rank=2, lora_alpha=4, model=MetaWorldMLPConfig(hidden=16, text_proj=8))
+    return train_pool(cfg, encoder=ENC, progress=False)
+
+
+def test_pool_manifest_is_complete(pool_dir):
+    pool = load_pool(pool_dir)
+    assert pool.fallback == "mw_generalist"
+    specialists = [e for e in pool if "specialist" in e.tags]
+    assert len(specialists) == len(families()) >= 4
+    for e in specialists:
+        assert e.held_out_tasks and not set(e.held_out_tasks) & set(e.tasks)
+        assert e.descriptions.simple and e.descriptions.abstract
+        assert {x.task for x in e.examples} == set(e.tasks)
+        blob = (pool.adapter_path(e.id) / "adapter_model.safetensors").read_bytes()
+        assert hashlib.sha256(blob).hexdigest() == e.adapter.sha256
+    bb = pool.manifest.backbone
+    assert hashlib.sha256((pool_dir / bb.path).read_bytes()).hexdigest() == bb.sha256
+
+
+def test_adapters_load_with_plain_peft_and_change_the_output(pool_dir):
+    from peft import PeftModel
+
+    pool = load_pool(pool_dir)
+    bb = pool.manifest.backbone
+    base = load_backbone(pool_dir / bb.path, bb.config, bb.sha256)
+    s, t = torch.randn(3, 39), torch.as_tensor(ENC.encode(["a", "b", "c"]))
+    y0 = base(state=s, text=t)
+    model = PeftModel.from_pretrained(load_backbone(pool_dir / bb.path, bb.config), str(pool.adapter_path("mw_push")))
+    y1 = model(state=s, text=t)
+    assert y1.shape == (3, 4, 4)
+    assert not torch.allclose(y0, y1)
+
+
+def test_policy_protocol(pool_dir):
+    pool = load_pool(pool_dir)
+    bb = pool.manifest.backbone
+    pol = MetaWorldPolicy(load_backbone(pool_dir / bb.path, bb.config), TextCache(ENC))
+    out = pol.infer({"observation/state": np.zeros(39, np.float32), "prompt": "push the puck to the goal"})
+    assert out["actions"].shape == (4, 4) and np.all(np.abs(out["actions"]) <= 1)
+
+
+def test_missing_family_is_refused(tmp_path):
+    cat = task_by_id()
+    ds = write_lerobot_v3(tmp_path / "ds", [Episode(cat["reach-v3"].instruction, np.zeros((5, 39), np.float32), np.zeros((5, 4), np.float32))])
+    with pytest.raises(ConfigError, match="no demonstrations"):
+        train_pool(TrainConfig(dataset=ds, out=tmp_path / "p", model=MetaWorldMLPConfig()), encoder=ENC, progress=False)
+
+
+def test_open_loop_mse_protocol(tmp_path):
+    acts = np.arange(20, dtype=np.float32).reshape(10, 2) / 20
+    ds = read_lerobot(write_lerobot_v3(tmp_path / "d", [Episode("t", np.zeros((10, 3), np.float32), acts)]))
+
+    def predict(states, prompts, experts):  # "perfect" returns the truth chunk; "zero" predicts zeros
+        q = len(states)
+        if experts[0] == "zero":
+            return np.zeros((q, 4, 2), np.float32)
+        idx = np.minimum(np.arange(q)[:, None] * 4 + np.arange(4)[None], 9)
+        return acts[idx]
+
+    res = open_loop_mse(ds, predict, {"zero": lambda s: "zero", "perfect": lambda s: "perfect"}, horizon=4)
+    assert res["overall"]["perfect"]["mse"] == pytest.approx(0.0)
+    assert res["overall"]["zero"]["mse"] == pytest.approx(float(np.mean(acts**2)))
