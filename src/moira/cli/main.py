@@ -266,9 +266,7 @@ def bench_routing_table(
     quiet_libraries()
     rows = EMBEDDING_ROWS + (LM_ROWS if lm else [])
     res = run_table(rows, tuple(p.strip() for p in pools.split(",") if p.strip()), out=out)
-    from rich.console import Console
-
-    Console().print((out / "table.md").read_text(), markup=False, highlight=False)
+    typer.echo((out / "table.md").read_text(), nl=False)
     err_console.print(f"{len(res['cells'])} cells → {out / 'results.json'}")
 
 
