@@ -12,10 +12,12 @@ decides before the episode starts, so the next expert is often known early).
 from __future__ import annotations
 
 import hashlib
+import re
 import threading
 from collections import OrderedDict
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,9 +26,28 @@ import torch.nn.functional as F
 from torch import nn
 
 from moira.errors import AdapterError, InputError
-from moira.serving.adapters import AdapterLayout, module_bytes, read_packed, sha256_file, tensor_view
+from moira.serving.adapters import AdapterLayout, TensorEntry, module_bytes, read_packed, sha256_file, tensor_view
 from moira.serving.base import Inputs, Outputs, RegimeBase, call_backbone, register_regime
 from moira.serving.multi_lora import set_submodule
+
+
+class Factors:
+    """The active adapter's factors at one layer, a plain object so that a swap is a few attribute
+    writes (``nn.Module.__setattr__`` costs microseconds per write).
+
+    ``a`` and ``b`` are stacks of same-shaped factors (views into the packed file, one strided view
+    for all layers whose factors are evenly spaced in it) and ``ia`` / ``ib`` this layer's index in
+    them: a swap then creates a handful of views instead of two per layer.
+    """
+
+    __slots__ = ("a", "b", "ia", "ib", "scaling")
+
+    def __init__(self) -> None:
+        # (n, r, in) and (n, out, r) stacks in PEFT's layout, or None when no adapter targets the layer.
+        self.a: torch.Tensor | None = None
+        self.b: torch.Tensor | None = None
+        self.ia = self.ib = 0
+        self.scaling = 0.0
 
 
 class SwapLoraLinear(nn.Module):
@@ -35,16 +56,89 @@ class SwapLoraLinear(nn.Module):
     def __init__(self, base: nn.Linear):
         super().__init__()
         self.base = base
-        # PEFT layout: a (r, in), b (out, r); views into the regime's packed buffer, or None.
-        self.a: torch.Tensor | None = None
-        self.b: torch.Tensor | None = None
-        self.scaling = 0.0
+        self.factors = Factors()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.base(x)
-        if self.a is None:
+        f = self.factors
+        if f.a is None:
             return y
-        return y + F.linear(F.linear(x, self.a), self.b) * self.scaling  # PEFT: lora_B(lora_A(x)) * scaling
+        return y + F.linear(F.linear(x, f.a[f.ia]), f.b[f.ib]) * f.scaling  # PEFT: lora_B(lora_A(x)) * scaling
+
+
+@dataclass(frozen=True)
+class _Group:
+    """Same-shaped factors evenly spaced in the file: one strided view serves them all."""
+
+    # (n, rows, cols) of the view, its strides and its start, in elements of the plan's dtype.
+    shape: tuple[int, int, int]
+    stride: tuple[int, int, int]
+    offset: int
+    # (factors, index) of the layers reading their A (or B) from this view.
+    a_members: tuple[tuple[Factors, int], ...]
+    b_members: tuple[tuple[Factors, int], ...]
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """How to install one adapter: where its factors lie in the packed file, grouped into views."""
+
+    # Strided views to create (fast path: one dtype, aligned), else empty.
+    groups: tuple[_Group, ...]
+    # Slow path (mixed dtypes, unaligned data): (factors, a entry, b entry, dtype) per layer.
+    singles: tuple[tuple[Factors, TensorEntry, TensorEntry, torch.dtype], ...]
+    # (factors, scaling) per targeted layer.
+    scales: tuple[tuple[Factors, float], ...]
+    # Layers the adapter does not target (cleared at install).
+    clears: tuple[Factors, ...]
+    # dtype of the fast path's views (None: slow path).
+    dtype: torch.dtype | None
+
+
+def _runs(items: list[tuple[int, Factors]]) -> list[list[tuple[int, Factors]]]:
+    """Split (start, factors) sorted by start into maximal runs with constant spacing."""
+    runs: list[list[tuple[int, Factors]]] = []
+    for item in items:
+        run = runs[-1] if runs else None
+        if run is not None and (len(run) == 1 or item[0] - run[-1][0] == run[1][0] - run[0][0]):
+            run.append(item)
+        else:
+            runs.append([item])
+    return runs
+
+
+def _make_plan(layout: AdapterLayout, layers: dict[str, SwapLoraLinear]) -> _Plan:
+    targeted = {m.module for m in layout.modules}
+    clears = tuple(layer.factors for name, layer in layers.items() if name not in targeted)
+    scales = tuple((layers[m.module].factors, m.scaling) for m in layout.modules)
+    dtypes = {layers[m.module].base.weight.dtype for m in layout.modules}
+    one = dtypes.pop() if len(dtypes) == 1 else None
+    entries = [e for m in layout.modules for e in (m.a, m.b)]
+    if one is None or layout.file_bytes % one.itemsize or any(e.dtype != one or e.start % one.itemsize for e in entries):
+        singles = tuple(
+            (layers[m.module].factors, m.a, m.b, layers[m.module].base.weight.dtype) for m in layout.modules
+        )
+        return _Plan((), singles, scales, clears, None)
+    size = one.itemsize
+    # The same module of every layer ("layers.#.self_attn.q_proj") is evenly spaced in a PEFT file.
+    by_kind: dict[tuple[str, str, tuple[int, ...]], list[tuple[int, Factors]]] = {}
+    for m in layout.modules:
+        f = layers[m.module].factors
+        kind = re.sub(r"\.\d+(?=\.|$)", ".#", m.module)
+        by_kind.setdefault(("a", kind, m.a.shape), []).append((m.a.start // size, f))
+        by_kind.setdefault(("b", kind, m.b.shape), []).append((m.b.start // size, f))
+    groups = []
+    for (which, _, shape), items in by_kind.items():
+        for run in _runs(sorted(items, key=lambda t: t[0])):
+            step = run[1][0] - run[0][0] if len(run) > 1 else shape[0] * shape[1]
+            members = tuple((f, i) for i, (_, f) in enumerate(run))
+            groups.append(
+                _Group(
+                    (len(run), shape[0], shape[1]), (step, shape[1], 1), run[0][0],
+                    members if which == "a" else (), members if which == "b" else (),
+                )
+            )  # fmt: skip
+    return _Plan(tuple(groups), (), scales, clears, one)
 
 
 @register_regime("disk-swap")
@@ -84,6 +178,8 @@ class DiskSwapRegime(RegimeBase):
         self.layers: dict[str, SwapLoraLinear] = {}
         self._originals: dict[str, nn.Linear] = {}
         self._digests: dict[str, str] = {}
+        # Per expert, how to install it (computed at first use; reset when layers are added).
+        self._plans: dict[str, _Plan] = {}
         for eid, lay in self.layouts.items():
             self._register(eid, lay)
         self._cache: OrderedDict[str, torch.Tensor] = OrderedDict()
@@ -99,6 +195,7 @@ class DiskSwapRegime(RegimeBase):
 
     # -- registration ----------------------------------------------------------------------------
     def _register(self, expert_id: str, layout: AdapterLayout) -> None:
+        self._plans.clear()
         for m in layout.modules:
             if m.module not in self.layers:
                 base = self.backbone.get_submodule(m.module)
@@ -170,8 +267,15 @@ class DiskSwapRegime(RegimeBase):
         return self._read(expert_id)
 
     # -- the regime -------------------------------------------------------------------------------
+    def _plan(self, expert_id: str) -> _Plan:
+        plan = self._plans.get(expert_id)
+        if plan is None:
+            plan = self._plans[expert_id] = _make_plan(self.layouts[expert_id], self.layers)
+        return plan
+
     def _install(self, expert_id: str) -> None:
         layout = self.layouts[expert_id]
+        plan = self._plan(expert_id)
         host = self._host_bytes(expert_id)  # raises AdapterError before anything changes
         if self.device.type == "cuda":
             dev = torch.empty(layout.file_bytes, dtype=torch.uint8, device=self.device)
@@ -179,12 +283,22 @@ class DiskSwapRegime(RegimeBase):
             torch.cuda.current_stream(self.device).synchronize()  # the switch is over when the bytes are there
         else:
             dev = host
-        for layer in self.layers.values():
-            layer.a, layer.b, layer.scaling = None, None, 0.0
-        for m in layout.modules:
-            layer = self.layers[m.module]
-            dtype = layer.base.weight.dtype
-            layer.a, layer.b, layer.scaling = tensor_view(dev, m.a, dtype), tensor_view(dev, m.b, dtype), m.scaling
+        for f in plan.clears:
+            f.a = f.b = None
+        if plan.dtype is not None:
+            flat = dev[: layout.file_bytes].view(plan.dtype)
+            for g in plan.groups:
+                view = flat.as_strided(g.shape, g.stride, g.offset)
+                for f, i in g.a_members:
+                    f.a, f.ia = view, i
+                for f, i in g.b_members:
+                    f.b, f.ib = view, i
+        else:
+            for f, ea, eb, dtype in plan.singles:
+                f.a, f.b = tensor_view(dev, ea, dtype)[None], tensor_view(dev, eb, dtype)[None]
+                f.ia = f.ib = 0
+        for f, scaling in plan.scales:
+            f.scaling = scaling
         with self._cache_lock:
             previous = self._active_host
             self._active_host, self._active_dev = host, (dev if dev is not host else None)

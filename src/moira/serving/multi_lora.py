@@ -6,10 +6,14 @@ so padding does not change results), and a per-adapter scaling (alpha / r, or al
 rsLoRA). All wrappers share one :class:`Selector`:
 
 * a switch sets ``selector.index`` — one attribute, whatever the number of adapters;
-* a mixed-expert batch sets ``selector.rows`` (one adapter slot per sample) and every wrapper
-  computes ``base(x) + scale[rows] * bmm(bmm(x, A[rows]), B[rows])`` with gathered factors: one
-  forward pass for the whole batch, in the spirit of Punica's SGMV / S-LoRA's MBGMM, written with
-  ``index_select`` + ``torch.bmm`` instead of custom kernels.
+* a mixed-expert batch sets ``selector.groups``: the batch's rows grouped by adapter and padded
+  to the largest group, (U groups x G rows). Every wrapper gathers its input rows into that
+  (U, G*T, in) layout, computes ``bmm(bmm(x_g, A[slots]), B[slots]) * scale[slots]`` for all U
+  adapters at once, and gathers the result back into batch order: one forward pass for the whole
+  batch, with exactly the LoRA FLOPs of the rows (plus padding), in the spirit of Punica's SGMV /
+  S-LoRA's MBGMM, written with ``index_select`` + ``torch.bmm`` instead of custom kernels and
+  without a Python loop over sub-batches. (Gathering A and B per *sample* instead would copy
+  B x in x r weights per layer, which costs more than the LoRA product itself for short inputs.)
 """
 
 from __future__ import annotations
@@ -29,22 +33,51 @@ from moira.serving.base import (
     RegimeBase,
     batch_size,
     call_backbone,
-    groups,
     register_regime,
     to_device,
 )
 
 
+class Groups:
+    """A mixed batch's rows grouped by adapter, padded to equal group size (computed once per batch).
+
+    Args:
+        rows: adapter slot of every sample, in batch order.
+        device: where the index tensors go.
+    """
+
+    __slots__ = ("gather", "inverse", "n_groups", "size", "slots")
+
+    def __init__(self, rows: Sequence[int], device: torch.device):
+        r = torch.tensor(rows, dtype=torch.long)
+        order = torch.argsort(r, stable=True)  # batch rows sorted by slot
+        slots, counts = torch.unique_consecutive(r[order], return_counts=True)
+        self.n_groups, self.size = int(slots.numel()), int(counts.max())
+        starts = torch.cumsum(counts, 0) - counts
+        group = torch.repeat_interleave(torch.arange(self.n_groups), counts)  # group of each sorted row
+        padded = group * self.size + (torch.arange(r.numel()) - starts[group])  # its padded position
+        # Padding repeats the group's first member; those positions are never read back.
+        gather = order[starts].repeat_interleave(self.size)
+        gather[padded] = order
+        inverse = torch.empty_like(order)
+        inverse[order] = padded
+        # (U*G,) batch row of every padded group position; (B,) padded position of every batch row.
+        self.gather = gather.to(device, non_blocking=True)
+        self.inverse = inverse.to(device, non_blocking=True)
+        # (U,) adapter slot of every group.
+        self.slots = slots.to(device, non_blocking=True)
+
+
 class Selector:
     """The adapter choice every wrapper of one regime reads (shared, so a switch is one assignment)."""
 
-    __slots__ = ("index", "rows")
+    __slots__ = ("groups", "index")
 
     def __init__(self) -> None:
         # Slot of the active adapter for the whole batch, or None: the plain backbone.
         self.index: int | None = None
-        # (B,) long tensor of per-sample slots for a mixed batch; overrides ``index`` when set.
-        self.rows: torch.Tensor | None = None
+        # Per-sample adapters of a mixed batch; overrides ``index`` while set.
+        self.groups: Groups | None = None
 
 
 class MultiLoraLinear(nn.Module):
@@ -97,12 +130,16 @@ class MultiLoraLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.base(x)
-        rows = self.selector.rows
-        if rows is not None:
-            xb = x.reshape(x.shape[0], -1, x.shape[-1])  # (B, T, in): per-sample adapter on dim 0
-            a = self.lora_a.index_select(0, rows)  # (B, in, r)
-            b = self.lora_b.index_select(0, rows)  # (B, r, out)
-            d = torch.bmm(torch.bmm(xb, a), b) * self.scale.index_select(0, rows).view(-1, 1, 1)
+        g = self.selector.groups
+        if g is not None:
+            n = x.shape[0]
+            xb = x.reshape(n, -1, x.shape[-1])  # (B, T, in): per-sample adapter on dim 0
+            t = xb.shape[1]
+            xg = xb.index_select(0, g.gather).view(g.n_groups, g.size * t, -1)  # (U, G*T, in)
+            a = self.lora_a.index_select(0, g.slots)  # (U, in, r)
+            b = self.lora_b.index_select(0, g.slots)  # (U, r, out)
+            d = torch.bmm(torch.bmm(xg, a), b) * self.scale.index_select(0, g.slots).view(-1, 1, 1)
+            d = d.view(g.n_groups * g.size, t, -1).index_select(0, g.inverse)  # back to batch order
             return y + d.reshape(y.shape)
         i = self.selector.index
         if i is None or not self.ranks[i]:
@@ -195,18 +232,18 @@ class MultiLoraRegime(RegimeBase):
         n = batch_size(inputs)
         if len(expert_ids) != n:
             raise InputError(f"expert_ids has {len(expert_ids)} entries for a batch of {n}")
-        g = groups(expert_ids)
-        for e in g:
+        distinct = set(expert_ids)
+        for e in distinct:
             self._check_known(e)
-        if len(g) == 1:
+        if len(distinct) == 1:
             return self.infer(inputs, expert_ids[0])
-        rows = torch.tensor([self.slots[e] for e in expert_ids], dtype=torch.long).to(self.device, non_blocking=True)
+        slots = self.slots
         with self._lock, torch.inference_mode():
-            self.selector.rows = rows
+            self.selector.groups = Groups([slots[e] for e in expert_ids], self.device)
             try:
                 return call_backbone(self.backbone, to_device(inputs, self.device))
             finally:
-                self.selector.rows = None
+                self.selector.groups = None
 
     def _held_objects(self) -> list[Any]:
         return [self.backbone]

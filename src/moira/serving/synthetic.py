@@ -8,6 +8,7 @@ would make every adapter a no-op and every equality test vacuous.
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,7 +85,9 @@ def write_random_adapters(
                 if "lora_A" in pname or "lora_B" in pname:
                     p.copy_(torch.randn(p.shape, generator=g, dtype=torch.float32).to(p.dtype) * spec.std)
         folder = root / name
-        model.save_pretrained(str(folder))
+        with warnings.catch_warnings():  # PEFT warns that a bare nn.Module has no config file
+            warnings.simplefilter("ignore", UserWarning)
+            model.save_pretrained(str(folder))
         out[name] = folder
     return out
 

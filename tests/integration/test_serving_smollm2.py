@@ -1,0 +1,52 @@
+"""The regimes on the real SmolLM2-135M trunk with rank-16 attention adapters, against PEFT."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from moira.serving import make_regime, regime_names
+from moira.serving.synthetic import AdapterSpec, peft_reference, write_random_adapters
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def lm(tmp_path_factory):
+    from moira.policies.lm_backbone import SMOLLM2_LORA_TARGETS, lm_inputs, load_smollm2
+
+    model = load_smollm2()
+    specs = [AdapterSpec(r=16, alpha=32, targets=SMOLLM2_LORA_TARGETS, seed=s, std=0.02) for s in (1, 2)]
+    adapters = write_random_adapters(model, tmp_path_factory.mktemp("smol"), specs, ["p", "q"])
+    inputs = lm_inputs(2, 6, vocab=model.config.vocab_size, seed=0)
+    with torch.inference_mode():
+        base = model(**inputs).logits
+        refs = {}
+        for eid, path in adapters.items():
+            ref = peft_reference(model, path)
+            refs[eid] = ref(**inputs).logits
+            del ref
+    return model, adapters, inputs, refs, base
+
+
+@pytest.mark.parametrize("name", regime_names())
+def test_smollm2_regimes_match_peft(lm, name):
+    model, adapters, inputs, refs, base = lm
+    # logits are O(10) after 30 layers: fp32 rounding of merged vs unmerged weights is ~1e-5 relative
+    tol = {"atol": 1e-4, "rtol": 1e-5}
+    regime = make_regime(name, model, dict(adapters))
+    try:
+        for eid in ("p", "q", "p"):
+            out = regime.infer(inputs, eid).logits
+            assert (refs[eid] - base).abs().max() > 1e-2, "the adapter must change the logits"
+            torch.testing.assert_close(out, refs[eid], **tol)
+        mixed = regime.infer_batch(inputs, ["q", "p"]).logits
+        torch.testing.assert_close(mixed[0], refs["q"][0], **tol)
+        torch.testing.assert_close(mixed[1], refs["p"][1], **tol)
+    finally:
+        regime.close()
+    # closing restored the backbone for the next regime
+    with torch.inference_mode():
+        torch.testing.assert_close(copy.deepcopy(model)(**inputs).logits, base)
