@@ -92,11 +92,14 @@ def render_markdown(results: dict) -> str:
             f"{off['overall'][m]['mse']:.4f}" + (f" (p={off['overall'][m]['p_vs_baseline']:.3g})" if off['overall'][m]['p_vs_baseline'] is not None else "")
             for m in om) + " |")
     lines += ["", "## Targets (issue 3)", ""]
+    def num(x: float | None) -> str:
+        return "–" if x is None else f"{x:.1f}"
+
     for m, t in results.get("targets", {}).items():
         lines.append(f"- `{m}`: ≥ joint on every family: **{t['>=joint_every_family']}** {t['families_ge_joint']}; "
                      f"significantly better (p<0.05) somewhere: **{t['significantly_better_somewhere']}** {t['significant_families']}; "
-                     f"gap to oracle: {t['gap_to_oracle_points']:.1f} points (≤ 2: **{t['within_2_points_of_oracle']}**); "
-                     f"perturbed drop: {t['perturbed_drop_points']:.1f} points (≤ 3: **{t['perturbed_within_3_points']}**).")
+                     f"gap to oracle: {num(t['gap_to_oracle_points'])} points (≤ 2: **{t['within_2_points_of_oracle']}**); "
+                     f"perturbed drop: {num(t['perturbed_drop_points'])} points (≤ 3: **{t['perturbed_within_3_points']}**).")
     lines += ["", "Charts: `figure7_success.png` (success per family and condition), `offline_mse.png`.", ""]
     return "\n".join(lines)
 

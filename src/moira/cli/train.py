@@ -18,13 +18,18 @@ import typer
 app = typer.Typer(help="Train backbones and LoRA experts.", no_args_is_help=True)
 
 
+@app.callback()
+def _train() -> None:
+    """Train backbones and LoRA experts (one subcommand per benchmark)."""
+
+
 @app.command("metaworld")
 def train_metaworld_cmd(
     dataset: Path = typer.Option(..., help="LeRobot dataset from `moira data record metaworld`."),
     out: Path = typer.Option(..., help="Pool folder to write (pool.yaml, backbone, adapters/)."),
     seed: int = typer.Option(0, help="Seed of every random choice."),
-    backbone_steps: int = typer.Option(1500, help="Backbone pretraining steps (thin on purpose)."),
-    backbone_demos: int = typer.Option(2, help="Demonstrations per task for the backbone."),
+    backbone_steps: int = typer.Option(800, help="Backbone pretraining steps (thin on purpose)."),
+    backbone_demos: int = typer.Option(1, help="Demonstrations per task for the backbone."),
     adapter_steps: int = typer.Option(2000, help="Steps per adapter (each specialist and the joint one)."),
     lora_rank: int = typer.Option(16, help="LoRA rank."),
     horizon: int = typer.Option(4, help="Action-chunk length H."),

@@ -77,8 +77,8 @@ class TrainConfig:
     # Seeds parameter init, batch order and everything else.
     seed: int = 0
     # Backbone: demonstrations per task, optimisation steps (thin on purpose: a weak generalist).
-    backbone_demos_per_task: int = 2
-    backbone_steps: int = 1500
+    backbone_demos_per_task: int = 1
+    backbone_steps: int = 800
     backbone_lr: float = 1e-3
     # Whether the backbone may see held-out tasks (False: held-out tasks are seen by nothing).
     backbone_sees_held_out: bool = False
