@@ -171,3 +171,47 @@ def test_transformer_matches_peft(llama_setup, name):
     out = regime.infer_batch(inputs, mixed).logits
     for i, eid in enumerate(mixed):
         torch.testing.assert_close(out[i], refs[eid][i], atol=ATOL, rtol=0)
+
+
+# -- policies on top of a regime ---------------------------------------------------------------------
+def test_tensor_policy_over_a_handle(mlp_setup):
+    import numpy as np
+
+    from moira.serving import TensorPolicy
+
+    backbone, adapters, x, refs, _ = mlp_setup
+    regime = make_regime("multi-lora", copy.deepcopy(backbone), adapters)
+    policy = TensorPolicy(
+        regime.activate("c"),
+        to_inputs=lambda obs: torch.as_tensor(obs["observation/state"], dtype=torch.float32)[None],
+        to_actions=lambda out: out[0].reshape(2, 4).numpy(),
+    )
+    out = policy.infer({"observation/state": x[2].numpy()})
+    assert out["actions"].shape == (2, 4) and out["actions"].dtype == np.float32
+    np.testing.assert_allclose(out["actions"].reshape(-1), refs["c"][2].numpy(), atol=ATOL)
+    assert out["policy_timing"]["infer_ms"] >= 0
+    policy.reset()
+
+
+@pytest.mark.parametrize("name", regime_names())
+def test_metaworld_policy_runs_on_every_regime(tmp_path, name):
+    """The built-in Meta-World backbone behind MetaWorldPolicy, served by each regime, equals PEFT."""
+    import numpy as np
+
+    mw = pytest.importorskip("moira.policies.metaworld_mlp")
+    torch.manual_seed(0)
+    net = mw.MetaWorldMLP(mw.MetaWorldMLPConfig(hidden=32)).eval()
+    specs = [AdapterSpec(r=4, alpha=8, targets=tuple(mw.LORA_TARGETS), seed=s, std=0.1) for s in (1, 2)]
+    adapters = write_random_adapters(net, tmp_path, specs, ["open", "push"])
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(3, 39)).astype(np.float32)
+    text = lambda texts: rng.normal(size=(len(texts), 384)).astype(np.float32)  # noqa: E731
+    emb = text(["a", "b", "c"])
+    fixed = lambda texts: emb[: len(texts)]  # noqa: E731
+    regime = make_regime(name, copy.deepcopy(net), adapters)
+    for eid, path in adapters.items():
+        ref = mw.MetaWorldPolicy(peft_reference(net, path), fixed).infer_batch(states, ["x"] * 3)
+        got = mw.MetaWorldPolicy(regime.activate(eid), fixed).infer_batch(states, ["x"] * 3)
+        np.testing.assert_allclose(got, ref, atol=ATOL)
+        one = mw.MetaWorldPolicy(regime.activate(eid), fixed).infer({"observation/state": states[0], "prompt": "x"})
+        np.testing.assert_allclose(one["actions"], ref[0], atol=ATOL)

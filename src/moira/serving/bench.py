@@ -62,10 +62,11 @@ class ServingBenchConfig:
     ks: tuple[int, ...] = (1, 2, 4, 16, 64)
     # Which backbones to run (both by default; the summary is the transformer's when it ran).
     backbones: tuple[str, ...] = BACKBONES
-    # Timed switches per regime and K (after a short warm-up).
-    switches: int = 200
+    # Timed switches per regime and K (after a short warm-up); in-memory switches take microseconds,
+    # so thousands of them make a stable median.
+    switches: int = 5000
     # Disk-swap and raw-read timings are slower; fewer of them suffice.
-    disk_switches: int = 60
+    disk_switches: int = 100
     # LoRA rank of the transformer's adapters (the paper's setting) and of the MLP's.
     lm_rank: int = 16
     mlp_rank: int = 8
@@ -100,7 +101,7 @@ class ServingBenchConfig:
 
 FULL = ServingBenchConfig()
 QUICK = ServingBenchConfig(
-    ks=(1, 2, 16, 64), switches=100, disk_switches=30, mlp_batch=128, lm_batch=8, lm_tokens=16, throughput_reps=8,
+    ks=(1, 2, 16, 64), switches=2000, disk_switches=40, mlp_batch=128, lm_batch=8, lm_tokens=16, throughput_reps=8,
     mlp_throughput_reps=100,
 )
 
@@ -174,13 +175,28 @@ def _time_switches(regime: Any, seq: Sequence[str], warmup: int = 5) -> list[flo
     return out
 
 
-def _time_raw_reads(files: Sequence[Path], buffer: torch.Tensor) -> list[float]:
-    out = []
-    for f in files:
+def _time_swaps_and_reads(
+    regime: Any, seq: Sequence[str], files: dict[str, Path], buffer: torch.Tensor, warmup: int = 4
+) -> tuple[list[float], list[float]]:
+    """Raw reads (the floor) and disk swaps, interleaved step by step so that machine load hits
+    both alike. Step i raw-reads the file of ``seq[i]`` and swaps to ``seq[i + n/2]``: the same
+    files overall, but never one that was read a moment ago (it could still sit in the CPU cache)."""
+    n = len(seq)
+    off = n // 2 if (n // 2) % 2 else n // 2 + 1  # odd: with two experts, the other one's file
+    raw, swap = [], []
+    for i in range(n):
+        f = files[seq[i]]
+        target = seq[(i + off) % n]
+        switches = target != regime.active  # False only where the rotation wraps around
         t0 = time.perf_counter_ns()
         read_into(f, buffer[: f.stat().st_size])
-        out.append((time.perf_counter_ns() - t0) / 1e6)
-    return out
+        t1 = time.perf_counter_ns()
+        regime.activate(target)
+        t2 = time.perf_counter_ns()
+        if i >= warmup and switches:
+            raw.append((t1 - t0) / 1e6)
+            swap.append((t2 - t1) / 1e6)
+    return raw, swap
 
 
 def _available_bytes(device: torch.device) -> int:
@@ -289,11 +305,7 @@ def _bench_backbone(bb: _Backbone, cfg: ServingBenchConfig, tmp: Path, progress:
                         by_id = dict(zip(ids, files, strict=True))
                         buf = empty_buffer(max(f.stat().st_size for f in files), pin=device.type == "cuda")
                         buf.fill_(0)  # touch the pages once, as the swap's reused buffer is
-                        # Floor and swap alternate in halves over the same file sequence.
-                        half = len(seq) // 2
-                        for part in (seq[:half], seq[half:]):
-                            raw_ms += _time_raw_reads([by_id[e] for e in part], buf)
-                            switch_ms += _time_switches(regime, part, warmup=2)
+                        raw_ms, switch_ms = _time_swaps_and_reads(regime, seq, by_id, buf)
                     else:
                         switch_ms = _time_switches(regime, seq)
                 else:

@@ -8,7 +8,7 @@ rsLoRA). All wrappers share one :class:`Selector`:
 * a switch sets ``selector.index`` — one attribute, whatever the number of adapters;
 * a mixed-expert batch sets ``selector.groups``: the batch's rows grouped by adapter and padded
   to the largest group, (U groups x G rows). Every wrapper gathers its input rows into that
-  (U, G*T, in) layout, computes ``bmm(bmm(x_g, A[slots]), B[slots]) * scale[slots]`` for all U
+  (U, G*T, in) layout, computes ``bmm(bmm(x_g, A[slots]), B[slots])`` (scaling folded into B) for all U
   adapters at once, and gathers the result back into batch order: one forward pass for the whole
   batch, with exactly the LoRA FLOPs of the rows (plus padding), in the spirit of Punica's SGMV /
   S-LoRA's MBGMM, written with ``index_select`` + ``torch.bmm`` instead of custom kernels and
@@ -95,10 +95,10 @@ class MultiLoraLinear(nn.Module):
         self.base = base
         self.selector = selector
         w = base.weight
-        # A stored transposed, (N, in, r), and B as (N, r, out): x @ A @ B with no transposes at run time.
+        # A stored transposed, (N, in, r), and B as (N, r, out) with the adapter's scaling folded in:
+        # x @ A @ B with no transposes or scaling at run time.
         self.register_buffer("lora_a", torch.zeros(n, base.in_features, rank, dtype=w.dtype, device=w.device))
         self.register_buffer("lora_b", torch.zeros(n, rank, base.out_features, dtype=w.dtype, device=w.device))
-        self.register_buffer("scale", torch.zeros(n, dtype=w.dtype, device=w.device))
         # Per slot: the real rank at this layer (0: the adapter does not target it) and its scaling.
         self.ranks: list[int] = [0] * n
         self.scales: list[float] = [0.0] * n
@@ -109,8 +109,7 @@ class MultiLoraLinear(nn.Module):
         self.lora_a[i].zero_()
         self.lora_b[i].zero_()
         self.lora_a[i, :, :r].copy_(a.t())
-        self.lora_b[i, :r, :].copy_(b.t())
-        self.scale[i] = scaling
+        self.lora_b[i, :r, :].copy_(b.t() * scaling)
         self.ranks[i], self.scales[i] = r, float(scaling)
 
     def grow(self, n: int, rank: int) -> None:
@@ -122,9 +121,7 @@ class MultiLoraLinear(nn.Module):
         b = self.lora_b.new_zeros(n, max(rank, r0), self.base.out_features)
         a[:n0, :, :r0] = self.lora_a
         b[:n0, :r0, :] = self.lora_b
-        s = self.scale.new_zeros(n)
-        s[:n0] = self.scale
-        self.lora_a, self.lora_b, self.scale = a, b, s
+        self.lora_a, self.lora_b = a, b
         self.ranks += [0] * (n - n0)
         self.scales += [0.0] * (n - n0)
 
@@ -138,14 +135,14 @@ class MultiLoraLinear(nn.Module):
             xg = xb.index_select(0, g.gather).view(g.n_groups, g.size * t, -1)  # (U, G*T, in)
             a = self.lora_a.index_select(0, g.slots)  # (U, in, r)
             b = self.lora_b.index_select(0, g.slots)  # (U, r, out)
-            d = torch.bmm(torch.bmm(xg, a), b) * self.scale.index_select(0, g.slots).view(-1, 1, 1)
+            d = torch.bmm(torch.bmm(xg, a), b)  # scaling is folded into B
             d = d.view(g.n_groups * g.size, t, -1).index_select(0, g.inverse)  # back to batch order
             return y + d.reshape(y.shape)
         i = self.selector.index
         if i is None or not self.ranks[i]:
             return y
         r = self.ranks[i]
-        return y + ((x @ self.lora_a[i, :, :r]) @ self.lora_b[i, :r, :]) * self.scales[i]
+        return y + (x @ self.lora_a[i, :, :r]) @ self.lora_b[i, :r, :]
 
     def extra_repr(self) -> str:
         n, _, r = self.lora_a.shape
