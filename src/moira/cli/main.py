@@ -32,6 +32,19 @@ app.add_typer(pools_app, name="pools")
 app.add_typer(eval_app, name="eval")
 app.add_typer(bench_app, name="bench")
 
+
+def _mount() -> None:
+    # Commands that live in their own modules (each imports its heavy libraries lazily).
+    from moira.cli import bench_metaworld, data, serving, train
+
+    app.add_typer(train.app, name="train")
+    app.add_typer(data.app, name="data")
+    bench_app.command("metaworld")(bench_metaworld.bench_metaworld)
+    bench_app.command("serving")(serving.serving)
+
+
+_mount()
+
 PoolOpt = Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")]
 RouterOpt = Annotated[
     str | None, typer.Option("--router", "-r", help="embedding | prompt | cascade (default: the pool's recommended router).")
