@@ -52,8 +52,12 @@ def test_mixed_batch_row_and_summary(result):
     mixed = [r for r in result["rows"] if r["kind"] == "mixed_batch"]
     assert len(mixed) == 1 and mixed[0]["experts"] == 8 and mixed[0]["batch"] == 16
     assert mixed[0]["ratio"] == pytest.approx(mixed[0]["mixed_samples_per_s"] / mixed[0]["single_samples_per_s"])
+    flat = [r for r in result["rows"] if r["kind"] == "flatness"]
+    assert len(flat) == 1 and flat[0]["k_large"] == 8
+    assert flat[0]["ratio"] == pytest.approx(flat[0]["switch_p50_ms_large"] / flat[0]["switch_p50_ms_small"])
     s = result["summary"]
     assert s["backbone"] == "metaworld-mlp" and s["k_max"] == 8
+    assert s["hot_switch_flatness"] == flat[0]["ratio"]
     for key in TARGETS:
         assert isinstance(s[key], float), key
     assert set(result["targets"]) == set(TARGETS)
@@ -74,7 +78,7 @@ def test_plot_and_table(result, tmp_path):
     path = plot_memory_vs_switch(result, tmp_path / "fig.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = markdown_table(result)
-    assert table.count("\n") >= 9 and "multi-lora mixed batch" in table
+    assert table.count("\n") >= 10 and "multi-lora mixed batch" in table and "switch flatness" in table
 
 
 def test_check_targets():

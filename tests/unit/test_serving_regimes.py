@@ -134,6 +134,9 @@ def test_close_restores_backbone(mlp_setup):
         assert all(type(m).__name__ in ("TinyMLP", "ModuleList", "Linear") for m in bb.modules())
         with torch.no_grad():
             torch.testing.assert_close(bb(x), base_out)
+        with pytest.raises(InputError, match="was closed"):
+            regime.infer(x, "a")
+        regime.close()  # twice is harmless
 
 
 # -- a transformer of realistic structure (tiny, random) ---------------------------------------------

@@ -341,6 +341,7 @@ class RegimeBase:
         self.active: str | None = None
         self._switch_ns: list[int] = []
         self._lock = threading.RLock()
+        self._closed = False
 
     # -- the protocol -------------------------------------------------------------------------------
     @property
@@ -348,6 +349,8 @@ class RegimeBase:
         return list(self.layouts)
 
     def _check_known(self, expert_id: str) -> None:
+        if self._closed:
+            raise InputError(f"the {self.name} regime was closed; build a new one to serve experts")
         if expert_id not in self.layouts:
             raise UnknownNameError(f"expert of the {self.name} regime", expert_id, self.layouts)
 
@@ -367,6 +370,7 @@ class RegimeBase:
 
     def infer(self, inputs: Inputs, expert_id: str) -> Outputs:
         with self._lock:
+            self._check_known(expert_id)
             self._switch(expert_id)
             with torch.inference_mode():
                 return self._forward(to_device(inputs, self.device))
@@ -390,6 +394,8 @@ class RegimeBase:
 
     def add_expert(self, expert_id: str, adapter: str | Path, sha256: str | None = None) -> None:
         with self._lock:
+            if self._closed:
+                raise InputError(f"the {self.name} regime was closed; build a new one to serve experts")
             if expert_id in self.layouts:
                 raise InputError(f"expert {expert_id!r} is already registered with the {self.name} regime")
             layout = inspect_adapter(adapter, self._modules_by_name, sha256=sha256)
@@ -420,7 +426,13 @@ class RegimeBase:
             self._switch_ns.clear()
 
     def close(self) -> None:
-        """Release what the regime holds (and undo in-place changes to the backbone)."""
+        """Release what the regime holds and undo in-place changes to the backbone; afterwards
+        every call raises ``InputError``. Closing twice is harmless."""
+        with self._lock:
+            if not self._closed:
+                self._close()
+                self._closed = True
+                self.active = None
 
     # -- for subclasses -------------------------------------------------------------------------------
     def _install(self, expert_id: str) -> None:
@@ -440,6 +452,9 @@ class RegimeBase:
 
     def _extra_stats(self) -> dict[str, Any]:
         return {}
+
+    def _close(self) -> None:
+        pass
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(experts={len(self.layouts)}, active={self.active!r}, device={str(self.device)!r})"

@@ -18,6 +18,7 @@ analytically (K x backbone) and the row says so (``measured: false``).
 
 from __future__ import annotations
 
+import copy
 import gc
 import json
 import os
@@ -66,7 +67,7 @@ class ServingBenchConfig:
     # so thousands of them make a stable median.
     switches: int = 5000
     # Disk-swap and raw-read timings are slower; fewer of them suffice.
-    disk_switches: int = 100
+    disk_switches: int = 400
     # LoRA rank of the transformer's adapters (the paper's setting) and of the MLP's.
     lm_rank: int = 16
     mlp_rank: int = 8
@@ -101,7 +102,7 @@ class ServingBenchConfig:
 
 FULL = ServingBenchConfig()
 QUICK = ServingBenchConfig(
-    ks=(1, 2, 16, 64), switches=2000, disk_switches=40, mlp_batch=128, lm_batch=8, lm_tokens=16, throughput_reps=8,
+    ks=(1, 2, 16, 64), switches=2000, disk_switches=200, mlp_batch=128, lm_batch=8, lm_tokens=16, throughput_reps=8,
     mlp_throughput_reps=100,
 )
 
@@ -331,15 +332,50 @@ def _bench_backbone(bb: _Backbone, cfg: ServingBenchConfig, tmp: Path, progress:
                                  "read_gb_per_s": size / (_pct(raw_ms, 50) / 1e3) / 1e9})  # fmt: skip
                     # LRU hits: bounce between two experts with room for both.
                     regime.lru_size = 2
-                    hits = _time_switches(regime, [ids[i % 2] for i in range(min(n, 40) + 4)], warmup=4)
+                    hits = _time_switches(regime, [ids[i % 2] for i in range(min(n, 200) + 4)], warmup=4)
                     row.update(lru_hit_p50_ms=_pct(hits, 50), lru_hit_p99_ms=_pct(hits, 99))
                 rows.append(row)
                 if name == "multi-lora" and k == kmax and k >= cfg.mixed_experts:
                     progress(f"{bb.name}: mixed batch over {cfg.mixed_experts} experts", done / steps)
                     rows.append(_mixed_row(regime, bb, ids, cfg, device, base))
 
+    if 2 in cfg.ks and kmax > 2:
+        progress(f"{bb.name}: switch flatness, K=2 vs K={kmax} interleaved", 1.0)
+        rows.append(_flatness_row(bb, paths, cfg, rng, base))
     progress(f"{bb.name}: done", 1.0)
     return rows
+
+
+def _flatness_row(bb: _Backbone, paths: dict[str, Path], cfg: ServingBenchConfig, rng: random.Random, base: dict) -> dict:
+    """Multi-LoRA switch latency with 2 and with K_max adapters, timed in alternating rounds.
+
+    Microsecond timings drift with machine state between the K rows (measured minutes apart), so
+    the flatness ratio comes from two live regimes (the small one on a copy of the backbone) timed
+    round by round.
+    """
+    kmax = len(paths)
+    ids = list(paths)
+    small = make_regime("multi-lora", copy.deepcopy(bb.module), dict(list(paths.items())[:2]), device=cfg.device)
+    big = make_regime("multi-lora", bb.module, paths, device=cfg.device)
+    try:
+        t_small: list[float] = []
+        t_big: list[float] = []
+        per_round = max(cfg.switches // 10, 50)
+        for _ in range(10):
+            t_small += _time_switches(small, _switch_sequence(ids[:2], per_round + 5, rng))
+            t_big += _time_switches(big, _switch_sequence(ids, per_round + 5, rng))
+    finally:
+        big.close()
+        small.close()
+        del small
+        gc.collect()
+    p_small, p_big = _pct(t_small, 50), _pct(t_big, 50)
+    return {
+        **base, "kind": "flatness", "regime": "multi-lora", "k_small": 2, "k_large": kmax,
+        "switch_p50_ms_small": p_small, "switch_p50_ms_large": p_big, "switches": len(t_small) + len(t_big),
+        "ratio": p_big / p_small,
+        "note": "two live multi-LoRA regimes timed in alternating rounds",
+    }  # fmt: skip
 
 
 def _mixed_row(regime: Any, bb: _Backbone, ids: list[str], cfg: ServingBenchConfig, device: torch.device, base: dict) -> dict:
@@ -373,13 +409,16 @@ def summarise(rows: list[dict[str, Any]], backbone: str) -> dict[str, Any]:
     kmax = ks[-1]
     p2, pmax = get("multi-lora", 2, "switch_p50_ms"), get("multi-lora", kmax, "switch_p50_ms")
     mixed = [r for r in rows if r["backbone"] == backbone and r.get("kind") == "mixed_batch"]
+    flat = [r for r in rows if r["backbone"] == backbone and r.get("kind") == "flatness"]
+    flatness = flat[0]["ratio"] if flat else ((pmax / p2) if (p2 and pmax) else None)
     disk = [r["over_raw_read"] for r in rows if r["backbone"] == backbone and r.get("kind") == "regime"
             and r["regime"] == "disk-swap" and r.get("over_raw_read") is not None]  # fmt: skip
     return {
         "backbone": backbone,
         "k_max": kmax,
         "hot_switch_p50_ms": pmax,
-        "hot_switch_flatness": (pmax / p2) if (p2 and pmax) else None,
+        "hot_switch_flatness": flatness,
+        "hot_switch_flatness_from_rows": (pmax / p2) if (p2 and pmax) else None,
         "disk_swap_over_raw_read": get("disk-swap", kmax, "over_raw_read"),
         "disk_swap_over_raw_read_worst": max(disk) if disk else None,
         "disk_swap_p50_ms": get("disk-swap", kmax, "switch_p50_ms"),
@@ -534,6 +573,11 @@ def markdown_table(result: dict[str, Any]) -> str:
             f"{f(r['switch_p99_ms'])} | {note} |"
         )
     for r in result["rows"]:
+        if r.get("kind") == "flatness":
+            lines.append(
+                f"| {r['backbone']} | multi-lora switch flatness | 2 vs {r['k_large']} | | {f(r['switch_p50_ms_small'], 4)} vs "
+                f"{f(r['switch_p50_ms_large'], 4)} | | K={r['k_large']} / K=2 = {r['ratio']:.2f} (alternating rounds) |"
+            )
         if r.get("kind") == "mixed_batch":
             lines.append(
                 f"| {r['backbone']} | multi-lora mixed batch | {r['k']} | | | | {r['experts']} experts: "

@@ -365,7 +365,7 @@ class DiskSwapRegime(RegimeBase):
             "pinned": self.pin,
         }
 
-    def close(self) -> None:
+    def _close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None

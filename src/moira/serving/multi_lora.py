@@ -249,7 +249,7 @@ class MultiLoraRegime(RegimeBase):
         padded = max((layer.lora_a.shape[2] for layer in self.layers.values()), default=0)
         return {"wrapped_layers": len(self.layers), "padded_rank": padded}
 
-    def close(self) -> None:
+    def _close(self) -> None:
         """Put the original ``nn.Linear`` modules back; the regime is unusable afterwards."""
         for name, base in self._originals.items():
             set_submodule(self.backbone, name, base)

@@ -75,5 +75,5 @@ class ResidentRegime(RegimeBase):
         # The template stays with the caller; the regime's own memory is its copies.
         return list(self.models.values())
 
-    def close(self) -> None:
+    def _close(self) -> None:
         self.models.clear()
