@@ -123,7 +123,7 @@ def plot_success(results: dict, path: Path) -> None:
         for j, m in enumerate(methods):
             rs = [fam.get((c, m, f)) for f in fams]
             y = [100 * r["success_rate"] if r else 0 for r in rs]
-            err = np.array([[100 * (r["success_rate"] - r["ci95"][0]), 100 * (r["ci95"][1] - r["success_rate"])] if r else [0, 0] for r in rs]).T
+            err = np.clip(np.array([[100 * (r["success_rate"] - r["ci95"][0]), 100 * (r["ci95"][1] - r["success_rate"])] if r else [0, 0] for r in rs]).T, 0, None)
             ax.bar(x + (j - (len(methods) - 1) / 2) * w, y, w, yerr=err, capsize=2, label=m)
         ax.set_xticks(x, fams)
         ax.set_ylim(0, 105)

@@ -91,7 +91,10 @@ class TrainConfig:
     lora_rank: int = 16
     lora_alpha: int = 32
     batch_size: int = 256
-    # Backbone sizes (horizon = action-chunk length).
+    # Std of Gaussian noise added per dimension to the (unit-norm) instruction embedding in training,
+    # then renormalised: a rephrasing moves the MiniLM embedding by ~0.6 in L2, and without this
+    # the policy treats an unseen wording as an unknown task. 0 disables it.
+    text_noise: float = 0.04 (horizon = action-chunk length).
     model: MetaWorldMLPConfig = field(default_factory=MetaWorldMLPConfig)
 
     def __post_init__(self) -> None:
@@ -153,7 +156,7 @@ def make_samples(episodes: Sequence[Episode], horizon: int, text: TextCache) -> 
 
 
 def fit(model: nn.Module, samples: Samples, steps: int, lr: float, batch_size: int, seed: int,
-        progress: Any = None, job: Any = None) -> float:
+        progress: Any = None, job: Any = None, text_noise: float = 0.0) -> float:
     """Minimise the chunk MSE with AdamW and a cosine schedule; returns the last 100 steps' mean loss."""
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
@@ -163,7 +166,10 @@ def fit(model: nn.Module, samples: Samples, steps: int, lr: float, batch_size: i
     losses = []
     for step in range(steps):
         i = torch.randint(0, len(samples), (batch_size,), generator=g)
-        pred = model(state=samples.states[i], text=samples.texts[samples.text_rows[i]])
+        text = samples.texts[samples.text_rows[i]]
+        if text_noise > 0:
+            text = torch.nn.functional.normalize(text + text_noise * torch.randn(text.shape, generator=g), dim=-1)
+        pred = model(state=samples.states[i], text=text)
         loss = torch.mean((pred - samples.targets[i]) ** 2)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -190,7 +196,7 @@ def fit_adapter(backbone: MetaWorldMLP, samples: Samples, cfg: TrainConfig, seed
 
     torch.manual_seed(seed)
     model = get_peft_model(copy.deepcopy(backbone), lora_config(cfg.lora_rank, cfg.lora_alpha))
-    loss = fit(model, samples, cfg.adapter_steps, cfg.adapter_lr, cfg.batch_size, seed, progress, job)
+    loss = fit(model, samples, cfg.adapter_steps, cfg.adapter_lr, cfg.batch_size, seed, progress, job, cfg.text_noise)
     if out_dir.exists():
         shutil.rmtree(out_dir)
     model.save_pretrained(str(out_dir))
@@ -255,7 +261,7 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
                   TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), disable=not progress, console=console) as bar:
         ids = {name: bar.add_task(name, total=steps, loss="-") for name, steps in jobs}
         losses["backbone"] = fit(net, make_samples(bb_eps, cfg.model.horizon, text), cfg.backbone_steps,
-                                 cfg.backbone_lr, cfg.batch_size, cfg.seed, bar, ids["backbone"])
+                                 cfg.backbone_lr, cfg.batch_size, cfg.seed, bar, ids["backbone"], cfg.text_noise)
         for p in net.parameters():
             p.requires_grad_(False)
         save_backbone(net, out / "backbone.safetensors")
@@ -302,8 +308,10 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
         "experts": experts,
         "meta": {"train_config": cfg_dict, "backbone_loss": round(losses["backbone"], 6),
                  "backbone_tasks": bb_tasks, "missing_tasks": missing,
-                 "rebuild": f"moira data record metaworld --out DATA --episodes {max(len(v) for v in demos.values())} && "
-                            f"moira train metaworld --dataset DATA --out {cfg.out} --seed {cfg.seed}",
+                 "rebuild": f"moira train metaworld --dataset {cfg.dataset} --record-episodes "
+                            f"{max(len(v) for v in demos.values())} --out {cfg.out} --seed {cfg.seed} "
+                            f"(records the demonstrations with `moira data record metaworld --seed {cfg.seed}` first "
+                            "when the dataset folder does not exist)",
                  "dataset_info": {k: v for k, v in read_lerobot(cfg.dataset).info.get("moira", {}).items() if k != "env_of_task"}},
     }
     (out / "pool.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False, width=120))

@@ -375,8 +375,9 @@ meta:
   - sweep-into-v3
   - hand-insert-v3
   missing_tasks: []
-  rebuild: moira data record metaworld --out DATA --episodes 12 && moira train metaworld --dataset DATA --out src/moira/experts/pools/metaworld
-    --seed 0
+  rebuild: moira train metaworld --dataset runs/data/metaworld-s0 --record-episodes 12 --out src/moira/experts/pools/metaworld
+    --seed 0 (records the demonstrations with `moira data record metaworld --seed 0` first when the dataset folder
+    does not exist)
   dataset_info:
     source: metaworld scripted policies
     seed: 0
