@@ -94,7 +94,8 @@ class TrainConfig:
     # Std of Gaussian noise added per dimension to the (unit-norm) instruction embedding in training,
     # then renormalised: a rephrasing moves the MiniLM embedding by ~0.6 in L2, and without this
     # the policy treats an unseen wording as an unknown task. 0 disables it.
-    text_noise: float = 0.04 (horizon = action-chunk length).
+    text_noise: float = 0.04
+    # Backbone sizes (horizon = action-chunk length).
     model: MetaWorldMLPConfig = field(default_factory=MetaWorldMLPConfig)
 
     def __post_init__(self) -> None:
