@@ -249,3 +249,16 @@ def test_unreachable_endpoint_surfaces_as_endpoint_error(pool):
         r.route("open the drawer")
     with pytest.raises(InputError, match="endpoint"):
         make_router("prompt", pool, backend="openai")
+
+
+def test_labels_past_z_prefer_single_token_ones():
+    class TwoLetterLM(KeywordLM):
+        def label_ids(self, label):  # pretend only "AC" and "BB" are one token among two-letter labels
+            return [1] if len(label) == 1 or label in ("AC", "BB") else [1, 2]
+
+    experts = [{"id": f"e{i}", "name": f"E {i}", "descriptions": {"simple": f"does thing {i}", "abstract": f"x {i}"}}
+               for i in range(29)]
+    big = ExpertPool.from_dict({"name": "big", "experts": experts})
+    r = PromptRouter(big, mode="score", backend=TwoLetterLM(), permutations=1)
+    assert r.labels[:26] == [chr(65 + i) for i in range(26)] and r.labels[26:] == ["AC", "BB", "AA"]
+    assert PromptRouter(big, mode="score", backend=KeywordLM(), permutations=1).labels[26:] == ["AA", "AB", "AC"]

@@ -20,9 +20,12 @@ Three modes (``mode=``):
   rotation's answer parses, the decision is flagged ``"unparseable"`` and takes ``score`` mode's
   distribution on the same prompt (so routing still works, at score mode's quality).
 
-Which default and why: measured on ``libero-spatial-goal`` with the bundled SmolLM2-135M, plain
-label scoring collapses onto one expert; see the README's routing table for what calibration and
-rotations buy, and for channel mode reaching the target.
+Which default and why (measured on ``libero-spatial-goal`` with the bundled SmolLM2-135M,
+macro-F1 original / perturbed): plain label scoring collapses onto one expert (0.33 / 0.37);
+calibration lifts one ordering to 0.85 / 0.76 (simple) and 0.95 / 0.90 (abstract), but averaging
+two orderings falls back to about 0.33-0.67, because the 135M model's preference follows the label
+letter, not the expert behind it. ``channel`` with simple descriptions reaches 1.00 / 0.95, so it
+is the default mode, uncalibrated (calibration measured 0.95 / 0.86 there).
 """
 
 from __future__ import annotations
@@ -146,7 +149,9 @@ class PromptRouter(ScoringRouter):
             ``examples``; leave-one-out drops the excluded task's).
         calibrate: content-free calibration (``score``, ``generate``'s fallback; in ``channel``
             mode it subtracts each expert's mean log-likelihood of the content-free inputs).
-        permutations: cyclic rotations of the expert order averaged over (``score``, ``generate``).
+            Default: on for ``score`` / ``generate``, off for ``channel`` (where it measured worse).
+        permutations: cyclic rotations of the expert order averaged over (``score``, ``generate``;
+            default 2, capped at K; channel mode has no order and ignores it).
         content_free: the content-free inputs for ``calibrate``.
         template: a prompt template name or object (``moira.routers.templates``).
         max_new_tokens: generation budget in ``generate`` mode.
@@ -166,7 +171,7 @@ class PromptRouter(ScoringRouter):
         api_key: str | None = None,
         timeout: float = 30.0,
         shots: int = 2,
-        calibrate: bool = True,
+        calibrate: bool | None = None,
         permutations: int | None = None,
         content_free: Sequence[str] = CONTENT_FREE,
         template: str | PromptTemplate = "default",
@@ -192,7 +197,9 @@ class PromptRouter(ScoringRouter):
         self.mode = mode
         self.descriptions = descriptions
         self.shots = shots
-        self.calibrate = calibrate
+        # Measured on libero-spatial-goal: calibration lifts score mode but costs channel mode
+        # (1.00 -> 0.95 original, 0.95 -> 0.86 perturbed), so each mode gets its better default.
+        self.calibrate = (mode != "channel") if calibrate is None else bool(calibrate)
         self.permutations = min(permutations, len(pool))
         self.content_free = tuple(content_free)
         self.template = get_template(template)
@@ -201,7 +208,7 @@ class PromptRouter(ScoringRouter):
                                api_key=api_key, timeout=timeout)
         self.name = f"prompt/{mode}/{descriptions}"
         K = len(pool)
-        self.labels = make_labels(K, self.template.labels)
+        self.labels = self._pick_labels(K)
         self._desc = [self._description(e) for e in pool]
         self._names = [(e.id, e.name) for e in pool]
         # Rotations of the expert order: rotation r lists expert (j + shift_r) % K under label j.
@@ -210,6 +217,16 @@ class PromptRouter(ScoringRouter):
         self._cf_cache: dict[str, np.ndarray] = {}
         self._channel_prefixes = [self.template.channel.format(description=as_clause(d)) for d in self._desc]
         self._channel_cf: np.ndarray | None = None
+
+    def _pick_labels(self, k: int) -> list[str]:
+        """Answer labels; past Z, prefer the two-letter labels the local tokenizer keeps as one
+        token, so score mode stays one forward pass per query at any K."""
+        labels = make_labels(k, self.template.labels)
+        if self.template.labels == "letters" and k > 26 and hasattr(self.lm, "label_ids"):
+            cands = make_labels(26 * 27)
+            one = [c for c in cands if len(self.lm.label_ids(c)) == 1]
+            labels = (one + [c for c in cands if c not in set(one)])[:k]
+        return labels
 
     def _description(self, e: Any) -> str:
         d = e.descriptions
@@ -308,7 +325,8 @@ class PromptRouter(ScoringRouter):
         K = len(self.pool)
         votes = np.zeros((len(texts), K))
         raws: list[list[str]] = [[] for _ in texts]
-        stop = ("\nInstruction:", "\n\n")
+        # Not "\n\n": a model may put a blank line between its reason and "Answer: X".
+        stop = ("\nInstruction:",)
         for order in self._orders:
             prefix = self.generate_prefix(order, exclude)
             labels = self.labels
