@@ -3,7 +3,7 @@ description: 'Meta-World v3: four skill-family LoRA specialists and a joint gene
 backbone:
   kind: metaworld-mlp
   path: backbone.safetensors
-  sha256: d098fa260232b06349931853a2c920fde2decce9861ba23c3d315ef473021149
+  sha256: 75df19b3fe8bfa7c707cc18acb2e0dc8f1247abc0b96127ee8b233b5eea6d3a1
   config:
     state_dim: 39
     action_dim: 4
@@ -58,14 +58,14 @@ experts:
   adapter:
     path: adapters/mw_articulate
     format: peft
-    sha256: f49da6b52b0eaf7f32432f11680c4023716d539a3702e3da73ba2e086292bb7f
+    sha256: 5729539b3a911a2118c525b9b5ad0735923f294e9f55c1d3efbaa62f2a626b57
   tags:
   - specialist
   - articulate
   meta:
     seed: 1
     steps: 2000
-    final_loss: 0.016414
+    final_loss: 0.017581
     episodes: 120
 - id: mw_press
   name: Press/pull/turn specialist
@@ -110,14 +110,14 @@ experts:
   adapter:
     path: adapters/mw_press
     format: peft
-    sha256: 9192ba0c6d1ba69b28afa556ade420fecde738a82af64fad8ae5dc076b8afefa
+    sha256: 0eae36b216f8617047eb395158d4a6b87765601629a191550b947a55c7215875
   tags:
   - specialist
   - press
   meta:
     seed: 2
     steps: 2000
-    final_loss: 0.021486
+    final_loss: 0.020728
     episodes: 120
 - id: mw_grasp
   name: Pick-and-place specialist
@@ -167,14 +167,14 @@ experts:
   adapter:
     path: adapters/mw_grasp
     format: peft
-    sha256: 725a17dfd9d8e5157eb3023e4ca287684ae4206f70f36f6106190924e9a6ed54
+    sha256: 0a62286a645fdf2a868ee2c814367bd682956671f458fe81b2b1d9ecf536f090
   tags:
   - specialist
   - grasp
   meta:
     seed: 3
     steps: 2000
-    final_loss: 0.028143
+    final_loss: 0.028102
     episodes: 144
 - id: mw_push
   name: Push/slide/reach specialist
@@ -230,14 +230,14 @@ experts:
   adapter:
     path: adapters/mw_push
     format: peft
-    sha256: a7e2b700051be9f504c6c6d237e966580f6f05acaa1079eca8f5f7c34c086a1a
+    sha256: 716453ddf0907d111a74c3d99f75506c37d08c0d6a38cd9ca58cfba793e9ee92
   tags:
   - specialist
   - push
   meta:
     seed: 4
     steps: 2000
-    final_loss: 0.014517
+    final_loss: 0.014446
     episodes: 168
 - id: mw_generalist
   name: Joint generalist
@@ -249,13 +249,13 @@ experts:
   adapter:
     path: adapters/mw_generalist
     format: peft
-    sha256: 4728c7ab2ffcd108e8bec8915c262eba64c393bba5038676e304db40e05a25a9
+    sha256: 9ed7f23c3ed47804cd89a25d3e123d8e5fe8df6af9f9befb76eac5eb2f681daf
   tags:
   - generalist
   meta:
     seed: 100
     steps: 2000
-    final_loss: 0.041993
+    final_loss: 0.044301
     trained_tasks:
     - door-open-v3
     - door-close-v3
@@ -319,6 +319,7 @@ meta:
     lora_rank: 16
     lora_alpha: 32
     batch_size: 256
+    text_noise: 0.04
     model:
       state_dim: 39
       action_dim: 4
@@ -326,7 +327,7 @@ meta:
       text_proj: 64
       hidden: 256
       horizon: 4
-  backbone_loss: 0.066062
+  backbone_loss: 0.074839
   backbone_tasks:
   - door-open-v3
   - door-close-v3
@@ -376,8 +377,8 @@ meta:
   - hand-insert-v3
   missing_tasks: []
   rebuild: moira train metaworld --dataset runs/data/metaworld-s0 --record-episodes 12 --out src/moira/experts/pools/metaworld
-    --seed 0 (records the demonstrations with `moira data record metaworld --seed 0` first when the dataset folder
-    does not exist)
+    --seed 0 (records the demonstrations with `moira data record metaworld --seed 0` first when the dataset folder does not
+    exist)
   dataset_info:
     source: metaworld scripted policies
     seed: 0
