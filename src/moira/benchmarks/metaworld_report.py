@@ -129,9 +129,10 @@ def plot_success(results: dict, path: Path) -> None:
         ax.set_ylim(0, 105)
         ax.set_title(c.replace("_", "-"))
         ax.set_ylabel("success (%)")
-    axes[0][0].legend(fontsize=7, loc="upper left")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(methods), fontsize=8, frameon=False)
     fig.suptitle(f"MoIRA on Meta-World ({results['config']['profile']['name']}): success rate, Wilson 95% CI")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
