@@ -83,3 +83,13 @@ def test_pools_show_json_is_one_object(runner, pool_file):
     assert res.exit_code == 0
     data = json.loads(res.stdout)
     assert data["name"] == "tiny" and data["experts"][0]["tasks"] == ["open-drawer", "close-drawer"]
+
+
+def test_unreachable_lm_endpoint(runner, pool_file):
+    # Port 9 (discard) on loopback: nothing listens there, the connection is refused at once.
+    res = runner.invoke(app, ["route", "--pool", str(pool_file), "--router", "prompt",
+                              "--endpoint", "http://127.0.0.1:9/v1", "open the drawer"])
+    assert res.exit_code == 1
+    err = _err(res)
+    assert "cannot reach the LM endpoint http://127.0.0.1:9/v1" in err and "--endpoint" in err
+    assert "Traceback" not in res.output
