@@ -262,3 +262,15 @@ def test_labels_past_z_prefer_single_token_ones():
     r = PromptRouter(big, mode="score", backend=TwoLetterLM(), permutations=1)
     assert r.labels[:26] == [chr(65 + i) for i in range(26)] and r.labels[26:] == ["AC", "BB", "AA"]
     assert PromptRouter(big, mode="score", backend=KeywordLM(), permutations=1).labels[26:] == ["AA", "AB", "AC"]
+
+
+def test_ablation_cli_refuses_an_unknown_config_and_renders_a_table():
+    from typer.testing import CliRunner
+
+    from moira.cli.lm import app, markdown
+
+    r = CliRunner().invoke(app, ["ablation", "--configs", "chanel"])
+    assert r.exit_code == 1 and "did you mean 'channel'" in r.output.lower()
+    rows = [{"config": "channel", "descriptions": "simple", "variant": v, "macro_f1": f}
+            for v, f in (("original", 1.0), ("perturbed", 0.95))]
+    assert markdown(rows).splitlines()[-1] == "| channel | simple | 1.00 | 0.95 |"
