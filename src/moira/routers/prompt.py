@@ -157,6 +157,8 @@ class PromptRouter(ScoringRouter):
         max_new_tokens: generation budget in ``generate`` mode.
         threshold: abstention threshold on the top probability (default: the pool's).
         top: keep only the ``top`` experts in each decision record.
+        warm: with a local model, run the static prompt parts (and the content-free inputs) at
+            construction, so that the first decision's latency is a query's cost, not a build's.
     """
 
     def __init__(
@@ -178,6 +180,7 @@ class PromptRouter(ScoringRouter):
         max_new_tokens: int = 48,
         threshold: float | None = None,
         top: int | None = None,
+        warm: bool = True,
     ):
         super().__init__(pool, threshold=threshold, top=top)
         if mode not in MODES:
@@ -217,6 +220,25 @@ class PromptRouter(ScoringRouter):
         self._cf_cache: dict[str, np.ndarray] = {}
         self._channel_prefixes = [self.template.channel.format(description=as_clause(d)) for d in self._desc]
         self._channel_cf: np.ndarray | None = None
+        if warm and isinstance(self.lm, TransformersLM):
+            self.warm()
+
+    def warm(self) -> None:
+        """Compute and cache every static prompt part of the no-exclusion case."""
+        if self.mode == "channel":
+            self.lm.continuation_logprobs(self._channel_prefixes, " " + (self.content_free[0] or "N/A"))
+            if self.calibrate:
+                self._channel(["N/A"])
+            return
+        for order in self._orders:
+            prefix = self.score_prefix(order)
+            if self.calibrate:
+                self._content_free_logprobs(prefix)
+            else:
+                self.lm.label_logprobs(prefix, [self.template.query.format(instruction="N/A")], self.labels)
+            if self.mode == "generate" and hasattr(self.lm, "chat_parts"):
+                head, _ = self.lm.chat_parts(self.template.system, self.generate_prefix(order))
+                self.lm._prefix(head)
 
     def _pick_labels(self, k: int) -> list[str]:
         """Answer labels; past Z, prefer the two-letter labels the local tokenizer keeps as one
