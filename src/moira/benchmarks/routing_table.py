@@ -33,6 +33,8 @@ class TableRow:
     config: dict[str, Any] = field(default_factory=dict)
     # Hide each instruction's own task from the examples.
     leave_one_out: bool = False
+    # Only these pools (None: all of the table's pools); for rows too slow to run everywhere.
+    pools: tuple[str, ...] | None = None
 
     @property
     def label(self) -> str:
@@ -65,7 +67,7 @@ def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | 
     from moira.routers import make_router
 
     cells = []
-    plan = [(row, p, pert) for row in rows for p in pools for pert in (False, True)]
+    plan = [(row, p, pert) for row in rows for p in pools for pert in (False, True) if row.pools is None or p in row.pools]
     console = Console(stderr=True)
     cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     routers: dict[tuple, Any] = {}
@@ -110,4 +112,14 @@ def markdown_table(result: dict[str, Any]) -> str:
                 vals.append(f"{c['macro_f1']:.2f}" if c else "–")
         lines.append(f"| {lab} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
-LM_ROWS: list[TableRow] = []  # filled in once the prompt router lands
+# SmolLM2-135M rows: channel is the prompt router's default (see routers/prompt.py); score mode
+# with its default debiasing (calibration, two orderings); generate (the paper's form) is slow on
+# CPU, so it runs on the paper's LIBERO pool only.
+LM_ROWS = [
+    TableRow("prompt", {"mode": "channel", "descriptions": "simple"}),
+    TableRow("prompt", {"mode": "channel", "descriptions": "abstract"}),
+    TableRow("prompt", {"mode": "score", "descriptions": "simple"}),
+    TableRow("prompt", {"mode": "score", "descriptions": "abstract"}),
+    TableRow("prompt", {"mode": "generate", "descriptions": "simple"}, pools=("libero-spatial-goal",)),
+    TableRow("cascade", {"mode": "channel", "descriptions": "simple", "shortlist": 2}, pools=("libero-suites",)),
+]
