@@ -72,7 +72,8 @@ PROFILES: dict[str, BenchProfile] = {
     # CI: one trained and one held-out task per family, two episodes each; a few minutes on 2 cores.
     "smoke": BenchProfile("smoke", tasks_per_family=1, episodes=2, max_steps=150, routers=_EMB[:1], offline_episodes=1),
     # README numbers: every task, a handful of episodes.
-    "quick": BenchProfile("quick", tasks_per_family=None, episodes=3, max_steps=150, routers=_EMB, offline_episodes=2),
+    "quick": BenchProfile("quick", tasks_per_family=None, episodes=3, max_steps=150, routers=_EMB + (("prompt", ()),),
+                          offline_episodes=2),
     # The paper-sized run: >= 50 episodes per task and method.
     "full": BenchProfile("full", tasks_per_family=None, episodes=50, max_steps=300,
                          routers=_EMB + (("prompt", ()),), offline_episodes=5),
@@ -217,6 +218,7 @@ def run_bench(
     t0 = time.perf_counter()
     routing: dict[str, dict] = {}
     routed: dict[str, dict[str, str]] = {}
+    routers: dict[str, Any] = {}
     router_latency: dict[str, float] = {}
     wanted = [(n, dict(c)) for n, c in prof.routers]
     scored = list(wanted) + [("embedding", {"descriptions": d}) for d in prof.f1_descriptions
@@ -224,6 +226,7 @@ def run_bench(
     for name, cfg in scored:
         label = router_label(name, cfg)
         r = make_router(name, spool, **({"encoder": encoder} if encoder is not None and name == "embedding" else {}), **cfg)
+        routers[label] = r
         decisions = r.route_batch(instructions)
         routed[label] = {s: d.expert_id for s, d in zip(instructions, decisions, strict=True)}
         router_latency[label] = float(np.median([d.latency_ms for d in decisions]))
@@ -272,8 +275,8 @@ def run_bench(
 
     # -- offline (GR1 protocol) ---------------------------------------------------------------
     t0 = time.perf_counter()
-    offline = run_offline(runner, pool, prof, methods_routed={k: v for k, v in routed.items() if k in {router_label(n, dict(c)) for n, c in prof.routers}},
-                          truth_all=True, dataset=offline_dataset, out=out, joint=joint, items=items)
+    offline = run_offline(runner, pool, prof, {router_label(n, dict(c)): routers[router_label(n, dict(c))] for n, c in prof.routers},
+                          dataset=offline_dataset, out=out, joint=joint, items=items)
     timing["offline_s"] = time.perf_counter() - t0
     timing["total_s"] = time.perf_counter() - t_start
 
@@ -301,8 +304,8 @@ def run_bench(
     return results
 
 
-def run_offline(runner: PoolRunner, pool: ExpertPool, prof: BenchProfile, methods_routed: dict[str, dict[str, str]],
-                truth_all: bool, dataset: str | Path | None, out: str | Path | None, joint: str, items: list[_Item]) -> dict:
+def run_offline(runner: PoolRunner, pool: ExpertPool, prof: BenchProfile, routers: dict[str, Any],
+                dataset: str | Path | None, out: str | Path | None, joint: str, items: list[_Item]) -> dict:
     """Open-loop MSE of backbone / joint / oracle / routed on a scripted demonstration set recorded on the evaluation configurations (never trained on)."""
     from moira.benchmarks.metaworld_offline import open_loop_mse
     from moira.data.lerobot import read_lerobot
@@ -321,13 +324,8 @@ def run_offline(runner: PoolRunner, pool: ExpertPool, prof: BenchProfile, method
     data = read_lerobot(dataset)
     env_of = {t.instruction: t.id for t in catalogue.values()}
     routed_offline: dict[str, dict[str, str]] = {}
-    from moira.routers.base import make_router
-
-    spool = specialists_pool(pool)
-    for label in methods_routed:
-        name, _, desc = label.partition("/")
-        r = make_router(name, spool, **({"descriptions": desc} if desc else {}))
-        texts = sorted(set(data.tasks.values()))
+    texts = sorted(set(data.tasks.values()))
+    for label, r in routers.items():
         routed_offline[label] = {s: d.expert_id for s, d in zip(texts, r.route_batch(texts), strict=True)}
     methods = {"joint": lambda s: joint, "backbone": lambda s: BACKBONE,
                "oracle": lambda s: pool.expert_for_task(env_of[s])}
