@@ -36,7 +36,7 @@ def bench_metaworld(
         res = run_bench(profile, out=out, pool=pool, regime=regime, offline_dataset=offline_dataset, console=console)
     except MoiraError as err:
         typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(1) from None
     summary = {"out": str(out), "overall": res["overall"], "routing": res["routing"], "targets": res["targets"],
                "timing": res["timing"]}
     if json_out:

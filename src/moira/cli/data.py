@@ -26,7 +26,7 @@ def _fail(err: Exception) -> None:
 
     if isinstance(err, MoiraError):
         typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(1) from None
     raise err
 
 

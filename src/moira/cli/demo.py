@@ -1,8 +1,10 @@
 """``moira demo``: the main job on bundled defaults.
 
-Routes a few LIBERO and GR1 instructions (one of them rephrased, one a held-out GR1 task) with the
-embedding and the prompt router and prints each decision; then, when the Meta-World pool is
-installed, runs the routed experts in the simulator.
+1. Routes a few LIBERO and GR1 instructions (rephrased ones and a held-out GR1 task among them) with
+   the embedding and the prompt router and prints each decision.
+2. Meta-World: a few instructions (one rephrased, one a held-out task) are routed, the chosen LoRA
+   expert is made active on the shipped backbone, and it runs one episode in the simulator;
+   decision, success and timing are printed.
 """
 
 from __future__ import annotations

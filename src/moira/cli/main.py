@@ -289,13 +289,20 @@ def bench_routing_table(
 def demo(
     routers: Annotated[str, typer.Option(help="Comma-separated routers to demonstrate.")] = "embedding,prompt",
 ) -> None:
-    """The main job on bundled defaults: route instructions (and run the experts where a simulator pool exists)."""
+    """The main job on bundled defaults: route instructions, then run routed Meta-World experts in the simulator."""
+    import time
+
     from rich.console import Console
 
+    from moira.benchmarks.metaworld_demo import run_demo
     from moira.cli.demo import routing_demo
 
     quiet_libraries()
-    routing_demo(Console(), tuple(r.strip() for r in routers.split(",") if r.strip()))
+    con = Console()
+    t0 = time.perf_counter()
+    routing_demo(con, tuple(r.strip() for r in routers.split(",") if r.strip()))
+    run_demo(con)
+    con.print(f"[dim]demo finished in {time.perf_counter() - t0:.0f} s[/]")
 
 
 def main() -> None:

@@ -55,5 +55,5 @@ def train_metaworld_cmd(
         path = train_pool(cfg, console=console)
     except MoiraError as err:
         typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(1) from None
     typer.echo(f"wrote pool {path / 'pool.yaml'}")

@@ -12,6 +12,10 @@ backbone:
     hidden: 256
     horizon: 4
 fallback: mw_generalist
+# Measured best (README): MiniLM over the specialists' trained instructions, max similarity.
+routing:
+  router: embedding
+  descriptions: examples
 confidence_threshold: 0.0
 experts:
 - id: mw_articulate
