@@ -151,7 +151,7 @@ def plot_confusion(result: RoutingResult, path: str | Path) -> Path:
 
     labels = result.confusion.labels
     m = np.asarray(result.confusion.matrix)
-    size = max(4.0, 0.7 * len(labels) + 2.5)
+    size = max(5.5, 0.7 * len(labels) + 3.0)
     fig, ax = plt.subplots(figsize=(size, size * 0.85))
     ax.imshow(m, cmap="Blues")
     ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right")
@@ -163,7 +163,7 @@ def plot_confusion(result: RoutingResult, path: str | Path) -> Path:
         for j in range(m.shape[1]):
             ax.text(j, i, str(m[i, j]), ha="center", va="center", color="white" if m[i, j] > top / 2 else "black")
     ax.set_title(f"{result.router} on {result.pool} ({result.tasks}{', LOO' if result.leave_one_out else ''})\n"
-                 f"macro-F1 {result.macro_f1:.3f}, n={result.n}")
+                 f"macro-F1 {result.macro_f1:.3f}, n={result.n}", fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
