@@ -21,11 +21,10 @@ Usage::
 
 from __future__ import annotations
 
-import json
 import platform
 import subprocess
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 

@@ -375,14 +375,19 @@ class RegimeBase:
             with torch.inference_mode():
                 return self._forward(to_device(inputs, self.device))
 
-    def infer_batch(self, inputs: Inputs, expert_ids: Sequence[str]) -> Outputs:
-        """Default: one forward per expert group, outputs reassembled in input order."""
+    def _batch_groups(self, inputs: Inputs, expert_ids: Sequence[str]) -> tuple[int, dict[str, list[int]]]:
+        """(batch size, expert id → its rows), after checking the ids fit the batch and are known."""
         n = batch_size(inputs)
         if len(expert_ids) != n:
             raise InputError(f"expert_ids has {len(expert_ids)} entries for a batch of {n}")
         g = groups(expert_ids)
         for e in g:
             self._check_known(e)
+        return n, g
+
+    def infer_batch(self, inputs: Inputs, expert_ids: Sequence[str]) -> Outputs:
+        """Default: one forward per expert group, outputs reassembled in input order."""
+        n, g = self._batch_groups(inputs, expert_ids)
         if len(g) == 1:
             return self.infer(inputs, expert_ids[0])
         inputs = to_device(inputs, self.device)

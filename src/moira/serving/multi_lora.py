@@ -25,13 +25,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from moira.errors import InputError
 from moira.serving.adapters import AdapterLayout, read_packed, tensor_view
 from moira.serving.base import (
     Inputs,
     Outputs,
     RegimeBase,
-    batch_size,
     call_backbone,
     register_regime,
     to_device,
@@ -226,12 +224,7 @@ class MultiLoraRegime(RegimeBase):
 
     def infer_batch(self, inputs: Inputs, expert_ids: Sequence[str]) -> Outputs:
         """One forward pass; sample ``i`` uses ``expert_ids[i]``'s adapter (gathered factors, bmm)."""
-        n = batch_size(inputs)
-        if len(expert_ids) != n:
-            raise InputError(f"expert_ids has {len(expert_ids)} entries for a batch of {n}")
-        distinct = set(expert_ids)
-        for e in distinct:
-            self._check_known(e)
+        _, distinct = self._batch_groups(inputs, expert_ids)
         if len(distinct) == 1:
             return self.infer(inputs, expert_ids[0])
         slots = self.slots
