@@ -5,8 +5,8 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from moira.benchmarks.routing_eval import default_task_set, evaluate_routing
-from moira.benchmarks.tasksets import load_task_set
+from moira.benchmarks.routing_eval import evaluate_routing
+from moira.benchmarks.tasksets import default_task_set, load_task_set
 from moira.cli.main import app
 from moira.experts import load_pool
 from moira.routers import make_router

@@ -170,21 +170,3 @@ def plot_confusion(result: RoutingResult, path: str | Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
-
-
-def default_task_set(pool) -> str:
-    """The catalogue that holds the pool's tasks (the pool's own task set)."""
-    from moira.benchmarks.tasksets import catalog, catalog_names
-    from moira.errors import TaskSetError
-
-    owned = set(pool.task_owner)
-    best, best_n = None, 0
-    for name in catalog_names():
-        n = sum(t.id in owned for t in catalog(name))
-        if n > best_n:
-            best, best_n = name, n
-    if best is None:
-        raise TaskSetError(
-            f"no built-in catalogue has tasks of pool {pool.name!r}; pass --tasks with a .jsonl task file"
-        )
-    return best

@@ -18,8 +18,8 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from moira.benchmarks.routing_eval import default_task_set, evaluate_routing
-from moira.benchmarks.tasksets import load_task_set
+from moira.benchmarks.routing_eval import evaluate_routing
+from moira.benchmarks.tasksets import default_task_set, load_task_set
 from moira.experts import load_pool
 
 

@@ -537,16 +537,27 @@ def _find_catalogued(task: str) -> TaskInfo | None:
 
 # -- the one entry point -------------------------------------------------------------------------
 def _fitting_catalogues(pool: ExpertPool) -> list[str]:
+    """Catalogues holding any of the pool's tasks, the one holding most first."""
     owned = set(pool.task_owner)
-    fits = []
+    counts = {}
     for name in catalog_names():
         try:
-            ids = {t.id for t in catalog(name)}
+            n = sum(t.id in owned for t in catalog(name))
         except Exception:  # e.g. the package behind a catalogue is not installed
             continue
-        if ids & owned:
-            fits.append(name)
-    return fits
+        if n:
+            counts[name] = n
+    return sorted(counts, key=lambda name: -counts[name])
+
+
+def default_task_set(pool: ExpertPool) -> str:
+    """The catalogue that holds the pool's tasks (the pool's own task set)."""
+    fits = _fitting_catalogues(pool)
+    if not fits:
+        raise TaskSetError(
+            f"no built-in catalogue has tasks of pool {pool.name!r}; pass --tasks with a .jsonl task file"
+        )
+    return fits[0]
 
 
 def load_task_set(

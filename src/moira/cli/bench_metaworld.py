@@ -16,7 +16,10 @@ from pathlib import Path
 
 import typer
 
+from moira.cli.common import handle_errors
 
+
+@handle_errors
 def bench_metaworld(
     profile: str = typer.Option("smoke", help="smoke | quick | full."),
     out: Path = typer.Option(Path("runs/metaworld"), help="Folder for results.json, report.md and charts."),
@@ -29,14 +32,9 @@ def bench_metaworld(
     from rich.console import Console
 
     from moira.benchmarks.metaworld_bench import run_bench
-    from moira.errors import MoiraError
 
     console = Console(stderr=True)
-    try:
-        res = run_bench(profile, out=out, pool=pool, regime=regime, offline_dataset=offline_dataset, console=console)
-    except MoiraError as err:
-        typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(1) from None
+    res = run_bench(profile, out=out, pool=pool, regime=regime, offline_dataset=offline_dataset, console=console)
     summary = {"out": str(out), "overall": res["overall"], "routing": res["routing"], "targets": res["targets"],
                "timing": res["timing"]}
     if json_out:

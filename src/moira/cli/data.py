@@ -16,21 +16,15 @@ from pathlib import Path
 
 import typer
 
+from moira.cli.common import handle_errors
+
 app = typer.Typer(help="Record and inspect LeRobot datasets.", no_args_is_help=True)
 record_app = typer.Typer(help="Record demonstrations.", no_args_is_help=True)
 app.add_typer(record_app, name="record")
 
 
-def _fail(err: Exception) -> None:
-    from moira.errors import MoiraError
-
-    if isinstance(err, MoiraError):
-        typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(1) from None
-    raise err
-
-
 @record_app.command("metaworld")
+@handle_errors
 def record_metaworld_cmd(
     out: Path = typer.Option(..., help="Dataset folder to write (LeRobot v3.0)."),
     episodes: int = typer.Option(12, help="Successful episodes to keep per task."),
@@ -42,26 +36,19 @@ def record_metaworld_cmd(
     """Record Meta-World scripted demonstrations; prints the scripted success rate per task."""
     from moira.data.metaworld_record import RecordConfig, print_record_stats, record_metaworld
 
-    try:
-        cfg = RecordConfig(out=out, tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()),
-                           episodes_per_task=episodes, seed=seed, noise=noise, max_steps=max_steps)
-        root, stats = record_metaworld(cfg)
-    except Exception as err:  # noqa: BLE001
-        _fail(err)
-        return
+    cfg = RecordConfig(out=out, tasks=tuple(t.strip() for t in tasks.split(",") if t.strip()),
+                       episodes_per_task=episodes, seed=seed, noise=noise, max_steps=max_steps)
+    root, stats = record_metaworld(cfg)
     print_record_stats(stats)
     typer.echo(f"wrote {root}")
 
 
 @app.command("info")
+@handle_errors
 def info_cmd(path: Path = typer.Argument(..., help="A LeRobot dataset folder (v3.0 or v2.1).")) -> None:
     """Print a dataset's version, tasks and size as JSON."""
     from moira.data.lerobot import read_lerobot
 
-    try:
-        ds = read_lerobot(path)
-    except Exception as err:  # noqa: BLE001
-        _fail(err)
-        return
+    ds = read_lerobot(path)
     typer.echo(json.dumps({"version": ds.version, "episodes": ds.num_episodes,
                            "frames": int(len(ds.frames["frame_index"])), "tasks": ds.tasks}, indent=2))

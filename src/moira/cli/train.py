@@ -15,6 +15,8 @@ from pathlib import Path
 
 import typer
 
+from moira.cli.common import handle_errors
+
 app = typer.Typer(help="Train backbones and LoRA experts.", no_args_is_help=True)
 
 
@@ -24,6 +26,7 @@ def _train() -> None:
 
 
 @app.command("metaworld")
+@handle_errors
 def train_metaworld_cmd(
     dataset: Path = typer.Option(..., help="LeRobot dataset from `moira data record metaworld`."),
     out: Path = typer.Option(..., help="Pool folder to write (pool.yaml, backbone, adapters/)."),
@@ -38,22 +41,17 @@ def train_metaworld_cmd(
     """Train the Meta-World backbone, one LoRA adapter per family and the joint generalist."""
     from rich.console import Console
 
-    from moira.errors import MoiraError
     from moira.policies.metaworld_mlp import MetaWorldMLPConfig
     from moira.train.metaworld import TrainConfig, train_pool
 
     console = Console(stderr=True)
-    try:
-        if record_episodes > 0 and not (dataset / "meta" / "info.json").is_file():
-            from moira.data.metaworld_record import RecordConfig, print_record_stats, record_metaworld
+    if record_episodes > 0 and not (dataset / "meta" / "info.json").is_file():
+        from moira.data.metaworld_record import RecordConfig, print_record_stats, record_metaworld
 
-            _, stats = record_metaworld(RecordConfig(out=dataset, episodes_per_task=record_episodes, seed=seed))
-            print_record_stats(stats, console)
-        cfg = TrainConfig(dataset=dataset, out=out, seed=seed, backbone_steps=backbone_steps,
-                          backbone_demos_per_task=backbone_demos, adapter_steps=adapter_steps, lora_rank=lora_rank,
-                          lora_alpha=2 * lora_rank, model=MetaWorldMLPConfig(horizon=horizon))
-        path = train_pool(cfg, console=console)
-    except MoiraError as err:
-        typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(1) from None
+        _, stats = record_metaworld(RecordConfig(out=dataset, episodes_per_task=record_episodes, seed=seed))
+        print_record_stats(stats, console)
+    cfg = TrainConfig(dataset=dataset, out=out, seed=seed, backbone_steps=backbone_steps,
+                      backbone_demos_per_task=backbone_demos, adapter_steps=adapter_steps, lora_rank=lora_rank,
+                      lora_alpha=2 * lora_rank, model=MetaWorldMLPConfig(horizon=horizon))
+    path = train_pool(cfg, console=console)
     typer.echo(f"wrote pool {path / 'pool.yaml'}")
