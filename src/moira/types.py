@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import AfterValidator, ValidationInfo
 
 ExpertId = str
 TaskId = str
@@ -19,6 +20,17 @@ ActionChunkBatch = npt.NDArray[np.float32]  # (B, H, A)
 State = npt.NDArray[np.float32]  # (S,)
 # Sentence embeddings, one row per text, L2-normalised.
 Embeddings = npt.NDArray[np.float32]  # (N, D)
+
+
+
+def _non_blank(value: str, info: ValidationInfo) -> str:
+    if not value.strip():
+        raise ValueError(f"{info.field_name} must not be empty or whitespace")
+    return value.strip()
+
+
+# A text field of a manifest, catalogue or task file: stripped, and refused when blank.
+NonBlankStr = Annotated[str, AfterValidator(_non_blank)]
 
 # Observation dict keys, defined once (openpi-style names).
 OBS_STATE = "observation/state"

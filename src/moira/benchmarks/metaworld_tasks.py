@@ -19,10 +19,11 @@ from functools import lru_cache
 from importlib import resources
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from moira.benchmarks.tasksets import TaskInfo, register_catalog
 from moira.errors import TaskSetError
+from moira.types import NonBlankStr
 
 __all__ = ["CATALOG_NAME", "families", "family_descriptions", "held_out_tasks", "metaworld_tasks", "task_by_id"]
 
@@ -35,16 +36,9 @@ class _Row(BaseModel):
 
     id: str = Field(pattern=r"^[a-z0-9\-]+-v3$")
     family: str
-    instruction: str
+    instruction: NonBlankStr
     perturbed: list[str] = Field(min_length=2)
     held_out: bool = False
-
-    @field_validator("instruction")
-    @classmethod
-    def _not_blank(cls, v: str) -> str:
-        if not v.strip():
-            raise ValueError("instruction must not be empty")
-        return v.strip()
 
 
 class _Catalogue(BaseModel):

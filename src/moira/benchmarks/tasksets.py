@@ -32,10 +32,11 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, ValidationError
 
 from moira.errors import InputError, TaskSetError, UnknownNameError
 from moira.experts import ExpertPool
+from moira.types import NonBlankStr
 
 __all__ = [
     "LIBERO_SUITES",
@@ -276,17 +277,10 @@ class _GR1Row(BaseModel):
     embodiment: str
     # MoIRA's split (train / held_out) or "other"; read by the pool tests, not by routing.
     split: str = "other"
-    instruction: str
+    instruction: NonBlankStr
     instruction_source: str
     alt_instructions: list[str] = []
     perturbed: list[str]
-
-    @field_validator("instruction")
-    @classmethod
-    def _not_blank(cls, v: str) -> str:
-        if not v.strip():
-            raise ValueError("instruction must not be empty")
-        return v.strip()
 
 
 def gr1_rows() -> list[dict[str, Any]]:
@@ -330,16 +324,9 @@ class _TaskRow(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
 
-    instruction: str
-    expert: str
+    instruction: NonBlankStr
+    expert: NonBlankStr
     task: str | None = None
-
-    @field_validator("instruction", "expert")
-    @classmethod
-    def _not_blank(cls, v: str, info: Any) -> str:
-        if not v.strip():
-            raise ValueError(f"{info.field_name} must not be empty or whitespace")
-        return v.strip()
 
 
 def _row_error(path: Path, line: int, err: ValidationError) -> TaskSetError:

@@ -10,6 +10,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from moira.types import NonBlankStr
+
 _ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$"
 
 
@@ -17,37 +19,21 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _not_blank(value: str, what: str) -> str:
-    if not value.strip():
-        raise ValueError(f"{what} must not be empty or whitespace")
-    return value.strip()
-
-
 class Descriptions(_Strict):
     """The two meta-description kinds the paper uses."""
 
     # Literal actions and objects ("picks up the black bowl and places it on the plate").
-    simple: str
+    simple: NonBlankStr
     # Intent without object names ("transports items between spatial zones").
-    abstract: str
-
-    @field_validator("simple", "abstract")
-    @classmethod
-    def _check(cls, v: str, info: Any) -> str:
-        return _not_blank(v, f"description {info.field_name!r}")
+    abstract: NonBlankStr
 
 
 class Example(_Strict):
     """An instruction the expert was trained on, optionally tied to its benchmark task id."""
 
-    instruction: str
+    instruction: NonBlankStr
     # The task id the instruction belongs to; `--leave-one-out` drops an item's own task's examples.
     task: str | None = None
-
-    @field_validator("instruction")
-    @classmethod
-    def _check(cls, v: str) -> str:
-        return _not_blank(v, "example instruction")
 
 
 class AdapterRef(_Strict):
@@ -75,7 +61,7 @@ class ExpertSpec(_Strict):
     """One expert the router can choose."""
 
     id: str = Field(pattern=_ID_PATTERN)
-    name: str
+    name: NonBlankStr
     descriptions: Descriptions
     examples: list[Example] = Field(default_factory=list)
     # Benchmark task ids this expert is responsible for (LIBERO .bddl stems, GR1 dataset task
@@ -102,11 +88,6 @@ class ExpertSpec(_Strict):
     @classmethod
     def _adapter_from_string(cls, v: Any) -> Any:
         return {"path": v} if isinstance(v, str) else v
-
-    @field_validator("name")
-    @classmethod
-    def _check_name(cls, v: str) -> str:
-        return _not_blank(v, "expert name")
 
     @model_validator(mode="after")
     def _tasks_disjoint(self) -> ExpertSpec:
