@@ -222,6 +222,7 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
 
     # One intra-op thread: the batches are small, and on a shared machine extra threads only spin.
     torch.set_num_threads(1)
+    demos = demos_by_task(cfg.dataset)  # first: a wrong dataset path fails before any model loads
     if encoder is None:
         from moira.encoders import default_encoder
 
@@ -229,7 +230,6 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
     if encoder.dim != cfg.model.text_dim:
         raise ConfigError(f"the text encoder gives {encoder.dim}-D embeddings but the model expects text_dim={cfg.model.text_dim}")
     text = TextCache(encoder)
-    demos = demos_by_task(cfg.dataset)
     fams, held = families(), held_out_tasks()
     held_all = {t for ts in held.values() for t in ts}
     catalogue = task_by_id()
