@@ -22,7 +22,6 @@ Usage::
 from __future__ import annotations
 
 import platform
-import subprocess
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from moira.provenance import git_revision
 from moira.benchmarks.metaworld_eval import BACKBONE, EpisodeJob, PoolRunner, RolloutCache
 from moira.benchmarks.metaworld_tasks import families, held_out_tasks, task_by_id
 from moira.benchmarks.stats import fisher_exact_p, wilson_interval
@@ -83,15 +83,6 @@ def get_profile(name: str) -> BenchProfile:
     if name not in PROFILES:
         raise UnknownNameError("bench profile", name, PROFILES)
     return PROFILES[name]
-
-
-def git_revision() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def router_label(name: str, cfg: dict) -> str:

@@ -14,10 +14,12 @@ import time
 from typing import Any
 
 import numpy as np
+import torch
 from rich.console import Console
 from rich.progress import Progress
 
 from moira.experts import ExpertPool
+from moira.provenance import git_revision
 
 _VERBS = ["picks up", "pushes", "slides", "opens", "closes", "turns", "presses", "lifts", "places", "rotates",
           "pulls", "stacks", "pours", "wipes", "inserts", "drops"]
@@ -100,6 +102,8 @@ def bench_routing(
             summary[f"{name}_p50_ms_K{hi['K']}"] = hi["p50_ms"]
             summary[f"{name}_p50_ratio_K{hi['K']}_over_K{lo['K']}"] = hi["p50_ms"] / lo["p50_ms"]
     return {
+        "git_revision": git_revision(),
+        "threads": torch.get_num_threads(),
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine()},
         "queries": queries,
         "rows": rows,

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import platform
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from moira.provenance import git_revision
 from moira.benchmarks.routing_eval import evaluate_routing
 from moira.benchmarks.tasksets import default_task_set, load_task_set
 from moira.experts import load_pool
@@ -52,14 +52,6 @@ EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "all"}),
     TableRow("embedding", {"descriptions": "examples"}, leave_one_out=True),
 ]
-
-
-def git_revision() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | None = None) -> dict[str, Any]:

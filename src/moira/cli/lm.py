@@ -16,6 +16,7 @@ import typer
 
 from moira.benchmarks.lm_ablation import ABLATION, markdown, run_ablation
 from moira.cli.common import handle_errors, print_json, quiet_libraries
+from moira.provenance import git_revision
 
 app = typer.Typer(help="Prompt-router (LM) measurements.", no_args_is_help=True)
 
@@ -44,6 +45,6 @@ def ablation(
                         [d.strip() for d in descriptions.split(",") if d.strip()], tasks,
                         [v.strip() for v in variants.split(",") if v.strip()], model=model, endpoint=endpoint)
     if json_out:
-        print_json({"pool": pool, "rows": rows, "markdown": markdown(rows)})
+        print_json({"pool": pool, "git_revision": git_revision(), "rows": rows, "markdown": markdown(rows)})
     else:
         typer.echo(markdown(rows))

@@ -24,7 +24,6 @@ import json
 import os
 import platform
 import random
-import subprocess
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -37,6 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from moira.provenance import git_revision
 from moira.errors import InputError
 from moira.serving.adapters import empty_buffer, module_bytes, read_into
 from moira.serving.base import make_regime
@@ -211,16 +211,6 @@ def _available_bytes(device: torch.device) -> int:
     except OSError:
         pass
     return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-
-
-def _git_revision() -> str | None:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
-            cwd=Path(__file__).resolve().parent,
-        ).stdout.strip() or None  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 @contextmanager
@@ -490,7 +480,7 @@ def run_serving_bench(cfg: ServingBenchConfig, progress: Progress | None = None)
             "cpus": os.cpu_count(),
             "torch_threads": torch_threads,
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-            "git_revision": _git_revision(),
+            "git_revision": git_revision(short=True),
         },
         "summary": summary,
         "targets": check_targets(summary),
