@@ -67,15 +67,18 @@ class BenchProfile:
 
 
 _EMB = (("embedding", (("descriptions", "examples"),)), ("embedding", (("descriptions", "simple"),)))
+# The LM routers: the prompt router's default, and the cascade (MiniLM over example instructions
+# shortlists two specialists, the LM chooses between them over their simple descriptions).
+_LM = (("prompt", ()), ("cascade", (("descriptions", "simple"), ("embedding_descriptions", "examples"), ("shortlist", 2))))
 PROFILES: dict[str, BenchProfile] = {
     # CI: one trained and one held-out task per family, two episodes each; a few minutes on 2 cores.
     "smoke": BenchProfile("smoke", tasks_per_family=1, episodes=2, max_steps=150, routers=_EMB[:1], offline_episodes=1),
     # README numbers: every task, a handful of episodes.
-    "quick": BenchProfile("quick", tasks_per_family=None, episodes=3, max_steps=150, routers=_EMB + (("prompt", ()),),
+    "quick": BenchProfile("quick", tasks_per_family=None, episodes=3, max_steps=150, routers=_EMB + _LM,
                           offline_episodes=2),
     # The paper-sized run: >= 50 episodes per task and method.
     "full": BenchProfile("full", tasks_per_family=None, episodes=50, max_steps=300,
-                         routers=_EMB + (("prompt", ()),), offline_episodes=5),
+                         routers=_EMB + _LM, offline_episodes=5),
 }
 
 
