@@ -6,7 +6,8 @@ import collections
 
 import pytest
 
-from moira.benchmarks.tasksets import LIBERO_PERTURBED_SUITES, catalog, load_task_set
+from moira.tasks import catalog, load_task_set
+from moira.tasks.libero import LIBERO_PERTURBED_SUITES
 
 pytestmark = pytest.mark.integration
 

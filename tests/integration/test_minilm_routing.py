@@ -6,7 +6,7 @@ import pytest
 from typer.testing import CliRunner
 
 from moira.benchmarks.routing_eval import evaluate_routing
-from moira.benchmarks.tasksets import default_task_set, load_task_set
+from moira.tasks import default_task_set, load_task_set
 from moira.cli.main import app
 from moira.experts import load_pool
 from moira.routers import make_router

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from moira.serving import make_regime, regime_names
-from moira.serving.synthetic import AdapterSpec, peft_reference, write_random_adapters
+from moira.testing.serving import AdapterSpec, peft_reference, write_random_adapters
 
 pytestmark = pytest.mark.integration
 

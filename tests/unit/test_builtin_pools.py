@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from moira.benchmarks import tasksets as ts
-from moira.benchmarks.tasksets import catalog, gr1_rows, libero_language_from_stem
+from moira.tasks import catalog
+from moira.tasks.gr1 import gr1_rows
+from moira.tasks.libero import _libero_perturbed, libero_language_from_stem
 from moira.experts import load_pool
 
 LIBERO_POOLS = {
@@ -47,7 +48,7 @@ def test_abstract_descriptions_name_no_objects(name: str):
 def test_libero_pools_cover_their_suites(name: str, suites: list[str]):
     pool = load_pool(name)
     assert pool.ids == suites
-    rephrased = ts._libero_perturbed()
+    rephrased = _libero_perturbed()
     for e in pool:
         assert len(e.tasks) == 10 and not e.held_out_tasks
         # examples are the Task.language strings of the expert's own tasks

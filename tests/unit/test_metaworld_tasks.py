@@ -4,8 +4,8 @@ import importlib.util
 
 import pytest
 
-from moira.benchmarks import metaworld_tasks as mt
-from moira.benchmarks.tasksets import catalog
+from moira.tasks import metaworld as mt
+from moira.tasks import catalog
 
 
 def test_catalogue_is_registered_and_complete():

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from moira.benchmarks.metaworld_offline import open_loop_mse
-from moira.benchmarks.metaworld_tasks import families, held_out_tasks, task_by_id
+from moira.tasks.metaworld import families, held_out_tasks, task_by_id
 from moira.data.lerobot import Episode, read_lerobot, write_lerobot_v3
 from moira.encoders import HashingEncoder
 from moira.errors import ConfigError

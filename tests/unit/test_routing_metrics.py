@@ -1,7 +1,7 @@
 import pytest
 
 from moira.benchmarks.routing_eval import evaluate_routing, metrics, plot_confusion
-from moira.benchmarks.tasksets import TaskItem
+from moira.tasks import TaskItem
 from moira.encoders import HashingEncoder
 from moira.errors import InputError
 from moira.routers import make_router

@@ -9,7 +9,7 @@ import typer
 from typer.testing import CliRunner
 
 from moira.errors import InputError
-from moira.serving.bench import (
+from moira.benchmarks.serving_bench import (
     REGIMES,
     TARGETS,
     ServingBenchConfig,

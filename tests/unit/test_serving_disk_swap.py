@@ -9,7 +9,7 @@ import torch
 
 from moira.errors import InputError
 from moira.serving import make_regime
-from moira.serving.synthetic import AdapterSpec, TinyMLP, peft_reference, write_random_adapters
+from moira.testing.serving import AdapterSpec, TinyMLP, peft_reference, write_random_adapters
 
 ATOL = 1e-5
 

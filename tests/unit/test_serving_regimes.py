@@ -9,7 +9,7 @@ import torch
 
 from moira.errors import InputError, UnknownNameError
 from moira.serving import ExpertHandle, RegimeStats, ServingRegime, make_regime, regime_names
-from moira.serving.synthetic import AdapterSpec, TinyMLP, peft_reference, write_random_adapters
+from moira.testing.serving import AdapterSpec, TinyMLP, peft_reference, write_random_adapters
 
 ATOL = 1e-5
 

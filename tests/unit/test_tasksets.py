@@ -9,20 +9,20 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from moira.benchmarks import tasksets as ts
-from moira.benchmarks.tasksets import (
+from moira.tasks.gr1 import gr1_rows
+from moira.tasks import (
     TaskInfo,
     TaskItem,
     catalog,
     catalog_names,
-    libero_catalog,
-    libero_language_from_stem,
     load_jsonl_tasks,
     load_lerobot_tasks,
     load_task_set,
     register_catalog,
     task_set_names,
 )
+from moira.tasks.catalog import unregister_catalog
+from moira.tasks.libero import _libero_perturbed, libero_catalog, libero_language_from_stem
 from moira.errors import InputError, TaskSetError, UnknownNameError
 from moira.experts import ExpertPool
 
@@ -119,7 +119,7 @@ def test_libero_catalog_missing_root(tmp_path: Path):
 # -- the bundled rephrasings file ----------------------------------------------------------------
 def test_every_main_libero_task_has_two_real_rephrasings():
     """Every task of spatial/object/goal/10 named in the file has >= 2 distinct rephrasings != original."""
-    rephrased = ts._libero_perturbed()
+    rephrased = _libero_perturbed()
     # The 40 task ids of the four main suites, as the file keys them (checked against the real
     # package in the integration test); here: count and quality.
     assert len(rephrased) == 40
@@ -151,14 +151,14 @@ def test_gr1_catalog_tasks_and_rephrasings():
         assert len(set(t.perturbed)) >= 2 and t.instruction not in t.perturbed, t.id
         for text in t.perturbed:
             assert sorted(text.lower().split()) != sorted(t.instruction.lower().split()), (t.id, text)
-    splits = {r["id"]: r["split"] for r in ts.gr1_rows()}
+    splits = {r["id"]: r["split"] for r in gr1_rows()}
     assert {k for k, v in splits.items() if v == "train"} == {"CanSort", "PlacematToPlate", "Pouring"}
     assert {k for k, v in splits.items() if v == "held_out"} == {"WineToCabinet", "CuttingboardToTieredBasket", "Coffee"}
 
 
 # -- registry ------------------------------------------------------------------------------------
 def test_registry_names_and_unknown():
-    assert catalog_names()[:2] == ["libero", "gr1"]
+    assert {"libero", "gr1", "metaworld"} <= set(catalog_names())
     # modules that register catalogues are imported on first lookup
     assert "metaworld" in catalog_names()
     assert task_set_names() == catalog_names()
@@ -194,8 +194,7 @@ def test_register_catalog_and_load_task_set():
         with pytest.raises(InputError, match="LIBERO catalogue only"):
             load_task_set("toy-mw", pool, language="bddl")
     finally:
-        ts._LOADERS.pop("toy-mw", None)
-        ts._CACHE.pop("toy-mw", None)
+        unregister_catalog("toy-mw")
 
 
 def test_catalogue_without_pool_tasks_names_the_fitting_one():
@@ -205,8 +204,7 @@ def test_catalogue_without_pool_tasks_names_the_fitting_one():
         with pytest.raises(TaskSetError, match=r"catalogue 'empty-cat' has no task of pool 'gr1ish'\. Use --tasks gr1"):
             load_task_set("empty-cat", pool)
     finally:
-        ts._LOADERS.pop("empty-cat", None)
-        ts._CACHE.pop("empty-cat", None)
+        unregister_catalog("empty-cat")
 
 
 def test_unknown_task_set_name():

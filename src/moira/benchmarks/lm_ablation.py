@@ -29,7 +29,7 @@ def run_ablation(pool_name: str, configs: list[str], descriptions: list[str], ta
                  variants: list[str], model: str | None = None, endpoint: str | None = None) -> list[dict[str, Any]]:
     """One row per (config, description kind, variant): macro-F1, accuracy, n, latency p50."""
     from moira.benchmarks.routing_eval import evaluate_routing
-    from moira.benchmarks.tasksets import default_task_set, load_task_set
+    from moira.tasks import default_task_set, load_task_set
     from moira.errors import UnknownNameError
     from moira.experts import load_pool
     from moira.routers import make_router

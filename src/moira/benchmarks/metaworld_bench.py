@@ -31,7 +31,7 @@ import numpy as np
 
 from moira.provenance import git_revision
 from moira.benchmarks.metaworld_eval import BACKBONE, EpisodeJob, PoolRunner, RolloutCache
-from moira.benchmarks.metaworld_tasks import families, held_out_tasks, task_by_id
+from moira.tasks.metaworld import families, held_out_tasks, task_by_id
 from moira.benchmarks.stats import fisher_exact_p, wilson_interval
 from moira.errors import InputError, UnknownNameError
 from moira.experts import ExpertPool, load_pool

@@ -33,7 +33,7 @@ def run_demo(console: Any = None, pool: str = "metaworld", max_steps: int = 200,
 
     from moira.benchmarks.metaworld_bench import specialists_pool
     from moira.benchmarks.metaworld_eval import EpisodeJob, PoolRunner, run_episodes
-    from moira.benchmarks.metaworld_tasks import task_by_id
+    from moira.tasks.metaworld import task_by_id
     from moira.experts import load_pool
     from moira.routers.base import make_router
 

@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from moira.benchmarks.tasksets import TaskItem
+from moira.tasks import TaskItem
 from moira.errors import InputError
 from moira.routers.base import Router
 from moira.types import RouteDecision

@@ -19,7 +19,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from moira.provenance import git_revision
 from moira.benchmarks.routing_eval import evaluate_routing
-from moira.benchmarks.tasksets import default_task_set, load_task_set
+from moira.tasks import default_task_set, load_task_set
 from moira.experts import load_pool
 
 

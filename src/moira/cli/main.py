@@ -137,7 +137,7 @@ def eval_routing(
 ) -> None:
     """Route a task set and report macro-F1, accuracy, per-expert scores, confusion and latency."""
     from moira.benchmarks.routing_eval import evaluate_routing, plot_confusion
-    from moira.benchmarks.tasksets import default_task_set, load_task_set
+    from moira.tasks import default_task_set, load_task_set
 
     p, r, cfg = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
     name = tasks or default_task_set(p)

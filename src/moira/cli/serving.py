@@ -37,7 +37,7 @@ def serving(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from moira.errors import InputError
-    from moira.serving.bench import check_targets, config_for, dumps, markdown_table, plot_memory_vs_switch, run_serving_bench
+    from moira.benchmarks.serving_bench import check_targets, config_for, dumps, markdown_table, plot_memory_vs_switch, run_serving_bench
 
     quiet_libraries()
     k_values = None

@@ -241,16 +241,6 @@ class LeRobotData:
         return int(len(np.unique(self.frames["episode_index"])))
 
 
-def _read_tasks_v3(path: Path) -> dict[int, str]:
-    table = pq.read_table(path)
-    names = table.column_names
-    idx = table.column("task_index").to_pylist()
-    for key in ("task", "__index_level_0__"):
-        if key in names:
-            return dict(zip(idx, table.column(key).to_pylist(), strict=True))
-    raise ConfigError(f"{path}: no task string column (expected the index or a 'task' column; got {names})")
-
-
 def read_lerobot(root: str | Path, state_key: str = STATE_KEY, action_key: str = ACTION_KEY) -> LeRobotData:
     """Read a LeRobot dataset of either version (v3.0 or v2.1).
 
@@ -265,18 +255,13 @@ def read_lerobot(root: str | Path, state_key: str = STATE_KEY, action_key: str =
         raise ConfigError(f"{root}: not a LeRobot dataset (no meta/info.json)")
     info = json.loads(info_path.read_text())
     version = str(info.get("codebase_version", ""))
+    from moira.tasks.files import read_lerobot_tasks
+
+    tasks = dict(read_lerobot_tasks(root))
     if (root / "meta" / "tasks.parquet").is_file():
-        tasks = _read_tasks_v3(root / "meta" / "tasks.parquet")
         files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
-    elif (root / "meta" / "tasks.jsonl").is_file():
-        tasks = {}
-        for line in (root / "meta" / "tasks.jsonl").read_text().splitlines():
-            if line.strip():
-                row = json.loads(line)
-                tasks[int(row["task_index"])] = str(row["task"])
-        files = sorted((root / "data").glob("chunk-*/episode_*.parquet"))
     else:
-        raise ConfigError(f"{root}: no meta/tasks.parquet (v3.0) or meta/tasks.jsonl (v2.1)")
+        files = sorted((root / "data").glob("chunk-*/episode_*.parquet"))
     if not files:
         raise ConfigError(f"{root}: no data parquet files under data/")
     tables = [pq.read_table(f) for f in files]

@@ -105,7 +105,7 @@ def record_metaworld(config: RecordConfig, progress: bool = True) -> tuple[Path,
     Returns:
         (dataset folder, per-task statistics).
     """
-    from moira.benchmarks.metaworld_tasks import task_by_id
+    from moira.tasks.metaworld import task_by_id
 
     catalogue = task_by_id()
     tasks = list(config.tasks) or list(catalogue)

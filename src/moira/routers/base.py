@@ -10,6 +10,7 @@ import numpy as np
 
 from moira.errors import InputError, UnknownNameError
 from moira.experts import ExpertPool
+from moira.registry import Registry
 from moira.types import RouteDecision
 
 
@@ -32,16 +33,17 @@ class Router(Protocol):
         ...
 
 
-_REGISTRY: dict[str, Callable[..., Router]] = {}
+#: Router name → router class. Built-in routers register themselves when their module is imported.
+ROUTERS: Registry[Callable[..., Router]] = Registry(
+    "router", builtin=("moira.routers.embedding", "moira.routers.prompt", "moira.routers.cascade")
+)
 
 
 def register_router(name: str) -> Callable[[type], type]:
     """Class decorator: make a router constructible by ``make_router(name, pool, **config)``."""
 
     def deco(cls: type) -> type:
-        if name in _REGISTRY:
-            raise ValueError(f"router {name!r} is registered twice")
-        _REGISTRY[name] = cls
+        ROUTERS.register(name, cls)
         cls.registry_name = name
         return cls
 
@@ -49,8 +51,7 @@ def register_router(name: str) -> Callable[[type], type]:
 
 
 def router_names() -> list[str]:
-    _import_builtin_routers()
-    return sorted(_REGISTRY)
+    return sorted(ROUTERS.names())
 
 
 def make_router(name: str | None, pool: ExpertPool, **config: Any) -> Router:
@@ -59,21 +60,12 @@ def make_router(name: str | None, pool: ExpertPool, **config: Any) -> Router:
     ``name=None`` builds the pool's recommended router (``routing`` in its manifest). When ``name``
     is that router, the manifest's descriptions and options are its defaults; ``config`` overrides.
     """
-    _import_builtin_routers()
     defaults = pool.manifest.routing
     name = defaults.router if name is None else name
-    if name not in _REGISTRY:
-        raise UnknownNameError("router", name, _REGISTRY)
+    cls = ROUTERS[name]
     if name == defaults.router:
         config = {"descriptions": defaults.descriptions, **defaults.options, **config}
-    return _REGISTRY[name](pool, **config)
-
-
-def _import_builtin_routers() -> None:
-    # Importing the modules runs their @register_router lines.
-    import moira.routers.cascade  # noqa: F401
-    import moira.routers.embedding  # noqa: F401
-    import moira.routers.prompt  # noqa: F401
+    return cls(pool, **config)
 
 
 def check_instruction(instruction: object) -> str:

@@ -16,7 +16,7 @@ import string
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from moira.errors import UnknownNameError
+from moira.registry import Registry
 
 __all__ = ["PromptTemplate", "get_template", "template_names", "register_template", "make_labels"]
 
@@ -51,28 +51,24 @@ class PromptTemplate:
     labels: str = "letters"
 
 
-_TEMPLATES: dict[str, PromptTemplate] = {}
+#: Template name → template.
+TEMPLATES: Registry[PromptTemplate] = Registry("prompt template")
 
 
 def register_template(t: PromptTemplate) -> PromptTemplate:
     """Make ``t`` addressable by ``t.name``."""
-    if t.name in _TEMPLATES:
-        raise ValueError(f"prompt template {t.name!r} is registered twice")
-    _TEMPLATES[t.name] = t
-    return t
+    return TEMPLATES.register(t.name, t)
 
 
 def template_names() -> list[str]:
-    return sorted(_TEMPLATES)
+    return sorted(TEMPLATES.names())
 
 
 def get_template(name: str | PromptTemplate) -> PromptTemplate:
     """A registered template by name (a ``PromptTemplate`` passes through)."""
     if isinstance(name, PromptTemplate):
         return name
-    if name not in _TEMPLATES:
-        raise UnknownNameError("prompt template", name, _TEMPLATES)
-    return _TEMPLATES[name]
+    return TEMPLATES[name]
 
 
 register_template(PromptTemplate(name="default"))

@@ -32,7 +32,6 @@ the manifest are verified).
 
 from __future__ import annotations
 
-import importlib
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -45,6 +44,7 @@ import torch
 from torch import nn
 
 from moira.errors import AdapterError, InputError, UnknownNameError
+from moira.registry import Registry
 from moira.serving.adapters import AdapterLayout, inspect_adapter, module_bytes
 
 Inputs = torch.Tensor | Mapping[str, Any]
@@ -166,30 +166,26 @@ class TensorPolicy:
 
 
 # -- registry ------------------------------------------------------------------------------------
-_REGISTRY: dict[str, type[RegimeBase]] = {}
-_BUILTIN_MODULES = ("moira.serving.resident", "moira.serving.disk_swap", "moira.serving.multi_lora")
+#: Regime name → regime class. Built-in regimes register themselves when their module is imported.
+REGIMES: Registry[type[RegimeBase]] = Registry(
+    "serving regime", builtin=("moira.serving.resident", "moira.serving.disk_swap", "moira.serving.multi_lora")
+)
 
 
 def register_regime(name: str) -> Callable[[type[RegimeBase]], type[RegimeBase]]:
     """Class decorator: make a regime constructible by ``make_regime(name, ...)``."""
 
     def deco(cls: type[RegimeBase]) -> type[RegimeBase]:
+        REGIMES.register(name, cls)
         cls.name = name
-        _REGISTRY[name] = cls
         return cls
 
     return deco
 
 
-def _load_builtin() -> None:
-    for mod in _BUILTIN_MODULES:
-        importlib.import_module(mod)
-
-
 def regime_names() -> list[str]:
     """Names of the registered regimes."""
-    _load_builtin()
-    return sorted(_REGISTRY)
+    return sorted(REGIMES.names())
 
 
 def make_regime(
@@ -216,11 +212,8 @@ def make_regime(
         UnknownNameError: for an unknown regime name (with "did you mean").
         AdapterError: when any adapter is refused.
     """
-    _load_builtin()
     key = name.strip().lower().replace("_", "-")
-    if key not in _REGISTRY:
-        raise UnknownNameError("serving regime", name, _REGISTRY)
-    return _REGISTRY[key](backbone, adapters, device=device, checksums=checksums, **opts)
+    return REGIMES[key](backbone, adapters, device=device, checksums=checksums, **opts)
 
 
 def regime_from_pool(

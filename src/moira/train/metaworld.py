@@ -111,7 +111,7 @@ def sha256_file(path: str | Path) -> str:
 
 def demos_by_task(dataset: str | Path) -> dict[str, list[Episode]]:
     """A recorded dataset's episodes grouped by Meta-World env name."""
-    from moira.benchmarks.metaworld_tasks import metaworld_tasks
+    from moira.tasks.metaworld import metaworld_tasks
 
     data = read_lerobot(dataset)
     env_of = {t.instruction: t.id for t in metaworld_tasks()}
@@ -218,7 +218,7 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from moira.benchmarks.metaworld_tasks import families, held_out_tasks, task_by_id
+    from moira.tasks.metaworld import families, held_out_tasks, task_by_id
 
     # One intra-op thread: the batches are small, and on a shared machine extra threads only spin.
     torch.set_num_threads(1)

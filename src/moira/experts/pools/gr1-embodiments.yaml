@@ -1,5 +1,5 @@
 # Built-in pool gr1-embodiments (the paper's GR1 setting). Task lists generated from
-# src/moira/benchmarks/data/gr1_tasks.yaml plus hand-written descriptions.
+# src/moira/tasks/data/gr1_tasks.yaml plus hand-written descriptions.
 # tasks = the paper's training task of each embodiment; held_out_tasks = the paper's held-out tasks
 # (also listed in meta.paper_held_out) and every other GR1 task of that embodiment (no adapter was
 # trained on them). examples = the training tasks' best-known instructions (see gr1_tasks.yaml for

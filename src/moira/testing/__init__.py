@@ -1,5 +1,8 @@
 """Test doubles shipped with the library, so users' and our tests run without real models.
 
+Every double lives here: ``tiny_pool()`` and ``hashing_encoder()`` below, the tiny MLP backbone
+and genuine random PEFT adapters in ``moira.testing.serving``.
+
 ``tiny_pool()`` is a three-expert pool with examples; ``HashingEncoder`` (in ``moira.encoders``)
 is a dependency-free text encoder to pass to the embedding router.
 """

@@ -40,7 +40,7 @@ from moira.provenance import git_revision
 from moira.errors import InputError
 from moira.serving.adapters import empty_buffer, module_bytes, read_into
 from moira.serving.base import make_regime
-from moira.serving.synthetic import AdapterSpec, write_random_adapters
+from moira.testing.serving import AdapterSpec, write_random_adapters
 
 BACKBONES = ("metaworld-mlp", "smollm2-135m")
 REGIMES = ("resident", "disk-swap", "multi-lora")
@@ -129,7 +129,7 @@ def _mlp_backbone(cfg: ServingBenchConfig) -> _Backbone:
         inputs = {"state": torch.randn(cfg.mlp_batch, mc.state_dim, generator=g),
                   "text": torch.randn(cfg.mlp_batch, mc.text_dim, generator=g)}  # fmt: skip
     except ImportError:  # the Meta-World policy is optional; a generic MLP of its size stands in
-        from moira.serving.synthetic import TinyMLP
+        from moira.testing.serving import TinyMLP
 
         net = TinyMLP(d_in=423, hidden=256, d_out=16, depth=3, seed=cfg.seed)
         targets = ("layers.0", "layers.1", "layers.2", "head")

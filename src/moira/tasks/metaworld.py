@@ -6,11 +6,11 @@ family has at least one held-out task that no adapter is trained on.
 
 Usage::
 
-    from moira.benchmarks.metaworld_tasks import metaworld_tasks, families
+    from moira.tasks.metaworld import metaworld_tasks, families
     tasks = metaworld_tasks()          # list[TaskInfo], suite = family
     fam = families()                   # {"articulate": [...task ids...], ...}
 
-Importing the module registers the catalogue ``metaworld`` with ``moira.benchmarks.tasksets``.
+Importing the module registers the catalogue ``metaworld`` (``moira.tasks.catalog``).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from importlib import resources
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from moira.benchmarks.tasksets import TaskInfo, register_catalog
+from moira.tasks.catalog import DATA, TaskInfo, register_catalog
 from moira.errors import TaskSetError
 from moira.types import NonBlankStr
 
@@ -50,7 +50,7 @@ class _Catalogue(BaseModel):
 
 @lru_cache(maxsize=1)
 def _load() -> _Catalogue:
-    path = resources.files("moira.benchmarks") / "data" / _FILE
+    path = DATA / _FILE
     try:
         data = _Catalogue.model_validate(yaml.safe_load(path.read_text(encoding="utf-8")))
     except ValidationError as err:
