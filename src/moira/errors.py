@@ -3,6 +3,7 @@ exits non-zero, without a traceback.
 
     MoiraError
     ├── InputError              a bad instruction, argument or option value
+    │   └── AbstentionError     no expert fits the instruction and there is no fallback to take it
     ├── ConfigError             a file the user gave (or we ship) does not validate
     │   ├── PoolError           an expert-pool manifest
     │   └── TaskSetError        a task set (JSON Lines, LeRobot ``meta/tasks.*``)
@@ -25,6 +26,10 @@ class MoiraError(Exception):
 
 class InputError(MoiraError, ValueError):
     """A bad instruction, argument or option value."""
+
+
+class AbstentionError(InputError):
+    """The router abstained (no expert fits the instruction) and no fallback expert takes it."""
 
 
 class ConfigError(MoiraError, ValueError):

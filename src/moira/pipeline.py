@@ -1,11 +1,12 @@
-"""``Moira``: a router, a pool and a way to run experts, behind one episodic API.
+"""``Moira``: one robot's episodic API, the one-episode case of the episode engine.
 
 Routing happens once per episode (``start``) and again whenever the instruction in the observation
-changes; every action chunk in between comes from the chosen expert's policy.
+changes; every action chunk in between comes from the chosen expert. All of it is
+``moira.engine.Engine`` with a single live episode: there is no second implementation.
 
 Usage::
 
-    moira = Moira(router, policy_for)          # policy_for: expert id -> Policy
+    moira = Moira(router, backend_for_pool(pool))   # or Moira(router, {"open": policy, ...})
     decision = moira.start("open the drawer")
     while not done:
         out = moira.infer(obs)                 # {"actions": (H, A), "expert": ..., "timing": {...}}
@@ -13,72 +14,55 @@ Usage::
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
+from collections.abc import Mapping
 from typing import Any
 
+from moira.engine import Engine, ExpertBackend, PolicyBackend
 from moira.errors import InputError
 from moira.policies.base import Policy
-from moira.routers.base import Router, check_instruction
+from moira.routers.base import Router
 from moira.types import OBS_PROMPT, RouteDecision
+
+_EPISODE = "episode"
 
 
 class Moira:
-    """Instruction → router → expert → actions.
+    """Instruction → router → expert → actions, for one robot.
 
     Args:
         router: any router over the pool.
-        policy_for: expert id → that expert's ``Policy`` (typically ``regime.activate`` wrapped in
-            a policy; cheap for multi-LoRA, a file read for disk swap).
+        experts: an ``ExpertBackend`` (e.g. ``backend_for_pool(pool)``), or expert id → ``Policy``.
+        **engine_opts: ``Engine`` options (``replan_every``, ``fallback``).
     """
 
-    def __init__(self, router: Router, policy_for: Callable[[str], Policy]):
+    def __init__(self, router: Router, experts: ExpertBackend | Mapping[str, Policy], **engine_opts: Any):
+        backend = PolicyBackend(experts) if isinstance(experts, Mapping) else experts
+        self.engine = Engine(router, backend, **engine_opts)
         self.router = router
         self.pool = router.pool
-        self.policy_for = policy_for
-        self.decision: RouteDecision | None = None
-        self.policy: Policy | None = None
-        self.switch_ms: float = 0.0
+
+    @property
+    def decision(self) -> RouteDecision | None:
+        return self.engine.decision(_EPISODE) if _EPISODE in self.engine.live else None
 
     @property
     def instruction(self) -> str | None:
-        return self.decision.instruction if self.decision else None
+        d = self.decision
+        return d.instruction if d else None
 
     def start(self, instruction: str, expert_id: str | None = None) -> RouteDecision:
         """Begin an episode: route ``instruction`` (or use ``expert_id``, e.g. an oracle) and activate."""
-        text = check_instruction(instruction)
-        if expert_id is not None:
-            self.pool[expert_id]  # refuses an unknown id with "did you mean"
-            d = RouteDecision(
-                expert_id=expert_id, scores={expert_id: 1.0}, probabilities={expert_id: 1.0}, confidence=1.0,
-                abstained=False, latency_ms=0.0, router="fixed", instruction=text, predicted_id=expert_id,
-            )
-        else:
-            d = self.router.route(text)
-        t0 = time.perf_counter()
-        self.policy = self.policy_for(d.expert_id)
-        self.switch_ms = (time.perf_counter() - t0) * 1e3
-        self.policy.reset()
-        self.decision = d
-        return d
+        return self.engine.start(instruction, episode_id=_EPISODE, expert_id=expert_id)
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         """Actions for ``obs``; reroutes first if ``obs["prompt"]`` differs from the episode's instruction."""
-        prompt = obs.get(OBS_PROMPT)
-        if prompt is not None and (self.decision is None or check_instruction(prompt) != self.decision.instruction):
-            self.start(prompt)
-        if self.policy is None or self.decision is None:
+        if _EPISODE not in self.engine.live and obs.get(OBS_PROMPT) is None:
             raise InputError("no episode started: call start(instruction) or send a 'prompt' in the observation")
-        t0 = time.perf_counter()
-        out = dict(self.policy.infer(obs))
-        out["expert"] = self.decision.expert_id
-        out["timing"] = {"infer_ms": (time.perf_counter() - t0) * 1e3, "route_ms": self.decision.latency_ms,
-                         "switch_ms": self.switch_ms}
-        return out
+        r = self.engine.infer({_EPISODE: obs})[_EPISODE]
+        return {"actions": r.chunk, "expert": r.expert,
+                "timing": {k: r.timing[k] for k in ("infer_ms", "route_ms", "switch_ms")}}
 
     def reset(self) -> None:
         """End the episode; the next ``start`` or prompt routes again."""
-        if self.policy is not None:
-            self.policy.reset()
-        self.decision = None
-        self.policy = None
+        if _EPISODE in self.engine.live:
+            self.engine.end(_EPISODE)

@@ -26,7 +26,7 @@ def moira():
     pool = tiny_pool()
     policies = {eid: ConstPolicy(float(i)) for i, eid in enumerate(pool.ids)}
     router = make_router("embedding", pool, encoder=HashingEncoder(512), descriptions="examples", cache=False)
-    m = Moira(router, policies.__getitem__)
+    m = Moira(router, policies)
     m.policies = policies
     return m
 

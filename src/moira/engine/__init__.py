@@ -1,0 +1,27 @@
+"""The episode engine: one path from instructions and observations to actions, for one robot or a fleet.
+
+See ``moira.engine.episodes`` (the engine) and ``moira.engine.backends`` (what runs the experts).
+"""
+
+from moira.engine.backends import (
+    BACKBONE_EXPERT,
+    ExpertBackend,
+    PolicyBackend,
+    RegimeBackend,
+    backend_for_pool,
+    check_state,
+)
+from moira.engine.episodes import Engine, EpisodeRecord, StepResult, fixed_decision
+
+__all__ = [
+    "BACKBONE_EXPERT",
+    "Engine",
+    "EpisodeRecord",
+    "ExpertBackend",
+    "PolicyBackend",
+    "RegimeBackend",
+    "StepResult",
+    "backend_for_pool",
+    "check_state",
+    "fixed_decision",
+]
