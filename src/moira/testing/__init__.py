@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from moira.encoders import HashingEncoder
 from moira.experts import ExpertPool
 
@@ -53,3 +55,64 @@ def tiny_pool(**overrides: Any) -> ExpertPool:
 
 def hashing_encoder(dim: int = 256) -> HashingEncoder:
     return HashingEncoder(dim)
+
+
+class EchoBackend:
+    """An ``ExpertBackend`` double whose actions say who computed them, and from what.
+
+    Expert ``k`` (its position in ``expert_ids``) answers an observation with state ``s`` with the
+    chunk ``k + s[0] + 0.01 * h`` at step ``h`` of the chunk, so a test can tell from any action
+    which expert produced it and for which observation. Every ``infer_batch`` call is recorded.
+
+    Args:
+        expert_ids: the experts served.
+        horizon: H.
+        action_dim: A.
+        state_dim: the length of ``observation/state``.
+    """
+
+    def __init__(self, expert_ids: list[str], horizon: int = 4, action_dim: int = 2, state_dim: int = 3):
+        self._ids = list(expert_ids)
+        self.horizon, self.action_dim, self.state_dim = horizon, action_dim, state_dim
+        # (expert ids of the batch) per infer_batch call, and expert ids passed to prepare / reset.
+        self.batches: list[list[str]] = []
+        self.prepared: list[str] = []
+        self.resets: list[str] = []
+
+    @property
+    def expert_ids(self) -> list[str]:
+        return list(self._ids)
+
+    def expected(self, expert_id: str, obs: dict[str, Any]) -> np.ndarray:
+        """The (H, A) chunk ``expert_id`` gives for ``obs``."""
+        s = float(np.asarray(obs["observation/state"], dtype=np.float32)[0])
+        steps = np.arange(self.horizon, dtype=np.float32)[:, None] * 0.01
+        return np.broadcast_to(self._ids.index(expert_id) + s + steps, (self.horizon, self.action_dim)).astype(np.float32)
+
+    def prepare(self, expert_id: str) -> None:
+        if expert_id not in self._ids:
+            raise KeyError(expert_id)
+        self.prepared.append(expert_id)
+
+    def infer_batch(self, observations: Any, expert_ids: Any) -> np.ndarray:
+        self.batches.append(list(expert_ids))
+        return np.stack([self.expected(e, o) for o, e in zip(observations, expert_ids, strict=True)])
+
+    def reset(self, expert_id: str) -> None:
+        self.resets.append(expert_id)
+
+    def check_observation(self, obs: Any) -> None:
+        from moira.engine.backends import check_state
+
+        check_state(obs, "observation/state", self.state_dim)
+
+    def observation_spec(self) -> dict[str, Any]:
+        return {"observation/state": {"shape": [self.state_dim], "dtype": "float32"}, "prompt": {"shape": [], "dtype": "str"}}
+
+
+def fake_observation(state: float = 0.0, prompt: str | None = None, state_dim: int = 3) -> dict[str, Any]:
+    """An observation dict for ``EchoBackend`` (``observation/state`` filled with ``state``)."""
+    obs: dict[str, Any] = {"observation/state": np.full(state_dim, state, dtype=np.float32)}
+    if prompt is not None:
+        obs["prompt"] = prompt
+    return obs
