@@ -14,8 +14,9 @@ from safetensors.torch import save_file
 
 from moira.errors import AdapterError
 from moira.experts import ExpertPool
+from moira.provenance import sha256_file
 from moira.serving import make_regime, regime_from_pool, regime_names
-from moira.serving.adapters import inspect_adapter, sha256_file
+from moira.serving.adapters import inspect_adapter
 from moira.testing.serving import AdapterSpec, TinyMLP, peft_reference, write_random_adapters
 
 ATOL = 1e-5

@@ -104,9 +104,9 @@ def load_backbone(path: str | Path, config: MetaWorldMLPConfig | dict, sha256: s
     if not path.is_file():
         raise AdapterError(f"backbone weights {path} do not exist; rebuild them with `moira train metaworld`")
     if sha256 is not None:
-        import hashlib
+        from moira.provenance import sha256_file
 
-        got = hashlib.sha256(path.read_bytes()).hexdigest()
+        got = sha256_file(path)
         if got != sha256:
             raise AdapterError(f"backbone weights {path}: sha256 {got[:12]}… does not match the manifest's {sha256[:12]}…")
     cfg = config if isinstance(config, MetaWorldMLPConfig) else MetaWorldMLPConfig(**config)

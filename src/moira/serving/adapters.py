@@ -21,7 +21,6 @@ header, then the raw tensor bytes) so that a swap is one ``readinto`` of the who
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -36,6 +35,7 @@ import torch
 from torch import nn
 
 from moira.errors import AdapterError
+from moira.provenance import sha256_file
 
 CONFIG_NAME = "adapter_config.json"
 WEIGHTS_NAME = "adapter_model.safetensors"
@@ -143,15 +143,6 @@ class LoraTensors:
 
 
 # -- files ---------------------------------------------------------------------------------------
-def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    """Hex sha256 of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
 def adapter_files(folder: str | Path) -> tuple[Path, Path]:
     """(config, weights) of an adapter folder; refuses missing files and pickle-only folders."""
     folder = Path(folder)

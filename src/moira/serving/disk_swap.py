@@ -26,7 +26,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from moira.errors import AdapterError, InputError
-from moira.serving.adapters import AdapterLayout, TensorEntry, module_bytes, read_packed, sha256_file, tensor_view
+from moira.provenance import sha256_file
+from moira.serving.adapters import AdapterLayout, TensorEntry, module_bytes, read_packed, tensor_view
 from moira.serving.base import Inputs, Outputs, RegimeBase, call_backbone, register_regime
 from moira.serving.multi_lora import set_submodule
 

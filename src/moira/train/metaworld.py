@@ -17,7 +17,6 @@ Everything is seeded: the same dataset and config give the same files (on the sa
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import shutil
 from collections.abc import Sequence
@@ -33,6 +32,7 @@ from torch import nn
 from moira.data.lerobot import Episode, read_lerobot
 from moira.errors import ConfigError, InputError
 from moira.policies.metaworld_mlp import LORA_TARGETS, MetaWorldMLP, MetaWorldMLPConfig, TextCache, save_backbone
+from moira.provenance import sha256_file
 
 GENERALIST_ID = "mw_generalist"
 
@@ -102,11 +102,6 @@ class TrainConfig:
         for k in ("backbone_demos_per_task", "backbone_steps", "adapter_steps", "lora_rank", "lora_alpha", "batch_size"):
             if getattr(self, k) < 1:
                 raise InputError(f"TrainConfig.{k} must be >= 1, got {getattr(self, k)}")
-
-
-def sha256_file(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def demos_by_task(dataset: str | Path) -> dict[str, list[Episode]]:
