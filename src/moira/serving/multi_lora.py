@@ -22,7 +22,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from moira.serving.adapters import AdapterLayout, read_packed, tensor_view
@@ -39,31 +41,36 @@ from moira.serving.base import (
 class Groups:
     """A mixed batch's rows grouped by adapter, padded to equal group size (computed once per batch).
 
+    The index arithmetic runs in numpy: a batch's grouping is a dozen tiny array operations, and
+    numpy's per-call cost is a fraction of torch's (it showed on a ~1 ms MLP forward).
+
     Args:
         rows: adapter slot of every sample, in batch order.
         device: where the index tensors go.
     """
 
-    __slots__ = ("gather", "inverse", "n_groups", "size", "slots")
+    __slots__ = ("gather", "identity", "inverse", "n_groups", "size", "slots")
 
     def __init__(self, rows: Sequence[int], device: torch.device):
-        r = torch.tensor(rows, dtype=torch.long)
-        order = torch.argsort(r, stable=True)  # batch rows sorted by slot
-        slots, counts = torch.unique_consecutive(r[order], return_counts=True)
-        self.n_groups, self.size = int(slots.numel()), int(counts.max())
-        starts = torch.cumsum(counts, 0) - counts
-        group = torch.repeat_interleave(torch.arange(self.n_groups), counts)  # group of each sorted row
-        padded = group * self.size + (torch.arange(r.numel()) - starts[group])  # its padded position
+        r = np.asarray(rows, dtype=np.int64)
+        n = r.size
+        order = np.argsort(r, kind="stable")  # batch rows sorted by slot
+        slots, starts, counts = np.unique(r[order], return_index=True, return_counts=True)
+        self.n_groups, self.size = int(slots.size), int(counts.max())
+        group = np.repeat(np.arange(self.n_groups), counts)  # group of each sorted row
+        padded = group * self.size + (np.arange(n) - starts[group])  # its padded position
         # Padding repeats the group's first member; those positions are never read back.
-        gather = order[starts].repeat_interleave(self.size)
+        gather = np.repeat(order[starts], self.size)
         gather[padded] = order
-        inverse = torch.empty_like(order)
+        inverse = np.empty_like(order)
         inverse[order] = padded
+        # True when the batch is already in padded group order (sorted, equal groups): no gathers.
+        self.identity = bool(gather.size == n and np.array_equal(gather, np.arange(n)))
         # (U*G,) batch row of every padded group position; (B,) padded position of every batch row.
-        self.gather = gather.to(device, non_blocking=True)
-        self.inverse = inverse.to(device, non_blocking=True)
+        self.gather = torch.from_numpy(gather).to(device, non_blocking=True)
+        self.inverse = torch.from_numpy(inverse).to(device, non_blocking=True)
         # (U,) adapter slot of every group.
-        self.slots = slots.to(device, non_blocking=True)
+        self.slots = torch.from_numpy(slots).to(device, non_blocking=True)
 
 
 class Selector:
@@ -91,6 +98,9 @@ class MultiLoraLinear(nn.Module):
     def __init__(self, base: nn.Linear, selector: Selector, n: int, rank: int):
         super().__init__()
         self.base = base
+        # The same layer's parameter dict as a plain attribute: ``self.base.weight`` goes through
+        # two ``nn.Module.__getattr__`` calls, microseconds that add up over 120 layers per step.
+        object.__setattr__(self, "_base_params", base._parameters)
         self.selector = selector
         w = base.weight
         # A stored transposed, (N, in, r), and B as (N, r, out) with the adapter's scaling folded in:
@@ -100,6 +110,11 @@ class MultiLoraLinear(nn.Module):
         # Per slot: the real rank at this layer (0: the adapter does not target it) and its scaling.
         self.ranks: list[int] = [0] * n
         self.scales: list[float] = [0.0] * n
+        # Per slot, the (in, r) and (out-side) views of its real rank, or None (rank 0), made once:
+        # slicing them in every forward cost more than the LoRA product itself on short inputs.
+        # Rebuilt whenever the stacked buffers are replaced (grow, or a move with ``.to()``).
+        self._views: list[tuple[torch.Tensor, torch.Tensor] | None] = []
+        self._views_of: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def set_slot(self, i: int, a: torch.Tensor, b: torch.Tensor, scaling: float) -> None:
         """Copy one adapter's PEFT-layout factors (a: (r, in), b: (out, r)) into slot ``i``."""
@@ -109,6 +124,7 @@ class MultiLoraLinear(nn.Module):
         self.lora_a[i, :, :r].copy_(a.t())
         self.lora_b[i, :r, :].copy_(b.t() * scaling)
         self.ranks[i], self.scales[i] = r, float(scaling)
+        self._views_of = None
 
     def grow(self, n: int, rank: int) -> None:
         """Enlarge to ``n`` slots and padded rank ``rank`` (existing slots keep their values)."""
@@ -123,24 +139,41 @@ class MultiLoraLinear(nn.Module):
         self.ranks += [0] * (n - n0)
         self.scales += [0.0] * (n - n0)
 
+    def _slot_views(self) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
+        a, b = self._buffers["lora_a"], self._buffers["lora_b"]
+        src = self._views_of
+        if src is None or src[0] is not a or src[1] is not b:
+            self._views = [(a[i, :, :r], b[i, :r, :]) if r else None for i, r in enumerate(self.ranks)]
+            self._views_of = (a, b)
+        return self._views
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = self.base(x)
+        p = self._base_params
+        y = F.linear(x, p["weight"], p.get("bias"))
         g = self.selector.groups
         if g is not None:
             n = x.shape[0]
             xb = x.reshape(n, -1, x.shape[-1])  # (B, T, in): per-sample adapter on dim 0
             t = xb.shape[1]
-            xg = xb.index_select(0, g.gather).view(g.n_groups, g.size * t, -1)  # (U, G*T, in)
+            if not g.identity:
+                xb = xb.index_select(0, g.gather)
+            xg = xb.view(g.n_groups, g.size * t, -1)  # (U, G*T, in)
             a = self.lora_a.index_select(0, g.slots)  # (U, in, r)
             b = self.lora_b.index_select(0, g.slots)  # (U, r, out)
-            d = torch.bmm(torch.bmm(xg, a), b)  # scaling is folded into B
-            d = d.view(g.n_groups * g.size, t, -1).index_select(0, g.inverse)  # back to batch order
-            return y + d.reshape(y.shape)
+            d = torch.bmm(torch.bmm(xg, a), b).view(g.n_groups * g.size, t, -1)  # scaling is folded into B
+            if not g.identity:
+                d = d.index_select(0, g.inverse)  # back to batch order
+            return y.add_(d.view(y.shape))
         i = self.selector.index
-        if i is None or not self.ranks[i]:
+        if i is None:
             return y
-        r = self.ranks[i]
-        return y + (x @ self.lora_a[i, :, :r]) @ self.lora_b[i, :r, :]
+        ab = self._slot_views()[i]
+        if ab is None:
+            return y
+        # y += (x A) B in place, as one addmm: no temporary for the LoRA term, no separate add.
+        x2 = x.reshape(-1, x.shape[-1])
+        y.view(-1, y.shape[-1]).addmm_(x2.mm(ab[0]), ab[1])
+        return y
 
     def extra_repr(self) -> str:
         n, _, r = self.lora_a.shape
