@@ -30,7 +30,9 @@ from typing import Any
 import numpy as np
 
 from moira.provenance import git_revision
-from moira.benchmarks.metaworld_eval import BACKBONE, EpisodeJob, PoolRunner, RolloutCache
+from moira.benchmarks.metaworld_eval import ClosedLoop, EpisodeJob, predict_chunks
+from moira.benchmarks.routing_eval import metrics
+from moira.engine import BACKBONE_EXPERT, Engine, backend_for_pool
 from moira.tasks.metaworld import families, held_out_tasks, task_by_id
 from moira.benchmarks.stats import fisher_exact_p, wilson_interval
 from moira.errors import InputError, UnknownNameError
@@ -134,18 +136,20 @@ def build_items(pool: ExpertPool, profile: BenchProfile) -> list[_Item]:
 
 
 def routing_scores(decisions: dict[str, str], items: list[_Item], truth: dict[str, str], labels: list[str]) -> dict:
-    """Macro-F1 / accuracy per condition over the distinct instructions of ``items``."""
-    from sklearn.metrics import accuracy_score, f1_score
+    """Macro-F1 / accuracy per condition over the distinct instructions of ``items``.
 
+    ``decisions`` maps an instruction to the router's own pick (``predicted_id``), scored by the
+    same ``metrics`` as ``moira eval routing``.
+    """
     out = {}
     for c in CONDITIONS:
-        pairs = {(i.instruction, i.task) for i in items if i.condition == c}
+        pairs = sorted({(i.instruction, i.task) for i in items if i.condition == c})
         if not pairs:
             continue
-        y = [truth[t] for _, t in sorted(pairs)]
-        p = [decisions[s] for s, _ in sorted(pairs)]
-        out[c] = {"macro_f1": float(f1_score(y, p, labels=labels, average="macro", zero_division=0)),
-                  "accuracy": float(accuracy_score(y, p)), "n": len(pairs)}
+        y = [truth[t] for _, t in pairs]
+        p = [decisions[s] for s, _ in pairs]
+        macro, acc, _, _ = metrics(y, p, labels)
+        out[c] = {"macro_f1": macro, "accuracy": acc, "n": len(pairs)}
     return out
 
 
@@ -221,42 +225,56 @@ def run_bench(
         r = make_router(name, spool, **({"encoder": encoder} if encoder is not None and name == "embedding" else {}), **cfg)
         routers[label] = r
         decisions = r.route_batch(instructions)
-        routed[label] = {s: d.expert_id for s, d in zip(instructions, decisions, strict=True)}
+        routed[label] = {s: d.predicted_id for s, d in zip(instructions, decisions, strict=True)}
         router_latency[label] = float(np.median([d.latency_ms for d in decisions]))
         routing[label] = routing_scores(routed[label], items, truth, spool.ids)
         routing[label]["latency_ms_p50"] = router_latency[label]
     timing["routing_s"] = time.perf_counter() - t0
 
-    # -- closed loop --------------------------------------------------------------------------
+    # -- closed loop: every method through the episode engine, over one shared backend -------------
     t0 = time.perf_counter()
-    runner = PoolRunner(pool, regime=regime, encoder=encoder)
+    backend = backend_for_pool(pool, regime=regime, encoder=encoder)
     timing["load_s"] = time.perf_counter() - t0
-    methods: dict[str, Any] = {"backbone": lambda i: BACKBONE, "joint": lambda i: joint,
+    # Fixed methods start episodes with a given expert; each routed method has an engine of its own
+    # router. All engines share the backend (one regime, one backbone) and take abstentions to the
+    # joint generalist.
+    engines: dict[str, Engine] = {}
+    first = next(iter(routers.values()))
+    fixed = Engine(first, backend, replan_every=prof.replan_every, fallback=joint)
+    methods: dict[str, Any] = {"backbone": lambda i: BACKBONE_EXPERT, "joint": lambda i: joint,
                                "oracle": lambda i: truth[i.task]}
+    for m in methods:
+        engines[m] = fixed
     for name, cfg in wanted:
         label = router_label(name, cfg)
-        methods[f"moira/{label}"] = (lambda lab: (lambda i: routed[lab][i.instruction]))(label)
-    jobs = {(m, id(i)): EpisodeJob(i.task, i.instruction, fn(i), i.episode) for m, fn in methods.items() for i in items}
-    cache = RolloutCache(runner, prof.seed, prof.max_steps, prof.replan_every)
+        methods[f"moira/{label}"] = lambda i: None  # the engine's router chooses
+        engines[f"moira/{label}"] = Engine(routers[label], backend, replan_every=prof.replan_every, fallback=joint)
+    loop = ClosedLoop(prof.seed, prof.max_steps)
+    episodes: list[dict] = []
+    per_task: dict[tuple, dict] = {}
     t0 = time.perf_counter()
     with Progress(TextColumn("[bold]rollouts[/]"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=console, disable=not progress) as bar:
-        todo = cache.pending(list(jobs.values()))
-        job = bar.add_task("", total=len(todo))
-        cache.run(todo, progress=bar, bar_job=job)
+        job = bar.add_task("", total=len(items) * len(methods))
+        for m, fn in methods.items():
+            jobs = [EpisodeJob(i.task, i.instruction, fn(i), i.episode) for i in items]
+            for i, res in zip(items, loop.run(engines[m], jobs, progress=bar, bar_job=job), strict=True):
+                d = res.decision
+                episodes.append({
+                    "condition": i.condition, "method": m, "task": i.task, "family": i.family, "episode": i.episode,
+                    "instruction": i.instruction, "expert": res.expert, "predicted": d["predicted_id"],
+                    "router": d["router"], "confidence": d["confidence"], "abstained": d["abstained"],
+                    "fallback": d["fallback"], "route_ms": d["latency_ms"], "scores": d["scores"],
+                    "success": res.success, "steps": res.steps, "reused_rollout": res.reused,
+                })
+                row = per_task.setdefault((i.condition, m, i.task), {
+                    "condition": i.condition, "method": m, "task": i.task, "family": i.family,
+                    "successes": 0, "trials": 0, "steps": [], "experts": {}})
+                row["successes"] += int(res.success)
+                row["trials"] += 1
+                row["steps"].append(res.steps)
+                row["experts"][res.expert] = row["experts"].get(res.expert, 0) + 1
     timing["rollouts_s"] = time.perf_counter() - t0
-    per_task: dict[tuple, dict] = {}
-    by_id = {id(i): i for i in items}
-    for (m, iid), j in jobs.items():
-        i = by_id[iid]
-        res = cache.run([j])[0]
-        key = (i.condition, m, i.task)
-        row = per_task.setdefault(key, {"condition": i.condition, "method": m, "task": i.task, "family": i.family,
-                                        "successes": 0, "trials": 0, "steps": [], "experts": {}})
-        row["successes"] += int(res.success)
-        row["trials"] += 1
-        row["steps"].append(res.steps)
-        row["experts"][j.expert] = row["experts"].get(j.expert, 0) + 1
     rows = []
     for row in per_task.values():
         lo, hi = wilson_interval(row["successes"], row["trials"])
@@ -268,7 +286,7 @@ def run_bench(
 
     # -- offline (GR1 protocol) ---------------------------------------------------------------
     t0 = time.perf_counter()
-    offline = run_offline(runner, pool, prof, {router_label(n, dict(c)): routers[router_label(n, dict(c))] for n, c in prof.routers},
+    offline = run_offline(fixed, pool, prof, {m.removeprefix("moira/"): e for m, e in engines.items() if m.startswith("moira/")},
                           dataset=offline_dataset, out=out, joint=joint, items=items)
     timing["offline_s"] = time.perf_counter() - t0
     timing["total_s"] = time.perf_counter() - t_start
@@ -278,11 +296,12 @@ def run_bench(
         "config": {"profile": asdict(prof), "pool": pool.name, "pool_fingerprint": pool.fingerprint(),
                    "pool_source": pool.source, "regime": regime, "methods": list(methods),
                    "routing_pool": spool.ids, "joint": joint,
-                   "note": "identical (task, instruction, expert, episode) rollouts are simulated once and shared"},
+                   "note": "every method runs through the episode engine over one backend; identical (task, instruction, expert, episode) rollouts are simulated once and shared"},
         "git_revision": git_revision(),
         "machine": {"python": platform.python_version(), "platform": platform.platform()},
         "timing": timing,
-        "episodes_simulated": cache.simulated_episodes,
+        "episodes_simulated": loop.simulated_episodes,
+        "episodes": episodes,
         "routing": routing,
         "rows": rows,
         "families": families_rows,
@@ -297,7 +316,7 @@ def run_bench(
     return results
 
 
-def run_offline(runner: PoolRunner, pool: ExpertPool, prof: BenchProfile, routers: dict[str, Any],
+def run_offline(engine: Engine, pool: ExpertPool, prof: BenchProfile, routed: dict[str, Engine],
                 dataset: str | Path | None, out: str | Path | None, joint: str, items: list[_Item]) -> dict:
     """Open-loop MSE of backbone / joint / oracle / routed on a scripted demonstration set recorded on the evaluation configurations (never trained on)."""
     from moira.benchmarks.metaworld_offline import open_loop_mse
@@ -318,13 +337,16 @@ def run_offline(runner: PoolRunner, pool: ExpertPool, prof: BenchProfile, router
     env_of = {t.instruction: t.id for t in catalogue.values()}
     routed_offline: dict[str, dict[str, str]] = {}
     texts = sorted(set(data.tasks.values()))
-    for label, r in routers.items():
-        routed_offline[label] = {s: d.expert_id for s, d in zip(texts, r.route_batch(texts), strict=True)}
-    methods = {"joint": lambda s: joint, "backbone": lambda s: BACKBONE,
+    for label, eng in routed.items():
+        routed_offline[label] = {s: d.expert_id for s, d in zip(texts, eng.route(texts), strict=True)}
+    methods = {"joint": lambda s: joint, "backbone": lambda s: BACKBONE_EXPERT,
                "oracle": lambda s: pool.expert_for_task(env_of[s])}
     for label, table in routed_offline.items():
         methods[f"moira/{label}"] = (lambda t: (lambda s: t[s]))(table)
-    res = open_loop_mse(data, runner.act, methods, runner.horizon, task_of=lambda s: env_of.get(s, s), baseline="joint")
+    def predict(states: np.ndarray, prompts: list[str], experts: list[str]) -> np.ndarray:
+        return predict_chunks(engine, states, prompts, experts)
+
+    res = open_loop_mse(data, predict, methods, engine.backend.horizon, task_of=lambda s: env_of.get(s, s), baseline="joint")
     held = {t for ts in held_out_tasks().values() for t in ts}
     fam_of = {t: f for f, ts in families().items() for t in ts}
     for row in res["rows"]:

@@ -1,9 +1,10 @@
 """The main job of `moira demo`: route a few instructions and run the chosen expert in Meta-World.
 
 One instruction is the catalogue's own, one is a rephrasing the experts never saw, one is a task no
-adapter was trained on. Each is routed by the embedding router over the specialists' example
-instructions, the chosen adapter is made active on the backbone (multi-LoRA regime), and one
-episode runs in the simulator. Decision, confidence, success and timings are printed.
+adapter was trained on. Each starts an episode of the episode engine: the embedding router chooses
+among the specialists from their example instructions (an abstention would go to the generalist),
+the chosen adapter is served on the backbone (multi-LoRA regime), and the episode runs in the
+simulator, action chunk by action chunk. Decision, confidence, success and timings are printed.
 
 Usage::
 
@@ -31,18 +32,20 @@ def run_demo(console: Any = None, pool: str = "metaworld", max_steps: int = 200,
     from rich.console import Console
     from rich.table import Table
 
-    from moira.benchmarks.metaworld_bench import specialists_pool
-    from moira.benchmarks.metaworld_eval import EpisodeJob, PoolRunner, run_episodes
-    from moira.tasks.metaworld import task_by_id
+    from moira.benchmarks.metaworld_bench import generalist_id, specialists_pool
+    from moira.benchmarks.metaworld_eval import ClosedLoop, EpisodeJob
+    from moira.engine import Engine, backend_for_pool
     from moira.experts import load_pool
     from moira.routers.base import make_router
+    from moira.tasks.metaworld import task_by_id
 
     torch.set_num_threads(1)
     console = console or Console()
     t0 = time.perf_counter()
     p = load_pool(pool)
     router = make_router("embedding", specialists_pool(p), descriptions="examples")
-    runner = PoolRunner(p)
+    engine = Engine(router, backend_for_pool(p), fallback=generalist_id(p))
+    loop = ClosedLoop(seed=seed, max_steps=max_steps)
     console.print(f"[dim]loaded pool {p.name!r} ({len(p)} experts), router and simulator in {time.perf_counter() - t0:.1f} s[/]")
     catalogue = task_by_id()
     table = Table(title="MoIRA on Meta-World: instruction → expert → one episode")
@@ -52,16 +55,17 @@ def run_demo(console: Any = None, pool: str = "metaworld", max_steps: int = 200,
     for k, (task, kind) in enumerate(DEMO_ITEMS):
         info = catalogue[task]
         text = info.perturbed[0] if kind == "perturbed" else info.instruction
-        d = router.route(text)
         t1 = time.perf_counter()
-        res = run_episodes(runner, [EpisodeJob(task, text, d.expert_id, k)], seed=seed, max_steps=max_steps)[0]
+        res = loop.run(engine, [EpisodeJob(task, text, None, k)])[0]
         ep_s = time.perf_counter() - t1
-        right = d.expert_id == p.expert_for_task(task)
-        table.add_row(text, kind, d.expert_id, f"{d.confidence:.2f}", "yes" if right else "no",
-                      "[green]yes[/]" if res.success else "[red]no[/]", str(res.steps), f"{d.latency_ms:.1f}", f"{ep_s:.1f}")
-        out.append({"task": task, "instruction": text, "kind": kind, "expert": d.expert_id, "confidence": d.confidence,
-                    "correct_route": right, "success": res.success, "steps": res.steps, "route_ms": d.latency_ms,
-                    "episode_s": ep_s})
+        d = res.decision
+        right = res.expert == p.expert_for_task(task)
+        shown = res.expert + (" (fallback)" if d["fallback"] else "")
+        table.add_row(text, kind, shown, f"{d['confidence']:.2f}", "yes" if right else "no",
+                      "[green]yes[/]" if res.success else "[red]no[/]", str(res.steps), f"{d['latency_ms']:.1f}", f"{ep_s:.1f}")
+        out.append({"task": task, "instruction": text, "kind": kind, "expert": res.expert, "confidence": d["confidence"],
+                    "abstained": d["abstained"], "fallback": d["fallback"], "correct_route": right,
+                    "success": res.success, "steps": res.steps, "route_ms": d["latency_ms"], "episode_s": ep_s})
     console.print(table)
     console.print(f"[dim]total {time.perf_counter() - t0:.1f} s[/]")
     return out

@@ -1,90 +1,35 @@
-"""Closed-loop Meta-World evaluation through MoIRA: instruction → router → expert on the backbone →
-policy → simulator.
+"""Closed-loop Meta-World evaluation through the episode engine: instruction → router → expert on the
+backbone (a serving regime) → action chunks → simulator.
 
-``PoolRunner`` holds the pool's backbone and serves its adapters through a ``ServingRegime``
-(``multi-lora`` by default: one backbone, all adapters resident, mixed-expert batches in one
-forward pass), plus a separate copy of the bare backbone for the "backbone alone" method.
-``run_episodes`` steps many environments in lock-step and batches their observations into one
-policy call per step, so a batch may mix experts (each sample gets its own adapter).
+Every method runs through ``moira.engine.Engine`` over one shared backend
+(``backend_for_pool``: the pool's adapters and its bare backbone, served by one regime). Fixed
+methods (the backbone alone, the joint generalist, the oracle specialist) start their episodes with
+a given expert; routed methods let the engine's router choose. ``run_episodes`` steps many
+environments in lock-step, and each engine step serves all of them as one mixed-expert batch.
 
-Rollouts are deterministic given (task, instruction, expert, episode seed): the environment's
-configuration comes from the seed and the policy is deterministic. ``RolloutCache`` therefore
-runs each distinct rollout once; a routed method whose router chose the oracle's expert reuses the
-oracle's rollout rather than re-simulating an identical episode.
+Rollouts are deterministic given (task, instruction, expert, episode): the environment's
+configuration comes from the seed and the policy is deterministic. ``ClosedLoop`` therefore
+simulates each distinct rollout once; an episode whose engine chose an expert already run on the
+same (task, instruction, episode) reuses that rollout (its own decision is still recorded).
 
 Usage::
 
-    runner = PoolRunner(load_pool("metaworld"))
-    results = run_episodes(runner, [EpisodeJob("push-v3", "push the puck to the goal", "mw_push", 0)])
+    loop = ClosedLoop(backend_for_pool(pool), seed=1000, max_steps=500)
+    results = loop.run(engine, [EpisodeJob("push-v3", "push the puck to the goal", None, 0)])
 """
 
 from __future__ import annotations
 
-import copy
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
-from moira.data.metaworld_env import ACTION_DIM, DEFAULT_MAX_STEPS, EnvPool, reset_to
-from moira.errors import InputError
-from moira.experts import ExpertPool
-from moira.policies.metaworld_mlp import MetaWorldPolicy, TextCache, load_backbone
-
-BACKBONE = "__backbone__"  # the "expert" id of the bare backbone (no adapter)
-
-
-class PoolRunner:
-    """Action chunks for (states, prompts, experts) from a pool's backbone and adapters.
-
-    Args:
-        pool: a pool whose manifest names a ``metaworld-mlp`` backbone.
-        regime: the serving regime for the adapters (``multi-lora``, ``disk-swap``, ``resident``).
-        encoder: the frozen text encoder (default: the bundled MiniLM).
-    """
-
-    def __init__(self, pool: ExpertPool, regime: str = "multi-lora", encoder: Any = None):
-        bb = pool.manifest.backbone
-        if bb is None or bb.path is None:
-            raise InputError(f"pool {pool.name!r} has no backbone weights; it cannot run closed-loop")
-        if encoder is None:
-            from moira.encoders import default_encoder
-
-            encoder = default_encoder()
-        self.pool = pool
-        path = pool.root / bb.path if pool.root is not None else bb.path
-        self.base = load_backbone(path, bb.config, bb.sha256)
-        self.bare = copy.deepcopy(self.base)  # the regime wraps ``base`` in place; this stays adapter-free
-        from moira.serving.base import regime_from_pool
-
-        self.regime = regime_from_pool(regime, self.base, pool)
-        self.text = TextCache(encoder)
-        self.horizon = self.base.config.horizon
-
-    def act(self, states: np.ndarray, prompts: Sequence[str], experts: Sequence[str]) -> np.ndarray:
-        """(B, S) states → (B, H, A) chunks; sample ``i`` runs expert ``experts[i]`` (or the bare backbone)."""
-        out = np.empty((len(states), self.horizon, ACTION_DIM), dtype=np.float32)
-        bare = [i for i, e in enumerate(experts) if e == BACKBONE]
-        rest = [i for i, e in enumerate(experts) if e != BACKBONE]
-        s = torch.as_tensor(np.asarray(states, dtype=np.float32))
-        t = torch.as_tensor(self.text(list(prompts)))
-        with torch.inference_mode():
-            if bare:
-                out[bare] = self.bare(state=s[bare], text=t[bare]).numpy()
-            if rest:
-                y = self.regime.infer_batch({"state": s[rest], "text": t[rest]}, [experts[i] for i in rest])
-                out[rest] = y.numpy()
-        return out
-
-    def policy(self, expert_id: str) -> MetaWorldPolicy:
-        """A ``Policy`` running one expert (the router's choice) through the regime."""
-        if expert_id == BACKBONE:
-            return MetaWorldPolicy(self.bare, self.text)
-        handle = self.regime.activate(expert_id)
-        return MetaWorldPolicy(handle, self.text)
+from moira.data.metaworld_env import DEFAULT_MAX_STEPS, EnvPool, reset_to
+from moira.engine import Engine
+from moira.types import OBS_PROMPT, OBS_STATE
 
 
 @dataclass(frozen=True)
@@ -93,7 +38,8 @@ class EpisodeJob:
 
     task: str
     instruction: str
-    expert: str
+    # The expert to serve, or None: the engine's router chooses from the instruction.
+    expert: str | None
     # Episode number: with the evaluation seed it fixes the environment's configuration.
     episode: int
 
@@ -104,76 +50,112 @@ class EpisodeResult:
     success: bool
     # Steps until success (or the step cap).
     steps: int
+    # The expert that ran the episode.
+    expert: str
+    # The episode's decision as the engine recorded it (expert, predicted, scores, confidence,
+    # abstained, fallback, router, latency).
+    decision: dict[str, Any] = field(hash=False, compare=False)
+    # Whether the rollout was shared with an identical one instead of simulated again.
+    reused: bool = False
 
 
-def run_episodes(
-    runner: PoolRunner, jobs: Sequence[EpisodeJob], seed: int = 1000, max_steps: int = DEFAULT_MAX_STEPS,
-    replan_every: int = 1, batch: int = 64, progress: Any = None, bar_job: Any = None, envs: EnvPool | None = None,
-) -> list[EpisodeResult]:
-    """Run ``jobs`` in lock-step batches of ``batch`` environments; one policy call per step per batch.
+def _key(job: EpisodeJob, expert: str) -> tuple[str, str, str, int]:
+    return (job.task, job.instruction, expert, job.episode)
+
+
+class ClosedLoop:
+    """Runs Meta-World episodes through episode engines, each distinct rollout once.
 
     Args:
         seed: the evaluation seed; episode ``k`` of task ``t`` is configuration ``k`` of the seed's
             draw (``reset_to``), so every method sees the same episodes. Keep it different from the
             recording seed.
         max_steps: step cap; an episode succeeds when ``info["success"]`` is 1 before it.
-        replan_every: execute this many actions of each predicted chunk before querying again
-            (1: re-plan every step; at most the chunk length).
+        batch: environments stepped together (one engine step each).
     """
-    if not 1 <= replan_every <= runner.horizon:
-        raise InputError(f"replan_every must be in 1..{runner.horizon} (the chunk length), got {replan_every}")
-    results: list[EpisodeResult] = []
-    pool = envs if envs is not None else EnvPool()
-    for start in range(0, len(jobs), batch):
-        part = list(jobs[start : start + batch])
-        live = [pool.take(j.task) for j in part]
-        obs = np.stack([reset_to(e, j.task, seed, j.episode) for e, j in zip(live, part, strict=True)])
-        alive = np.ones(len(part), dtype=bool)
-        success = np.zeros(len(part), dtype=bool)
-        steps = np.full(len(part), max_steps)
-        chunk = None
-        for t in range(max_steps):
-            idx = np.flatnonzero(alive)
-            if not len(idx):
-                break
-            if t % replan_every == 0:
-                chunk = np.zeros((len(part), runner.horizon, ACTION_DIM), dtype=np.float32)
-                chunk[idx] = runner.act(obs[idx], [part[i].instruction for i in idx], [part[i].expert for i in idx])
-            for i in idx:
-                o, _, terminated, truncated, info = live[i].step(chunk[i, t % replan_every])
-                obs[i] = o
-                if int(info.get("success", 0)) == 1:
-                    success[i], alive[i], steps[i] = True, False, t + 1
-                elif terminated or truncated:
-                    alive[i] = False
-        for e, j in zip(live, part, strict=True):
-            pool.give(j.task, e)
-        results.extend(EpisodeResult(j, bool(s), int(n)) for j, s, n in zip(part, success, steps, strict=True))
-        if progress is not None:
-            progress.advance(bar_job, len(part))
-    return results
 
-
-class RolloutCache:
-    """Runs each distinct (task, instruction, expert, episode) once; identical rollouts are shared."""
-
-    def __init__(self, runner: PoolRunner, seed: int, max_steps: int, replan_every: int):
-        self.runner, self.seed, self.max_steps, self.replan_every = runner, seed, max_steps, replan_every
-        self._done: dict[EpisodeJob, EpisodeResult] = {}
+    def __init__(self, seed: int = 1000, max_steps: int = DEFAULT_MAX_STEPS, batch: int = 64):
+        self.seed, self.max_steps, self.batch = seed, max_steps, batch
+        self._done: dict[tuple[str, str, str, int], tuple[bool, int]] = {}
         self.envs = EnvPool()
         self.simulated_episodes = 0
         self.sim_seconds = 0.0
+        self._ids = 0
 
-    def pending(self, jobs: Sequence[EpisodeJob]) -> list[EpisodeJob]:
-        return [j for j in dict.fromkeys(jobs) if j not in self._done]
+    def run(self, engine: Engine, jobs: Sequence[EpisodeJob], progress: Any = None, bar_job: Any = None) -> list[EpisodeResult]:
+        """Run ``jobs`` on ``engine``, ``batch`` environments at a time; results in job order."""
+        out: list[EpisodeResult] = []
+        for start in range(0, len(jobs), self.batch):
+            out.extend(self._run_batch(engine, list(jobs[start : start + self.batch])))
+            if progress is not None:
+                progress.advance(bar_job, min(self.batch, len(jobs) - start))
+        return out
 
-    def run(self, jobs: Sequence[EpisodeJob], progress: Any = None, bar_job: Any = None) -> list[EpisodeResult]:
-        todo = self.pending(jobs)
-        if todo:
+    def _run_batch(self, engine: Engine, part: list[EpisodeJob]) -> list[EpisodeResult]:
+        ids = [f"mw-{self._ids + k}" for k in range(len(part))]
+        self._ids += len(part)
+        decisions = engine.start_many([(j.instruction, eid, j.expert, {"task": j.task, "episode": j.episode})
+                                       for j, eid in zip(part, ids, strict=True)])
+        experts = [d.expert_id for d in decisions]
+        # One simulation per distinct rollout not run before.
+        sim: dict[tuple, int] = {}
+        for k, (j, e) in enumerate(zip(part, experts, strict=True)):
+            key = _key(j, e)
+            if key not in self._done and key not in sim:
+                sim[key] = k
+        if sim:
             t0 = time.perf_counter()
-            for r in run_episodes(self.runner, todo, self.seed, self.max_steps, self.replan_every,
-                                  progress=progress, bar_job=bar_job, envs=self.envs):
-                self._done[r.job] = r
-            self.simulated_episodes += len(todo)
+            self._simulate(engine, [(ids[k], part[k]) for k in sim.values()], list(sim))
+            self.simulated_episodes += len(sim)
             self.sim_seconds += time.perf_counter() - t0
-        return [self._done[j] for j in jobs]
+        results = []
+        sim_ids = {ids[k] for k in sim.values()}
+        for eid, j, e in zip(ids, part, experts, strict=True):
+            rec = engine.end(eid)
+            success, steps = self._done[_key(j, e)]
+            results.append(EpisodeResult(j, success, steps, e, rec.decision, reused=eid not in sim_ids))
+        return results
+
+    def _simulate(self, engine: Engine, episodes: list[tuple[str, EpisodeJob]], keys: list[tuple]) -> None:
+        envs = [self.envs.take(j.task) for _, j in episodes]
+        obs = [reset_to(env, j.task, self.seed, j.episode) for env, (_, j) in zip(envs, episodes, strict=True)]
+        alive = list(range(len(episodes)))
+        success = [False] * len(episodes)
+        steps = [self.max_steps] * len(episodes)
+        try:
+            for t in range(self.max_steps):
+                if not alive:
+                    break
+                out = engine.step({episodes[k][0]: {OBS_STATE: np.asarray(obs[k], dtype=np.float32),
+                                                    OBS_PROMPT: episodes[k][1].instruction} for k in alive})
+                still = []
+                for k in alive:
+                    o, _, terminated, truncated, info = envs[k].step(out[episodes[k][0]].action)
+                    obs[k] = o
+                    if int(info.get("success", 0)) == 1:
+                        success[k], steps[k] = True, t + 1
+                    elif not (terminated or truncated):
+                        still.append(k)
+                alive = still
+        finally:
+            for env, (_, j) in zip(envs, episodes, strict=True):
+                self.envs.give(j.task, env)
+        for key, s, n in zip(keys, success, steps, strict=True):
+            self._done[key] = (s, n)
+
+
+def predict_chunks(engine: Engine, states: np.ndarray, prompts: Sequence[str], experts: Sequence[str]) -> np.ndarray:
+    """(B, S) states → (B, H, A) chunks, sample ``i`` from ``experts[i]``: one engine call, one batch.
+
+    Each sample is a one-query episode with a fixed expert (open-loop evaluation queries the
+    policy on recorded observations, not on its own rollouts).
+    """
+    ids = [f"offline-{k}" for k in range(len(states))]
+    engine.start_many([(p, eid, e, None) for p, eid, e in zip(prompts, ids, experts, strict=True)])
+    try:
+        out = engine.infer({eid: {OBS_STATE: np.asarray(s, dtype=np.float32), OBS_PROMPT: p}
+                            for eid, s, p in zip(ids, states, prompts, strict=True)})
+    finally:
+        for eid in ids:
+            engine.end(eid)
+    return np.stack([out[eid].chunk for eid in ids])

@@ -172,6 +172,15 @@ class Engine:
         with self._lock:
             return self._get(episode_id).decision
 
+    def route(self, instructions: Sequence[str]) -> list[RouteDecision]:
+        """The decisions episodes with these instructions would get (fallback rule applied), no episode started.
+
+        Raises:
+            AbstentionError: an instruction is abstained on and there is no fallback.
+        """
+        texts = [check_instruction(t) for t in instructions]
+        return [self._resolve(d) for d in self.router.route_batch(texts)] if texts else []
+
     def start(
         self, instruction: str, episode_id: str | None = None, expert_id: str | None = None,
         meta: Mapping[str, Any] | None = None,
@@ -205,11 +214,11 @@ class Engine:
             if e is not None and e not in self.backend.expert_ids:
                 raise UnknownNameError("expert of this engine", e, self.backend.expert_ids)
         todo = [i for i, s in enumerate(specs) if s[2] is None]
-        routed = self.router.route_batch([texts[i] for i in todo]) if todo else []
+        routed = self.route([texts[i] for i in todo])
         decisions: list[RouteDecision] = [fixed_decision(t, s[2]) if s[2] is not None else None  # type: ignore[misc]
                                           for t, s in zip(texts, specs, strict=True)]
         for i, d in zip(todo, routed, strict=True):
-            decisions[i] = self._resolve(d)
+            decisions[i] = d
         out = []
         with self._lock:
             for (_, eid, _, meta), d in zip(specs, decisions, strict=True):
