@@ -12,9 +12,9 @@ from moira.errors import InputError
 from moira.experts import ExpertPool
 from moira.routers import make_router
 from moira.routers.cascade import CascadeRouter
-from moira.routers.lm import tiny_causal_lm
+from moira.testing.lm import KeywordLM, tiny_causal_lm
 
-from test_prompt_router import POOL, QUERIES, KeywordLM
+from test_prompt_router import POOL, QUERIES
 
 EXTRA = [
     {"id": f"filler{i}", "name": f"Filler {i}",

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from moira.errors import BackendError, EndpointError, InputError
-from moira.routers.lm import LMBackend, TransformersLM, load_causal_lm, tiny_causal_lm
+from moira.routers.lm import LMBackend, TransformersLM, load_causal_lm
+from moira.testing.lm import tiny_causal_lm
 from moira.routers.lm_openai import OpenAIBackend
 
 PREFIX = "Experts:\nA. picks up the bowl\nB. opens the drawer\n\nInstruction: open the drawer\nAnswer: B\n\n"

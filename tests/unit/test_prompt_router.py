@@ -1,14 +1,13 @@
 """The prompt router: prompts, modes, debiasing, answer parsing and leave-one-out.
 
-A scripted ``KeywordLM`` stands in for a biased tiny LM: it reads the labelled expert list out of
-the prompt, prefers the label whose description shares words with the instruction, and adds a
-strong bias towards label "A" (the failure REFERENCE.md measured on SmolLM2-135M). The randomly
-initialised tiny Llama runs the real transformers code paths.
+A scripted ``KeywordLM`` (``moira.testing.lm``) stands in for a biased tiny LM: it reads the
+labelled expert list out of the prompt, prefers the label whose description shares words with the
+instruction, and adds a strong bias towards label "A" (the failure REFERENCE.md measured on
+SmolLM2-135M). The randomly initialised tiny Llama runs the real transformers code paths.
 """
 
 from __future__ import annotations
 
-import re
 
 import numpy as np
 import pytest
@@ -16,9 +15,9 @@ import pytest
 from moira.errors import EndpointError, InputError, UnknownNameError
 from moira.experts import ExpertPool
 from moira.routers import make_router
-from moira.routers.lm import tiny_causal_lm
 from moira.routers.lm_openai import OpenAIBackend
 from moira.routers.prompt import PromptRouter, parse_answer
+from moira.testing.lm import KeywordLM, tiny_causal_lm
 
 POOL = {
     "name": "kitchen",
@@ -39,47 +38,6 @@ POOL = {
 }
 QUERIES = {"pick the black bowl and put it on the plate": "bowl", "open the drawer": "drawer",
            "turn the stove on": "stove"}
-
-
-def words(text: str) -> set[str]:
-    return set(re.findall(r"[a-z]+", text.lower())) - {"the", "and", "it", "on", "of", "a", "or", "to"}
-
-
-class KeywordLM:
-    """A scripted, strongly biased LM (see the module docstring)."""
-
-    name = "keyword-lm"
-
-    def __init__(self, bias: float = 4.0, answers: list[str] | None = None):
-        self.bias = bias
-        self.answers = answers  # scripted generations, cycled
-        self.prefixes: list[str] = []
-        self.calls = 0
-
-    def _experts(self, prefix: str) -> dict[str, str]:
-        return dict(re.findall(r"^([A-Z]{1,2})\. (.*)$", prefix, flags=re.M))
-
-    def label_logprobs(self, prefix, queries, labels):
-        self.prefixes.append(prefix)
-        listed = self._experts(prefix)
-        out = np.zeros((len(queries), len(labels)))
-        for i, q in enumerate(queries):
-            instr = q.split("Instruction:")[-1]
-            for j, lab in enumerate(labels):
-                out[i, j] = 1.5 * len(words(instr) & words(listed.get(lab, ""))) + (self.bias if j == 0 else 0.0)
-        return out - 10.0
-
-    def continuation_logprobs(self, prefixes, continuation):
-        self.calls += 1
-        n = len(continuation.split())
-        return [np.full(n, -3.0 + len(words(continuation) & words(p)) / n + (0.1 if k == 0 else 0.0))
-                for k, p in enumerate(prefixes)]
-
-    def generate(self, system, prefix, query, max_new_tokens=48, stop=()):
-        self.prefixes.append(prefix)
-        text = self.answers[self.calls % len(self.answers)]
-        self.calls += 1
-        return text
 
 
 @pytest.fixture

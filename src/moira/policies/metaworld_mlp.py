@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,36 +23,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from moira.errors import ConfigError, InputError
+from moira.errors import InputError
+from moira.policies.metaworld_config import MetaWorldMLPConfig
 from moira.types import OBS_PROMPT, OBS_STATE
 
 __all__ = ["LORA_TARGETS", "MetaWorldMLP", "MetaWorldMLPConfig", "MetaWorldPolicy", "TextCache", "load_backbone", "save_backbone"]
 
 # The nn.Linear modules LoRA adapters are fitted on (PEFT ``target_modules``).
 LORA_TARGETS = ["text_proj", "trunk.0", "trunk.2", "trunk.4", "head"]
-
-
-@dataclass(frozen=True)
-class MetaWorldMLPConfig:
-    """Sizes of the backbone."""
-
-    # Meta-World's observation: hand, gripper, two objects, previous frame, goal.
-    state_dim: int = 39
-    # dx, dy, dz, gripper effort.
-    action_dim: int = 4
-    # The sentence encoder's width (384 for all-MiniLM-L6-v2).
-    text_dim: int = 384
-    # The instruction is squeezed to this width before meeting the state, so text cannot swamp it.
-    text_proj: int = 64
-    # Width of the three hidden layers; 256 keeps a forward pass well under a millisecond on CPU.
-    hidden: int = 256
-    # Action-chunk length H: the policy predicts H steps; the runner may re-plan sooner.
-    horizon: int = 4
-
-    def __post_init__(self) -> None:
-        for k, v in asdict(self).items():
-            if not isinstance(v, int) or v < 1:
-                raise ConfigError(f"MetaWorldMLPConfig.{k} must be a positive integer, got {v!r}")
 
 
 class MetaWorldMLP(nn.Module):

@@ -7,10 +7,12 @@ from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-from moira.errors import InputError, UnknownNameError
+from moira.errors import InputError
 from moira.experts import ExpertPool
 from moira.registry import Registry
+from moira.schemas import ROUTER_MODULES, ROUTER_OPTIONS
 from moira.types import RouteDecision
 
 
@@ -34,17 +36,44 @@ class Router(Protocol):
 
 
 #: Router name → router class. Built-in routers register themselves when their module is imported.
-ROUTERS: Registry[Callable[..., Router]] = Registry(
-    "router", builtin=("moira.routers.embedding", "moira.routers.prompt", "moira.routers.cascade")
-)
+ROUTERS: Registry[Callable[..., Router]] = Registry("router", builtin=ROUTER_MODULES)
 
 
-def register_router(name: str) -> Callable[[type], type]:
-    """Class decorator: make a router constructible by ``make_router(name, pool, **config)``."""
+class RouterOptions(BaseModel):
+    """Base of every router's options model: what a pool manifest's ``routing.options`` may set.
+
+    Strict (a YAML ``"0.05"`` is not a number) and closed (an unknown key is refused, with the
+    allowed ones), so a typo in a manifest fails when the pool loads, not when the router is built.
+    Only options a YAML file can hold belong here (no encoder or backend objects).
+    """
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class ThresholdOptions(RouterOptions):
+    """The options every ``ScoringRouter`` takes."""
+
+    # Abstention threshold on the top probability (default: the pool's confidence_threshold).
+    threshold: float | None = Field(default=None, ge=0.0, le=1.0)
+    # Keep only the ``top`` best experts in each decision record (large synthetic pools).
+    top: int | None = Field(default=None, ge=1)
+
+
+def register_router(name: str, options: type[RouterOptions] | None = None) -> Callable[[type], type]:
+    """Class decorator: make a router constructible by ``make_router(name, pool, **config)``.
+
+    Args:
+        name: the registry name (``routing.router`` in a manifest).
+        options: the router's options model (``RouterOptions``); a pool whose ``routing.options``
+            do not fit it fails to load. Default: ``ThresholdOptions`` (only threshold and top).
+    """
+    schema = options or ThresholdOptions
 
     def deco(cls: type) -> type:
         ROUTERS.register(name, cls)
+        ROUTER_OPTIONS.register(name, schema)
         cls.registry_name = name
+        cls.Options = schema
         return cls
 
     return deco

@@ -16,19 +16,31 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
 
 from moira.encoders import TextEncoder
 from moira.errors import InputError
 from moira.experts import ExpertPool
 from moira.routers.base import ScoringRouter, register_router
 from moira.routers.embedding import EmbeddingRouter
-from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptRouter, make_backend
+from moira.routers.lm import make_backend
+from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptOptions, PromptRouter
 
 
-@register_router("cascade")
+class CascadeOptions(PromptOptions):
+    """What a pool manifest may set for the cascade router: the prompt router's options (passed to
+    every sub-router) plus the shortlist stage's."""
+
+    shortlist: int = Field(default=4, ge=1)
+    embedding_descriptions: Literal["simple", "abstract", "examples", "all"] | None = None
+    embedding_model: str | None = None
+    max_subrouters: int = Field(default=256, ge=1)
+
+
+@register_router("cascade", options=CascadeOptions)
 class CascadeRouter(ScoringRouter):
     """Embedding shortlist, then a prompt-LM choice among the shortlisted experts.
 

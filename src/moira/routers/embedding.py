@@ -7,16 +7,30 @@ The paper's router, with all-MiniLM-L6-v2 by default. With several texts per exp
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+from pydantic import Field
 
 from moira.encoders import CachedEncoder, TextEncoder, default_encoder
 from moira.errors import InputError
 from moira.experts import DESCRIPTION_KINDS, ExpertPool
-from moira.routers.base import ScoringRouter, register_router, softmax
+from moira.routers.base import ScoringRouter, ThresholdOptions, register_router, softmax
 
 
-@register_router("embedding")
+class EmbeddingOptions(ThresholdOptions):
+    """What a pool manifest may set for the embedding router (``routing.descriptions`` / ``.options``)."""
+
+    descriptions: Literal["simple", "abstract", "examples", "all"] = "simple"
+    # A sentence-transformers model folder instead of the bundled MiniLM.
+    model: str | None = None
+    # Softmax temperature over cosines (small: one model's cosines live in a narrow band).
+    temperature: float = Field(default=0.05, gt=0.0)
+    # Cache description embeddings on disk, keyed by model and text.
+    cache: bool = True
+
+
+@register_router("embedding", options=EmbeddingOptions)
 class EmbeddingRouter(ScoringRouter):
     """Cosine similarity between the instruction and each expert's meta-description(s).
 

@@ -30,99 +30,49 @@ is the default mode, uncalibrated (calibration measured 0.95 / 0.86 there).
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
 
 from moira.errors import InputError
 from moira.experts import ExpertPool
-from moira.routers.base import ScoringRouter, register_router
-from moira.routers.lm import LMBackend, TransformersLM, default_lm
+from moira.routers.answers import parse_answer
+from moira.routers.base import ScoringRouter, ThresholdOptions, register_router
+from moira.routers.lm import LMBackend, TransformersLM, make_backend
 from moira.routers.templates import PromptTemplate, as_clause, get_template, make_labels, render_expert_list
+
+# make_backend and parse_answer lived here before the split; they stay importable from here.
+__all__ = ["CONTENT_FREE", "MODES", "PROMPT_DESCRIPTIONS", "PromptOptions", "PromptRouter", "make_backend",
+           "parse_answer"]
 
 MODES = ("channel", "score", "generate")
 PROMPT_DESCRIPTIONS = ("simple", "abstract", "all")
 # Content-free inputs of Zhao et al. (2021); channel mode skips the empty one (nothing to score).
 CONTENT_FREE = ("N/A", "", "[MASK]")
 
-_backends: dict[tuple, LMBackend] = {}
 
+class PromptOptions(ThresholdOptions):
+    """What a pool manifest may set for the prompt router (see ``PromptRouter`` for each one)."""
 
-def make_backend(
-    backend: str | LMBackend | None = None,
-    model: str | Path | None = None,
-    endpoint: str | None = None,
-    api_model: str | None = None,
-    api_key: str | None = None,
-    timeout: float = 30.0,
-) -> LMBackend:
-    """The LM a prompt router talks to: an ``LMBackend`` passes through; ``"openai"`` (or any
-    ``endpoint``) is an OpenAI-compatible server; otherwise a local transformers model (``model``
-    path, default the bundled SmolLM2-135M-Instruct), one instance per process and path."""
-    if backend is not None and not isinstance(backend, str):
-        return backend
-    if backend not in (None, "transformers", "openai"):
-        from moira.errors import UnknownNameError
-
-        raise UnknownNameError("LM backend", str(backend), ["openai", "transformers"])
-    if backend == "openai" or (backend is None and endpoint):
-        if not endpoint:
-            raise InputError("backend='openai' needs endpoint=URL, e.g. http://localhost:8000/v1")
-        from moira.routers.lm_openai import OpenAIBackend
-
-        key: tuple = ("openai", endpoint, api_model, api_key, timeout)
-        if key not in _backends:
-            _backends[key] = OpenAIBackend(endpoint, model=api_model or (str(model) if model else None),
-                                           api_key=api_key, timeout=timeout)
-        return _backends[key]
-    key = ("transformers", str(model) if model else None)
-    if key not in _backends:
-        _backends[key] = default_lm() if model is None else TransformersLM(model)
-    return _backends[key]
-
-
-# -- answer parsing ------------------------------------------------------------------------------
-_CUE = re.compile(r"(?i:answer|expert|option|choice)\s*(?i:is|:|=|-)?\s*[\(\[\"']?\s*([A-Z]{1,2}|\d{1,3})\b")
-_LONE = re.compile(r"(?<![\w'])[\(\[]?([A-Z]{1,2}|\d{1,3})[\)\]]?(?=\s*[.)\]:,;!]|\s*$)")
-
-
-def parse_answer(text: str, labels: Sequence[str], names: Sequence[Sequence[str]]) -> int | None:
-    """The position (in ``labels``) of the expert a generated answer names, or None.
-
-    Tried in order, each rule taking the last match in the text:
-    1. a label or 1-based number after a cue word ("Answer: B", "expert 2", "the answer is (A)");
-    2. an expert's id or name, when exactly one expert is named;
-    3. a label standing alone at the end of a clause ("... so B." / "(B)").
-
-    Args:
-        text: the generated text.
-        labels: the answer labels in prompt order.
-        names: for each label, the expert's id and name (matched case-insensitively).
-    """
-    def pick(token: str) -> int | None:
-        if token in labels:
-            return labels.index(token)
-        if token.isdigit() and 1 <= int(token) <= len(labels):
-            return int(token) - 1
-        return None
-
-    for m in reversed(list(_CUE.finditer(text))):
-        hit = pick(m.group(1))
-        if hit is not None:
-            return hit
-    low = text.lower()
-    named = {j for j, ns in enumerate(names)
-             if any(re.search(rf"(?<![\w]){re.escape(n.lower())}(?![\w])", low) for n in ns if n)}
-    if len(named) == 1:
-        return named.pop()
-    for m in reversed(list(_LONE.finditer(text))):
-        hit = pick(m.group(1))
-        if hit is not None:
-            return hit
-    return None
+    mode: Literal["channel", "score", "generate"] = "channel"
+    # "examples" is not a prompt description kind: few-shot examples come in through ``shots``.
+    descriptions: Literal["simple", "abstract", "all"] = "simple"
+    model: str | None = None
+    backend: Literal["transformers", "openai"] | None = None
+    endpoint: str | None = None
+    api_model: str | None = None
+    api_key: str | None = None
+    timeout: float = Field(default=30.0, gt=0.0)
+    shots: int = Field(default=2, ge=0)
+    calibrate: bool | None = None
+    permutations: int | None = Field(default=None, ge=1)
+    content_free: list[str] = Field(default_factory=lambda: list(CONTENT_FREE))
+    template: str = "default"
+    max_new_tokens: int = Field(default=48, ge=1)
+    warm: bool = True
 
 
 def _log_normalise(lp: np.ndarray) -> np.ndarray:
@@ -130,7 +80,7 @@ def _log_normalise(lp: np.ndarray) -> np.ndarray:
     return lp - (m + np.log(np.exp(lp - m).sum(axis=-1, keepdims=True)))
 
 
-@register_router("prompt")
+@register_router("prompt", options=PromptOptions)
 class PromptRouter(ScoringRouter):
     """A causal LM prompted with the experts' meta-descriptions.
 

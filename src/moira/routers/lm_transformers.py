@@ -1,0 +1,337 @@
+"""The local LM backend: a causal LM through transformers, with prefix key-value caching.
+
+``TransformersLM`` runs a prompt's static prefix once, keeps its key-value cache (an LRU keyed by
+the prefix text) and, per query, runs only the query's tokens on top of it, cropping the cache back
+afterwards so the stored prefix is never changed. That is why a ``score`` query costs about the
+same with 2 and with 32 experts in the prompt. ``load_causal_lm`` loads a model folder or GGUF
+file from disk once per process.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from moira.errors import InputError, MissingDependencyError
+
+__all__ = ["TransformersLM", "load_causal_lm"]
+
+
+# -- loading local models, once per process ------------------------------------------------------
+_MODELS: dict[tuple[str, str | None, str], tuple[Any, Any]] = {}
+_LOAD_LOCK = threading.Lock()
+
+
+def load_causal_lm(path: str | Path, gguf_file: str | None = None, device: str = "cpu") -> tuple[Any, Any]:
+    """(model, tokenizer) of a local causal LM, loaded once per process and cached by path.
+
+    Args:
+        path: a Hugging Face model folder, a folder holding ``gguf_file``, or a ``.gguf`` file.
+        gguf_file: the GGUF file name inside ``path`` (transformers dequantises it to fp32).
+        device: torch device; fp32 on CPU (the router's models are small, and fp32 keeps scores
+            reproducible).
+    """
+    import torch
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    p = Path(path)
+    if p.suffix == ".gguf" and gguf_file is None:
+        p, gguf_file = p.parent, p.name
+    key = (str(p.resolve()), gguf_file, device)
+    with _LOAD_LOCK:
+        if key in _MODELS:
+            return _MODELS[key]
+        target = p / gguf_file if gguf_file else p
+        if not target.exists():
+            raise InputError(
+                f"no language model at {target}: pass a local Hugging Face model folder, a .gguf file, "
+                "or leave `model` unset for the bundled SmolLM2-135M-Instruct"
+            )
+        if gguf_file:
+            from moira.errors import require_package
+
+            require_package("gguf", purpose="loading GGUF language models")
+        kw: dict[str, Any] = {"gguf_file": gguf_file} if gguf_file else {}
+        try:
+            tok = AutoTokenizer.from_pretrained(str(p), local_files_only=True, **kw)
+            model = AutoModelForCausalLM.from_pretrained(
+                str(p), local_files_only=True, dtype=torch.float32, **kw
+            )
+        except (OSError, ValueError) as err:
+            raise MissingDependencyError(
+                f"could not load the causal LM at {target} from disk ({err}); pass a local folder with "
+                "config.json and weights, or a .gguf file"
+            ) from None
+        model.to(device).eval()
+        _MODELS[key] = (model, tok)
+        return model, tok
+
+
+# -- local transformers backend -----------------------------------------------------------------
+@dataclass
+class _Prefix:
+    """One cached static prompt part."""
+
+    ids: list[int]
+    # The model's key-value cache after ``ids`` (batch 1); cropped back to len(ids) after each use.
+    cache: Any
+    # log-softmax of the next-token logits after ``ids``: (V,)
+    next_logprobs: Any
+
+
+def _crop(cache: Any, length: int) -> None:
+    """Cut ``cache`` back to ``length`` tokens (a negative count means "remove that many" in every
+    transformers version that has ``DynamicCache.crop``)."""
+    extra = cache.get_seq_length() - length
+    if extra > 0:
+        cache.crop(-extra)
+
+
+class TransformersLM:
+    """A local causal LM through transformers, with prefix key-value caching.
+
+    Args:
+        model: a model folder or ``.gguf`` file path (loaded once per process), or a loaded
+            ``PreTrainedModel`` (tests pass a tiny randomly initialised one).
+        tokenizer: the tokenizer when ``model`` is an object.
+        gguf_file: GGUF file name inside the ``model`` folder.
+        device: torch device string.
+        max_prefixes: how many static prefixes keep their key-value cache (LRU); leave-one-out
+            evaluation needs one per distinct excluded task and expert ordering.
+        label: display name (default: the path's last part).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        tokenizer: Any = None,
+        gguf_file: str | None = None,
+        device: str = "cpu",
+        max_prefixes: int = 128,
+        label: str | None = None,
+    ):
+        if isinstance(model, str | Path):
+            self.model, self.tokenizer = load_causal_lm(model, gguf_file=gguf_file, device=device)
+            self.name = label or Path(model).name
+        else:
+            if tokenizer is None:
+                raise InputError("TransformersLM(model=<object>) needs its tokenizer too")
+            self.model, self.tokenizer = model, tokenizer
+            self.name = label or type(model).__name__
+        self.device = device
+        self.max_prefixes = max_prefixes
+        self._prefixes: OrderedDict[str, _Prefix] = OrderedDict()
+        self._batches: OrderedDict[tuple[str, ...], Any] = OrderedDict()
+        self._label_ids: dict[str, list[int]] = {}
+        self._lock = threading.RLock()
+        # transformers renamed `past_key_values` to `cache` (5.x deprecates the old name).
+        import inspect
+
+        params = inspect.signature(self.model.forward).parameters
+        self._cache_kw = "cache" if "cache" in params else "past_key_values"
+
+    # -- tokens ----------------------------------------------------------------------------------
+    def encode(self, text: str, first: bool = False) -> list[int]:
+        """Token ids of ``text``; ``first`` adds the BOS token when the tokenizer asks for one."""
+        ids = list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+        bos = getattr(self.tokenizer, "bos_token_id", None)
+        if first and bos is not None and getattr(self.tokenizer, "add_bos_token", False):
+            ids = [bos, *ids]
+        return ids
+
+    def label_ids(self, label: str) -> list[int]:
+        """Token ids of an answer label as it follows "Answer:" (with its leading space)."""
+        if label not in self._label_ids:
+            self._label_ids[label] = self.encode(" " + label)
+        return self._label_ids[label]
+
+    def single_token_labels(self, labels: Sequence[str]) -> bool:
+        return all(len(self.label_ids(lab)) == 1 for lab in labels)
+
+    # -- forward passes --------------------------------------------------------------------------
+    def _forward(self, ids: Sequence[int], cache: Any, last_only: bool = False) -> Any:
+        """Run ``ids`` on top of ``cache`` (mutated: callers crop), return (T, V) log-probs, or
+        (1, V) for the last position only (skips the vocabulary projection of the others)."""
+        import torch
+
+        x = torch.tensor([list(ids)], dtype=torch.long, device=self.device)
+        kw = {"logits_to_keep": 1} if last_only else {}
+        out = self.model(input_ids=x, use_cache=True, **{self._cache_kw: cache}, **kw)
+        return torch.log_softmax(out.logits[0].float(), dim=-1)
+
+    def _prefix(self, text: str) -> _Prefix:
+        """The cached state after ``text`` (computed on first use)."""
+        import torch
+        from transformers import DynamicCache
+
+        hit = self._prefixes.get(text)
+        if hit is not None:
+            self._prefixes.move_to_end(text)
+            return hit
+        ids = self.encode(text, first=True)
+        if not ids:
+            raise InputError("the static prompt prefix is empty")
+        cache = DynamicCache()
+        with torch.inference_mode():
+            lp = self._forward(ids, cache)
+        state = _Prefix(ids=ids, cache=cache, next_logprobs=lp[-1])
+        self._prefixes[text] = state
+        while len(self._prefixes) > self.max_prefixes:
+            self._prefixes.popitem(last=False)
+        return state
+
+    def label_logprobs(self, prefix: str, queries: Sequence[str], labels: Sequence[str]) -> np.ndarray:
+        import torch
+
+        out = np.zeros((len(queries), len(labels)), dtype=np.float64)
+        label_ids = [self.label_ids(lab) for lab in labels]
+        with self._lock, torch.inference_mode():
+            state = self._prefix(prefix)
+            n0 = len(state.ids)
+            for i, q in enumerate(queries):
+                q_ids = self.encode(q)
+                try:
+                    lp = self._forward(q_ids, state.cache, last_only=True)[-1] if q_ids else state.next_logprobs
+                    n1 = n0 + len(q_ids)
+                    for j, ids in enumerate(label_ids):
+                        total = float(lp[ids[0]])
+                        if len(ids) > 1:  # multi-token label: score its remaining tokens in one pass
+                            tail = self._forward(ids[:-1], state.cache)
+                            total += float(sum(tail[t, ids[t + 1]] for t in range(len(ids) - 1)))
+                            _crop(state.cache, n1)
+                        out[i, j] = total
+                finally:
+                    _crop(state.cache, n0)
+        return out
+
+    def _batch_cache(self, prefixes: tuple[str, ...]) -> tuple[Any, Any, list[int]]:
+        """A left-padded batch cache over several prefixes: (cache, pad mask (P, Lmax), lengths)."""
+        import torch
+        from transformers import DynamicCache
+
+        hit = self._batches.get(prefixes)
+        if hit is not None:
+            self._batches.move_to_end(prefixes)
+            return hit
+        states = [self._prefix(p) for p in prefixes]
+        lengths = [len(s.ids) for s in states]
+        lmax = max(lengths)
+        layers = []
+        for layer in range(len(states[0].cache.layers)):
+            ks, vs = [], []
+            for s in states:
+                k, v = s.cache.layers[layer].keys, s.cache.layers[layer].values  # (1, H, L, D)
+                pad = lmax - k.shape[-2]
+                if pad:
+                    z = k.new_zeros((1, k.shape[1], pad, k.shape[-1]))
+                    k, v = torch.cat([z, k], dim=-2), torch.cat([z, v], dim=-2)
+                ks.append(k)
+                vs.append(v)
+            layers.append((torch.cat(ks, dim=0), torch.cat(vs, dim=0)))
+        cache = DynamicCache(ddp_cache_data=layers)
+        mask = torch.zeros((len(states), lmax), dtype=torch.long, device=self.device)
+        for r, n in enumerate(lengths):
+            mask[r, lmax - n:] = 1
+        entry = (cache, mask, lengths)
+        self._batches[prefixes] = entry
+        while len(self._batches) > 8:
+            self._batches.popitem(last=False)
+        return entry
+
+    def continuation_logprobs(
+        self, prefixes: Sequence[str], continuation: str, chunk: int = 64
+    ) -> list[np.ndarray]:
+        """Per-token log-probs of ``continuation`` after each prefix, the prefixes run as one batch
+        (chunks of ``chunk``) over their cached, left-padded key-value states."""
+        import torch
+
+        ids = self.encode(continuation)
+        if not ids:
+            raise InputError("the continuation to score is empty")
+        results: list[np.ndarray] = []
+        with self._lock, torch.inference_mode():
+            for start in range(0, len(prefixes), chunk):
+                group = tuple(prefixes[start:start + chunk])
+                cache, pad_mask, lengths = self._batch_cache(group)
+                lmax = pad_mask.shape[1]
+                b, t = len(group), len(ids)
+                x = torch.tensor([ids] * b, dtype=torch.long, device=self.device)
+                mask = torch.cat([pad_mask, pad_mask.new_ones((b, t))], dim=1)
+                pos = torch.tensor([[n + j for j in range(t)] for n in lengths], device=self.device)
+                try:
+                    out = self.model(input_ids=x, attention_mask=mask, position_ids=pos, use_cache=True,
+                                     **{self._cache_kw: cache})
+                finally:
+                    _crop(cache, lmax)
+                lp = torch.log_softmax(out.logits.float(), dim=-1)  # (B, T, V)
+                tgt = torch.tensor(ids[1:], device=self.device)
+                for r, p in enumerate(group):
+                    first = self._prefix(p).next_logprobs[ids[0]].reshape(1)
+                    rest = lp[r, :-1].gather(1, tgt[:, None])[:, 0] if t > 1 else first[:0]
+                    results.append(torch.cat([first, rest]).double().cpu().numpy())
+        return results
+
+    def full_logprobs(self, text_parts: Sequence[str]) -> Any:
+        """(T, V) log-probs of the concatenated tokens of ``text_parts`` in one uncached pass (tests,
+        and the check that the cached path gives the same numbers)."""
+        import torch
+
+        ids = self.encode(text_parts[0], first=True)
+        for part in text_parts[1:]:
+            ids += self.encode(part)
+        with torch.inference_mode():
+            x = torch.tensor([ids], dtype=torch.long, device=self.device)
+            return torch.log_softmax(self.model(input_ids=x).logits[0].float(), dim=-1), ids
+
+    def chat_parts(self, system: str, prefix: str) -> tuple[str, str]:
+        """(static text, text after the query) of a chat turn whose user message is prefix + query,
+        rendered with the tokenizer's chat template (plain text when it has none)."""
+        marker = "\x00QUERY\x00"
+        template = getattr(self.tokenizer, "chat_template", None)
+        if template:
+            msgs = [{"role": "system", "content": system}, {"role": "user", "content": prefix + marker}]
+            text = self.tokenizer.apply_chat_template(msgs, tokenize=False, add_generation_prompt=True)
+            if isinstance(text, str) and text.count(marker) == 1:
+                head, tail = text.split(marker)
+                return head, tail
+        return f"{system}\n\n{prefix}", "\n"
+
+    def generate(
+        self, system: str, prefix: str, query: str, max_new_tokens: int = 48, stop: Sequence[str] = ()
+    ) -> str:
+        import torch
+
+        head, tail = self.chat_parts(system, prefix)
+        eos = {i for i in [getattr(self.tokenizer, "eos_token_id", None)] if i is not None}
+        for tok_text in ("<|im_end|>", "<|endoftext|>"):
+            tid = self.tokenizer.convert_tokens_to_ids(tok_text) if hasattr(self.tokenizer, "convert_tokens_to_ids") else None
+            if isinstance(tid, int) and tid != getattr(self.tokenizer, "unk_token_id", None):
+                eos.add(tid)
+        with self._lock, torch.inference_mode():
+            state = self._prefix(head)
+            n0 = len(state.ids)
+            out_ids: list[int] = []
+            try:
+                step = self.encode(query + tail)
+                for _ in range(max_new_tokens):
+                    lp = self._forward(step, state.cache, last_only=True)[-1] if step else state.next_logprobs
+                    nxt = int(torch.argmax(lp))
+                    if nxt in eos:
+                        break
+                    out_ids.append(nxt)
+                    text = self.tokenizer.decode(out_ids, skip_special_tokens=True)
+                    if any(s in text for s in stop):
+                        break
+                    step = [nxt]
+            finally:
+                _crop(state.cache, n0)
+        text = self.tokenizer.decode(out_ids, skip_special_tokens=True)
+        for s in stop:
+            text = text.split(s)[0]
+        return text.strip()
