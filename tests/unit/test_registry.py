@@ -8,7 +8,7 @@ from moira.errors import InputError, UnknownNameError
 from moira.registry import Registry
 from moira.routers.base import ROUTERS
 from moira.routers.templates import TEMPLATES, PromptTemplate
-from moira.serving.base import REGIMES
+from moira.serving.registry import REGIMES
 from moira.tasks.catalog import CATALOGS
 
 

@@ -38,8 +38,9 @@ from torch import nn
 
 from moira.provenance import git_revision
 from moira.errors import InputError
-from moira.serving.adapters import empty_buffer, module_bytes, read_into
-from moira.serving.base import make_regime
+from moira.serving import make_regime
+from moira.serving.packed import empty_buffer, read_into
+from moira.serving.stats import module_bytes
 from moira.testing.serving import AdapterSpec, write_random_adapters
 
 BACKBONES = ("metaworld-mlp", "smollm2-135m")

@@ -14,82 +14,30 @@ reads adapters through this module, so every regime refuses the same things with
   alpha patterns, ...): refused by name rather than served wrongly;
 * target modules that are not ``nn.Linear`` modules of the backbone, or whose shapes do not fit.
 
-The weights file is parsed from its documented layout (8-byte little-endian header length, a JSON
-header, then the raw tensor bytes) so that a swap is one ``readinto`` of the whole file into one
-(optionally pinned) buffer and zero-copy tensor views into it — no per-tensor allocations.
+Finding the files and parsing the config live in :mod:`moira.serving.peft_config`, the file's
+header and raw reads in :mod:`moira.serving.packed`; this module validates an adapter against a
+backbone (``inspect_adapter`` → ``AdapterLayout``) and reads validated files (``read_packed``).
 """
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import re
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch import nn
 
 from moira.errors import AdapterError
 from moira.provenance import sha256_file
+from moira.serving.packed import TensorEntry, empty_buffer, parse_header, read_head, read_into, tensor_view
+from moira.serving.peft_config import CONFIG_NAME, AdapterConfig, adapter_files, read_config
 
-CONFIG_NAME = "adapter_config.json"
-WEIGHTS_NAME = "adapter_model.safetensors"
-# Files PEFT (or torch.save) may leave where safetensors belongs; loading them would unpickle.
-PICKLE_NAMES = ("adapter_model.bin", "adapter_model.pt", "adapter_model.pth", "adapter_model.pkl")
 _PREFIX = "base_model.model."
 _KEY = re.compile(r"^base_model\.model\.(?P<module>.+)\.lora_(?P<which>[AB])\.weight$")
-
-_DTYPES: dict[str, torch.dtype] = {
-    "F64": torch.float64,
-    "F32": torch.float32,
-    "F16": torch.float16,
-    "BF16": torch.bfloat16,
-}
-# adapter_config.json keys that do not change the forward pass of a loaded LoRA adapter (metadata,
-# initialisation schemes, dropout which is off at inference). Any other key set to a truthy value
-# is an option we do not implement, and the adapter is refused rather than served wrongly.
-_HARMLESS_OPTIONS = frozenset(
-    {
-        "r", "lora_alpha", "target_modules", "use_rslora", "fan_in_fan_out", "lora_dropout",
-        "inference_mode", "init_lora_weights", "base_model_name_or_path", "revision", "task_type",
-        "peft_type", "peft_version", "auto_mapping", "layers_pattern", "layers_to_transform",
-        "exclude_modules", "loftq_config", "eva_config", "corda_config", "lora_ga_config",
-        "qalora_group_size", "megatron_core", "ensure_weight_tying", "bias", "use_dora",
-    }
-)  # fmt: skip
-
-
-@dataclass(frozen=True)
-class AdapterConfig:
-    """The parts of ``adapter_config.json`` that define a plain LoRA forward pass."""
-
-    # Nominal rank; the real per-module rank is read from the tensors' shapes.
-    r: int
-    # Scaling numerator: delta = (alpha / r) * B @ A (or alpha / sqrt(r) with rsLoRA).
-    lora_alpha: float
-    # rsLoRA (Kalajdzievski, 2023) scales by alpha / sqrt(r) so that large ranks stay stable.
-    use_rslora: bool
-    # As written in the config: a list of module-name suffixes, a regex string, or "all-linear".
-    target_modules: tuple[str, ...] | str | None
-
-    def scaling(self, rank: int) -> float:
-        """PEFT's scaling factor for a module of the given rank."""
-        return self.lora_alpha / (math.sqrt(rank) if self.use_rslora else rank)
-
-
-@dataclass(frozen=True)
-class TensorEntry:
-    """Where one tensor lies in a safetensors file (offsets are absolute, from the file's start)."""
-
-    dtype: torch.dtype
-    shape: tuple[int, ...]
-    start: int
-    end: int
 
 
 @dataclass(frozen=True)
@@ -142,134 +90,6 @@ class LoraTensors:
     scaling: float
 
 
-# -- files ---------------------------------------------------------------------------------------
-def adapter_files(folder: str | Path) -> tuple[Path, Path]:
-    """(config, weights) of an adapter folder; refuses missing files and pickle-only folders."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise AdapterError(
-            f"{folder}: adapter folder does not exist (expected a PEFT folder with {CONFIG_NAME} and {WEIGHTS_NAME})"
-        )
-    config, weights = folder / CONFIG_NAME, folder / WEIGHTS_NAME
-    if not weights.is_file():
-        pickles = [p.name for p in (folder / n for n in PICKLE_NAMES) if p.exists()]
-        if pickles:
-            raise AdapterError(
-                f"{folder / pickles[0]}: adapter weights are a pickle file, which MoIRA never loads (unpickling "
-                f"runs arbitrary code); re-save the adapter with safetensors, e.g. "
-                f"`model.save_pretrained(folder, safe_serialization=True)`"
-            )
-        raise AdapterError(f"{weights}: adapter weights file is missing")
-    if not config.is_file():
-        raise AdapterError(f"{config}: adapter config is missing (needed for r, lora_alpha, target_modules)")
-    return config, weights
-
-
-def read_config(path: Path) -> AdapterConfig:
-    """Parse and check ``adapter_config.json``; unsupported PEFT options are refused by name."""
-    try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise AdapterError(f"{path}: not a readable JSON adapter config ({err})") from None
-    if not isinstance(raw, dict):
-        raise AdapterError(f"{path}: adapter config must be a JSON object, got {type(raw).__name__}")
-    peft_type = raw.get("peft_type", "LORA")
-    if str(peft_type).upper() != "LORA":
-        raise AdapterError(f"{path}: peft_type {peft_type!r} is not supported; only LoRA adapters are")
-    if raw.get("use_dora"):
-        raise AdapterError(f"{path}: DoRA adapters (use_dora=true) are not supported; train a plain LoRA adapter")
-    init = raw.get("init_lora_weights", True)
-    if isinstance(init, str) and init.lower() != "gaussian":
-        raise AdapterError(
-            f"{path}: init_lora_weights={init!r} changes the base weights (PiSSA/OLoRA/LoftQ-style); save the adapter "
-            f"converted to plain LoRA (PEFT's path_initial_model_for_weight_conversion) to serve it on the original backbone"
-        )
-    if raw.get("bias", "none") != "none":
-        raise AdapterError(f"{path}: bias={raw['bias']!r} is not supported; only bias='none' adapters are")
-    unsupported = sorted(k for k, v in raw.items() if k not in _HARMLESS_OPTIONS and v)
-    if unsupported:
-        shown = ", ".join(f"{k}={raw[k]!r}" for k in unsupported)
-        raise AdapterError(f"{path}: unsupported PEFT LoRA option(s) {shown}; only plain LoRA adapters can be served")
-    try:
-        r = int(raw["r"])
-        alpha = float(raw.get("lora_alpha", r))
-    except (KeyError, TypeError, ValueError):
-        raise AdapterError(f"{path}: 'r' (and 'lora_alpha') must be numbers, got r={raw.get('r')!r}") from None
-    if r <= 0:
-        raise AdapterError(f"{path}: rank r must be positive, got {r}")
-    targets = raw.get("target_modules")
-    if isinstance(targets, list):
-        targets = tuple(str(t) for t in targets)
-    elif targets is not None and not isinstance(targets, str):
-        raise AdapterError(f"{path}: target_modules must be a list or a string, got {targets!r}")
-    return AdapterConfig(r=r, lora_alpha=alpha, use_rslora=bool(raw.get("use_rslora", False)), target_modules=targets)
-
-
-def parse_header(path: Path, head: bytes | memoryview, file_bytes: int) -> tuple[bytes, dict[str, TensorEntry]]:
-    """Parse a safetensors header from the file's first bytes; every inconsistency is an AdapterError.
-
-    Args:
-        path: the file, for messages.
-        head: at least the first ``8 + header_len`` bytes of the file.
-        file_bytes: the file's size.
-
-    Returns:
-        (the raw JSON header bytes, name → entry with absolute offsets).
-    """
-    if file_bytes < 8 or len(head) < 8:
-        raise AdapterError(f"{path}: corrupt safetensors file (only {file_bytes} bytes, no header)")
-    (n,) = struct.unpack("<Q", bytes(head[:8]))
-    if n == 0 or 8 + n > file_bytes or n > 100_000_000:
-        raise AdapterError(f"{path}: corrupt safetensors file (header length {n} does not fit a {file_bytes}-byte file)")
-    if len(head) < 8 + n:
-        raise AdapterError(f"{path}: corrupt safetensors file (truncated header)")
-    header = bytes(head[8 : 8 + n])
-    try:
-        meta = json.loads(header)
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise AdapterError(f"{path}: corrupt safetensors file (header is not valid JSON)") from None
-    if not isinstance(meta, dict):
-        raise AdapterError(f"{path}: corrupt safetensors file (header is not a JSON object)")
-    base = 8 + n
-    entries: dict[str, TensorEntry] = {}
-    spans = []
-    for name, info in meta.items():
-        if name == "__metadata__":
-            continue
-        try:
-            dtype_name, shape, (lo, hi) = info["dtype"], tuple(int(s) for s in info["shape"]), info["data_offsets"]
-            lo, hi = int(lo), int(hi)
-        except (KeyError, TypeError, ValueError):
-            raise AdapterError(f"{path}: corrupt safetensors file (bad header entry for {name!r})") from None
-        if dtype_name not in _DTYPES:
-            raise AdapterError(f"{path}: tensor {name!r} has dtype {dtype_name}; LoRA factors must be floating point")
-        dtype = _DTYPES[dtype_name]
-        size = math.prod(shape) * dtype.itemsize
-        if lo < 0 or hi < lo or hi - lo != size or base + hi > file_bytes:
-            raise AdapterError(
-                f"{path}: corrupt safetensors file (tensor {name!r} of shape {list(shape)} has offsets "
-                f"[{lo}, {hi}] that do not fit its size or the {file_bytes}-byte file; truncated?)"
-            )
-        entries[name] = TensorEntry(dtype, shape, base + lo, base + hi)
-        spans.append((lo, hi))
-    spans.sort()
-    for (_, h1), (l2, _) in zip(spans, spans[1:], strict=False):
-        if l2 < h1:
-            raise AdapterError(f"{path}: corrupt safetensors file (tensor data overlaps)")
-    return header, entries
-
-
-def _read_head(path: Path) -> tuple[bytes, int]:
-    size = path.stat().st_size
-    with open(path, "rb") as f:
-        first = f.read(8)
-        if len(first) < 8:
-            return first, size
-        (n,) = struct.unpack("<Q", first)
-        rest = f.read(min(n, max(size - 8, 0), 100_000_000))
-    return first + rest, size
-
-
 # -- validation against a backbone ---------------------------------------------------------------
 def linear_modules(backbone: nn.Module) -> dict[str, nn.Linear]:
     """The backbone's nn.Linear modules by dotted name (LoRA targets)."""
@@ -308,7 +128,7 @@ def inspect_adapter(
                 f"{weights}: checksum mismatch (sha256 {got[:16]}…, manifest says {sha256[:16]}…); "
                 f"the file changed or is corrupt — re-create it or update the manifest"
             )
-    head, size = _read_head(weights)
+    head, size = read_head(weights)
     header, entries = parse_header(weights, head, size)
     # Cross-check with the reference parser too: a header it rejects is corrupt whatever we think.
     try:
@@ -391,26 +211,7 @@ def _check_targets(weights: Path, config: AdapterConfig, linear_names: list[str]
         )
 
 
-# -- reading tensors -----------------------------------------------------------------------------
-def empty_buffer(nbytes: int, pin: bool = False) -> torch.Tensor:
-    """A flat uint8 host buffer (page-locked when ``pin`` and CUDA is available)."""
-    pin = pin and torch.cuda.is_available()
-    return torch.empty(nbytes, dtype=torch.uint8, pin_memory=pin)
-
-
-def read_into(path: Path, buffer: torch.Tensor) -> int:
-    """Read a whole file into the front of a preallocated uint8 host buffer with one ``readinto``."""
-    view = memoryview(buffer.numpy()).cast("B")
-    with open(path, "rb", buffering=0) as f:
-        got = 0
-        while got < len(view):
-            n = f.readinto(view[got:])
-            if not n:
-                break
-            got += n
-    return got
-
-
+# -- reading validated files ---------------------------------------------------------------------
 def read_packed(layout: AdapterLayout, buffer: torch.Tensor | None = None, pin: bool = False) -> torch.Tensor:
     """Read an adapter's weights file into one host buffer and check it is the validated file.
 
@@ -446,16 +247,6 @@ def read_packed(layout: AdapterLayout, buffer: torch.Tensor | None = None, pin: 
     return buffer
 
 
-def tensor_view(buffer: torch.Tensor, entry: TensorEntry, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """A tensor over ``buffer`` bytes (zero-copy when aligned and of the wanted dtype, else a copy)."""
-    raw = buffer[entry.start : entry.end]
-    if entry.start % entry.dtype.itemsize == 0:
-        t = raw.view(entry.dtype).view(entry.shape)
-    else:  # unaligned data: copy out (never happens with files written by safetensors)
-        t = raw.clone().view(entry.dtype).view(entry.shape)
-    return t if dtype is None or dtype == entry.dtype else t.to(dtype)
-
-
 def load_tensors(
     layout: AdapterLayout, dtype: torch.dtype | None = None, device: torch.device | str = "cpu"
 ) -> dict[str, LoraTensors]:
@@ -467,29 +258,3 @@ def load_tensors(
         b = tensor_view(buf, m.b, dtype).to(device, copy=True)
         out[m.module] = LoraTensors(a, b, m.scaling)
     return out
-
-
-def module_bytes(*objs: Any) -> int:
-    """Bytes of the distinct tensor storages held by modules / tensors (shared storage counted once)."""
-    seen: set[tuple[str, int]] = set()
-    total = 0
-
-    def add(t: torch.Tensor) -> None:
-        nonlocal total
-        s = t.untyped_storage()
-        key = (str(t.device), s.data_ptr())
-        if key not in seen and s.nbytes():
-            seen.add(key)
-            total += s.nbytes()
-
-    for o in objs:
-        if isinstance(o, nn.Module):
-            for t in [*o.parameters(), *o.buffers()]:
-                add(t)
-        elif isinstance(o, torch.Tensor):
-            add(o)
-        elif isinstance(o, Mapping):
-            for v in o.values():
-                if isinstance(v, torch.Tensor):
-                    add(v)
-    return total

@@ -1,4 +1,4 @@
-"""The ``ServingRegime`` protocol, its registry, and what every regime shares.
+"""``RegimeBase``: what every built-in regime shares (validation, switch timing, batching, locking).
 
 A regime holds one backbone (an ``nn.Module`` whose ``nn.Linear`` modules are the LoRA targets) and
 the experts' PEFT adapters, and decides how they live in memory:
@@ -11,12 +11,9 @@ regime          memory                                       switch
 ``multi-lora``  one backbone + every adapter, stacked        set an index (a pointer change)
 ==============  ===========================================  ==================================
 
-**Inputs.** A regime is model-agnostic: ``inputs`` is what the backbone's ``forward`` takes, with a
-leading batch dimension on every tensor — either one tensor (``backbone(inputs)``) or a mapping of
-keyword arguments (``backbone(**inputs)``; non-tensor values such as ``use_cache=False`` are passed
-through unchanged). Tensors are moved to the regime's device. The output is whatever the backbone
-returns (a tensor, or a dict / ``ModelOutput`` of tensors with the batch dimension first). A policy
-(observation dict → tensors → action chunk) sits on top: see :class:`TensorPolicy`.
+Callers see the protocol (:mod:`moira.serving.protocol`) and build regimes through the registry
+(:mod:`moira.serving.registry`); a regime module builds on :class:`RegimeBase` and imports what it
+needs from here (``Inputs``, ``Outputs``, ``call_backbone``, ``register_regime``, ``to_device``).
 
 Usage::
 
@@ -34,275 +31,25 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from moira.errors import AdapterError, InputError, UnknownNameError
-from moira.registry import Registry
-from moira.serving.adapters import AdapterLayout, inspect_adapter, module_bytes
+from moira.errors import InputError, UnknownNameError
+from moira.serving.adapters import AdapterLayout, inspect_adapter
+from moira.serving.batching import batch_size, call_backbone, groups, scatter, take, to_device
+from moira.serving.protocol import ExpertHandle, Inputs, Outputs
+from moira.serving.registry import register_regime
+from moira.serving.stats import RegimeStats, module_bytes
 
-Inputs = torch.Tensor | Mapping[str, Any]
-Outputs = Any
-
-
-@dataclass(frozen=True)
-class RegimeStats:
-    """What a regime holds and how fast it switches (``stats()``)."""
-
-    # Registered name of the regime ("resident", "disk-swap", "multi-lora").
-    regime: str
-    # Device the forward passes run on.
-    device: str
-    # Bytes of every tensor the regime holds (device and host), shared storage counted once.
-    resident_bytes: int
-    # Bytes of one backbone (parameters + buffers), the unit memory is compared against.
-    backbone_bytes: int
-    # Bytes of all registered adapters' A/B tensors (as stored in their files).
-    adapter_bytes: int
-    # Experts known to the regime.
-    experts: int
-    # Adapters whose weights are in memory right now (all of them for resident / multi-LoRA).
-    adapters_held: int
-    # The expert forward passes currently run with (None before the first activation).
-    active: str | None
-    # How many activations changed the active expert.
-    switches: int
-    # Median and 99th percentile of switch times, milliseconds (NaN before any switch).
-    switch_ms_p50: float
-    switch_ms_p99: float
-    # Regime-specific counters (LRU hits and misses, host bytes, ...).
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+# What a regime module needs, importable from one place.
+__all__ = ["Inputs", "Outputs", "RegimeBase", "call_backbone", "register_regime", "to_device"]
 
 
-@runtime_checkable
-class ServingRegime(Protocol):
-    """How experts are held in memory and made active on the shared backbone."""
-
-    name: str
-
-    @property
-    def expert_ids(self) -> list[str]:
-        """Experts this regime can serve."""
-        ...
-
-    def activate(self, expert_id: str) -> ExpertHandle:
-        """Make ``expert_id`` active and return a callable running it.
-
-        Raises:
-            UnknownNameError: for an expert the regime does not know.
-            AdapterError: when its adapter cannot be loaded; the previously active expert stays active.
-        """
-        ...
-
-    def infer(self, inputs: Inputs, expert_id: str) -> Outputs:
-        """One forward pass of the backbone with ``expert_id``'s adapter (activating it if needed)."""
-        ...
-
-    def infer_batch(self, inputs: Inputs, expert_ids: Sequence[str]) -> Outputs:
-        """One batch whose sample ``i`` runs with ``expert_ids[i]``; outputs in input order."""
-        ...
-
-    def add_expert(self, expert_id: str, adapter: str | Path, sha256: str | None = None) -> None:
-        """Register one more expert at run time (validated first; a refusal changes nothing)."""
-        ...
-
-    def stats(self) -> RegimeStats:
-        """Memory held and switch timings."""
-        ...
-
-
-class ExpertHandle:
-    """The callable ``activate`` returns: runs the backbone with one expert.
-
-    Calling it makes its expert active again if another was activated since (cheap for resident and
-    multi-LoRA, a swap for disk-swap), so a handle never silently runs the wrong adapter.
-    """
-
-    def __init__(self, regime: RegimeBase, expert_id: str):
-        self.regime = regime
-        self.expert_id = expert_id
-
-    def __call__(self, inputs: Inputs) -> Outputs:
-        return self.regime.infer(inputs, self.expert_id)
-
-    def __repr__(self) -> str:
-        return f"ExpertHandle({self.regime.name!r}, {self.expert_id!r})"
-
-
-class TensorPolicy:
-    """A ``Policy`` (``infer(obs)`` / ``reset()``) over an expert handle.
-
-    Args:
-        handle: from ``regime.activate(expert_id)``.
-        to_inputs: one observation dict → backbone inputs with a batch dimension of 1.
-        to_actions: backbone outputs → an (H, A) float32 action chunk.
-    """
-
-    def __init__(
-        self,
-        handle: ExpertHandle,
-        to_inputs: Callable[[dict[str, Any]], Inputs],
-        to_actions: Callable[[Outputs], np.ndarray],
-    ):
-        self.handle, self.to_inputs, self.to_actions = handle, to_inputs, to_actions
-
-    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
-        t0 = time.perf_counter()
-        out = self.handle(self.to_inputs(obs))
-        actions = np.asarray(self.to_actions(out), dtype=np.float32)
-        return {"actions": actions, "policy_timing": {"infer_ms": (time.perf_counter() - t0) * 1e3}}
-
-    def reset(self) -> None:
-        """Stateless: nothing to forget."""
-
-
-# -- registry ------------------------------------------------------------------------------------
-#: Regime name → regime class. Built-in regimes register themselves when their module is imported.
-REGIMES: Registry[type[RegimeBase]] = Registry(
-    "serving regime", builtin=("moira.serving.resident", "moira.serving.disk_swap", "moira.serving.multi_lora")
-)
-
-
-def register_regime(name: str) -> Callable[[type[RegimeBase]], type[RegimeBase]]:
-    """Class decorator: make a regime constructible by ``make_regime(name, ...)``."""
-
-    def deco(cls: type[RegimeBase]) -> type[RegimeBase]:
-        REGIMES.register(name, cls)
-        cls.name = name
-        return cls
-
-    return deco
-
-
-def regime_names() -> list[str]:
-    """Names of the registered regimes."""
-    return sorted(REGIMES.names())
-
-
-def make_regime(
-    name: str,
-    backbone: nn.Module,
-    adapters: Mapping[str, str | Path],
-    device: str | torch.device = "cpu",
-    checksums: Mapping[str, str | None] | None = None,
-    **opts: Any,
-) -> RegimeBase:
-    """Build a registered regime.
-
-    Args:
-        name: ``resident`` | ``disk-swap`` | ``multi-lora`` (or any registered name).
-        backbone: the base model. ``disk-swap`` and ``multi-lora`` wrap its targeted ``nn.Linear``
-            modules in place (weights shared, not copied); ``close()`` restores them. ``resident``
-            deep-copies it per expert and leaves it untouched.
-        adapters: expert id → PEFT adapter folder.
-        device: where forward passes run ("cpu", "cuda", "cuda:1", ...). The backbone is moved there.
-        checksums: expert id → expected sha256 of ``adapter_model.safetensors`` (None: not checked).
-        **opts: regime options (e.g. ``lru_size`` for disk-swap).
-
-    Raises:
-        UnknownNameError: for an unknown regime name (with "did you mean").
-        AdapterError: when any adapter is refused.
-    """
-    key = name.strip().lower().replace("_", "-")
-    return REGIMES[key](backbone, adapters, device=device, checksums=checksums, **opts)
-
-
-def regime_from_pool(
-    name: str,
-    backbone: nn.Module,
-    pool: Any,
-    device: str | torch.device = "cpu",
-    experts: Sequence[str] | None = None,
-    **opts: Any,
-) -> RegimeBase:
-    """Build a regime over an ``ExpertPool``'s adapters (manifest sha256 checksums verified).
-
-    Args:
-        name: the regime.
-        backbone: the pool's backbone module.
-        pool: an ``ExpertPool``.
-        device: where forward passes run.
-        experts: a subset of expert ids (default: every expert that has an adapter).
-        **opts: regime options.
-    """
-    ids = list(experts) if experts is not None else [e.id for e in pool if e.adapter is not None]
-    adapters: dict[str, Path] = {}
-    sums: dict[str, str | None] = {}
-    for eid in ids:
-        path = pool.adapter_path(eid)
-        if path is None:
-            raise AdapterError(f"expert {eid!r} of pool {pool.name!r} has no adapter; it cannot be served by a LoRA regime")
-        adapters[eid] = path
-        sums[eid] = pool[eid].adapter.sha256
-    return make_regime(name, backbone, adapters, device=device, checksums=sums, **opts)
-
-
-# -- batch helpers ---------------------------------------------------------------------------------
-def batch_size(inputs: Inputs) -> int:
-    """The leading dimension of the inputs' tensors."""
-    if isinstance(inputs, torch.Tensor):
-        return int(inputs.shape[0])
-    for v in inputs.values():
-        if isinstance(v, torch.Tensor):
-            return int(v.shape[0])
-    raise InputError("inputs hold no tensor; pass a tensor or a mapping of forward kwargs with batched tensors")
-
-
-def to_device(inputs: Inputs, device: torch.device) -> Inputs:
-    if isinstance(inputs, torch.Tensor):
-        return inputs.to(device, non_blocking=True)
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in inputs.items()}
-
-
-def take(inputs: Inputs, index: torch.Tensor) -> Inputs:
-    """Rows ``index`` of every batched tensor."""
-    if isinstance(inputs, torch.Tensor):
-        return inputs.index_select(0, index.to(inputs.device))
-    return {k: (v.index_select(0, index.to(v.device)) if isinstance(v, torch.Tensor) else v) for k, v in inputs.items()}
-
-
-def scatter(parts: Sequence[tuple[torch.Tensor, Outputs]], n: int) -> Outputs:
-    """Reassemble per-group outputs ``[(row_index, output), ...]`` into one batch of ``n`` rows."""
-    first = parts[0][1]
-    if isinstance(first, torch.Tensor):
-        out = first.new_empty((n, *first.shape[1:]))
-        for idx, o in parts:
-            out.index_copy_(0, idx.to(out.device), o)
-        return out
-    if isinstance(first, Mapping):
-        merged = {}
-        for k, v in first.items():
-            if isinstance(v, torch.Tensor) and v.dim() > 0 and v.shape[0] == len(parts[0][0]):
-                merged[k] = scatter([(idx, o[k]) for idx, o in parts], n)
-            elif v is None:
-                merged[k] = None
-            else:
-                raise InputError(
-                    f"cannot reassemble output field {k!r} ({type(v).__name__}) of a mixed-expert batch; "
-                    f"return batched tensors only (e.g. pass use_cache=False to a transformers model)"
-                )
-        return type(first)(**merged) if hasattr(first, "to_tuple") else type(first)(merged)
-    raise InputError(f"cannot reassemble outputs of type {type(first).__name__}; return a tensor or a dict of tensors")
-
-
-def groups(expert_ids: Sequence[str]) -> dict[str, list[int]]:
-    """Expert id → the batch rows that use it, in first-appearance order."""
-    out: dict[str, list[int]] = {}
-    for i, e in enumerate(expert_ids):
-        out.setdefault(e, []).append(i)
-    return out
-
-
-# -- shared implementation -------------------------------------------------------------------------
 class RegimeBase:
     """What every built-in regime shares: validation at registration, switch timing, batching.
 
@@ -456,10 +203,3 @@ class RegimeBase:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(experts={len(self.layouts)}, active={self.active!r}, device={str(self.device)!r})"
-
-
-def call_backbone(module: nn.Module, inputs: Inputs) -> Outputs:
-    """``module(inputs)`` for a tensor, ``module(**inputs)`` for a mapping."""
-    if isinstance(inputs, torch.Tensor):
-        return module(inputs)
-    return module(**inputs)

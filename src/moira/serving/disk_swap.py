@@ -27,8 +27,10 @@ from torch import nn
 
 from moira.errors import AdapterError, InputError
 from moira.provenance import sha256_file
-from moira.serving.adapters import AdapterLayout, TensorEntry, module_bytes, read_packed, tensor_view
+from moira.serving.adapters import AdapterLayout, read_packed, tensor_view
 from moira.serving.base import Inputs, Outputs, RegimeBase, call_backbone, register_regime
+from moira.serving.packed import TensorEntry
+from moira.serving.stats import module_bytes
 from moira.serving.multi_lora import set_submodule
 
 
