@@ -346,8 +346,12 @@ def run_offline(engine: Engine, pool: ExpertPool, prof: BenchProfile, routed: di
     def predict(states: np.ndarray, prompts: list[str], experts: list[str]) -> np.ndarray:
         return predict_chunks(engine, states, prompts, experts)
 
-    res = open_loop_mse(data, predict, methods, engine.backend.horizon, task_of=lambda s: env_of.get(s, s), baseline="joint")
     held = {t for ts in held_out_tasks().values() for t in ts}
+    res = open_loop_mse(data, predict, methods, engine.backend.horizon, task_of=lambda s: env_of.get(s, s),
+                        baseline="joint", split_of=lambda t: "held_out" if t in held else "trained")
+    # "overall" is the trained tasks only; held-out tasks are summarised apart, never pooled with them.
+    res["overall"] = res["splits"].get("trained", {})
+    res["overall_held_out"] = res["splits"].get("held_out", {})
     fam_of = {t: f for f, ts in families().items() for t in ts}
     for row in res["rows"]:
         row["family"] = fam_of.get(row["task"], "?")

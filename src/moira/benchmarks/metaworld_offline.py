@@ -38,6 +38,7 @@ def episode_mse(ep: Episode, predict: Predict, expert: str, horizon: int) -> flo
 def open_loop_mse(
     data: LeRobotData, predict: Predict, methods: Mapping[str, Callable[[str], str]], horizon: int,
     task_of: Callable[[str], str] = lambda s: s, baseline: str | None = None,
+    split_of: Callable[[str], str] | None = None,
 ) -> dict:
     """Per-task and overall open-loop MSE of every method, with Welch's t-test against ``baseline``.
 
@@ -48,6 +49,8 @@ def open_loop_mse(
         horizon: chunk length H (queries every H steps).
         task_of: instruction → task id for grouping (default: the instruction itself).
         baseline: the method the others are tested against (default: the first).
+        split_of: task id → split name ("trained", "held_out"); when given, ``splits`` holds the
+            overall figures of each split separately (never pool trained and held-out tasks).
     """
     names = list(methods)
     base = baseline or names[0]
@@ -63,10 +66,19 @@ def open_loop_mse(
             v = per[m][task]
             rows.append({"task": task, "method": m, "mse": float(np.mean(v)), "std": float(np.std(v)),
                          "episodes": len(v), "p_vs_baseline": None if m == base else welch_t_p(v, per[base][task])})
-    overall = {}
-    for m in names:
-        v = [x for t in tasks for x in per[m][t]]
-        overall[m] = {"mse": float(np.mean(v)), "episodes": len(v),
-                      "p_vs_baseline": None if m == base else welch_t_p(v, [x for t in tasks for x in per[base][t]])}
-    return {"baseline": base, "horizon": horizon, "rows": rows, "overall": overall,
-            "episode_mse": {m: {t: per[m][t] for t in tasks} for m in names}}
+    def summary(ts: list[str]) -> dict:
+        out = {}
+        for m in names:
+            v = [x for t in ts for x in per[m][t]]
+            out[m] = {"mse": float(np.mean(v)), "episodes": len(v),
+                      "p_vs_baseline": None if m == base else welch_t_p(v, [x for t in ts for x in per[base][t]])}
+        return out
+
+    res = {"baseline": base, "horizon": horizon, "rows": rows, "overall": summary(tasks),
+           "episode_mse": {m: {t: per[m][t] for t in tasks} for m in names}}
+    if split_of is not None:
+        by: dict[str, list[str]] = {}
+        for t in tasks:
+            by.setdefault(split_of(t), []).append(t)
+        res["splits"] = {k: summary(v) for k, v in by.items()}
+    return res

@@ -62,7 +62,7 @@ def render_markdown(results: dict) -> str:
     lines.append("| **all held-out** | " + " | ".join(_pct(overall.get(("held_out", m))) + _p(overall.get(("held_out", m))) for m in methods) + " |")
     off = results.get("offline") or {}
     if off:
-        om = list(off["overall"])
+        om = list(off["episode_mse"])
         orow = {(r["task"], r["method"]): r for r in off["rows"]}
         lines += ["", f"Open-loop action MSE on held-out tasks (GR1 protocol, H={off['horizon']}; lower is better; p: Welch vs joint):", "",
                   "| task | " + " | ".join(om) + " |", "|---|" + "---|" * len(om)]
@@ -82,15 +82,16 @@ def render_markdown(results: dict) -> str:
         for r in off["rows"]:
             if not r["held_out"]:
                 fam_mse.setdefault((r["family"], r["method"]), []).append(r["mse"])
-        om = list(off["overall"])
+        om = list(off["episode_mse"])
         lines += ["", f"## Open-loop action MSE per family, trained tasks (GR1 protocol, H={off['horizon']}; "
                   "mean over tasks; overall p: Welch vs joint over episodes)", "",
                   "| family | " + " | ".join(om) + " |", "|---|" + "---|" * len(om)]
         for f in fams:
             lines.append(f"| {f} | " + " | ".join(f"{sum(v) / len(v):.4f}" if (v := fam_mse.get((f, m))) else "–" for m in om) + " |")
-        lines.append("| **all (episodes)** | " + " | ".join(
-            f"{off['overall'][m]['mse']:.4f}" + (f" (p={off['overall'][m]['p_vs_baseline']:.3g})" if off['overall'][m]['p_vs_baseline'] is not None else "")
-            for m in om) + " |")
+        if off["overall"]:  # trained tasks only: held-out tasks are summarised apart
+            lines.append("| **all trained (episodes)** | " + " | ".join(
+                f"{off['overall'][m]['mse']:.4f}" + (f" (p={off['overall'][m]['p_vs_baseline']:.3g})" if off['overall'][m]['p_vs_baseline'] is not None else "")
+                for m in om) + " |")
     lines += ["", "## Targets (issue 3)", ""]
     def num(x: float | None) -> str:
         return "–" if x is None else f"{x:.1f}"
@@ -148,7 +149,7 @@ def plot_offline(results: dict, path: Path) -> None:
     off = results.get("offline")
     if not off:
         return
-    om = list(off["overall"])
+    om = list(off["episode_mse"])
     groups: dict[tuple[str, str], list[float]] = {}
     for r in off["rows"]:
         g = "held-out" if r["held_out"] else r["family"]
