@@ -72,25 +72,33 @@ def schema_fields(schema: type) -> list[str]:
     return list(fields)
 
 
-def unknown_key_message(key: str, allowed: list[str], what: str) -> str:
-    """"unknown option 'temprature' of router 'embedding'. Did you mean 'temperature'? Allowed: ..."."""
+def unknown_key_message(key: str, allowed: list[str], what: str, owner: str = "") -> str:
+    """``unknown option 'temprature' of router 'embedding'. Did you mean 'temperature'? Allowed: ...``.
+
+    Args:
+        key: the key received.
+        allowed: the keys that would have been accepted.
+        what: what a key is called ("option", "field").
+        owner: whose keys they are ("of router 'embedding'"), or empty.
+    """
     close = difflib.get_close_matches(key, allowed, n=3)
     hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-    return f"unknown {what} {key!r}.{hint} Allowed: {', '.join(sorted(allowed)) or '(none)'}."
+    of = f" {owner}" if owner else ""
+    return f"unknown {what} {key!r}{of}.{hint} Allowed: {', '.join(sorted(allowed)) or '(none)'}."
 
 
-def check_schema(schema: type, data: Mapping[str, Any], what: str) -> list[Problem]:
+def check_schema(schema: type, data: Mapping[str, Any], what: str, owner: str = "") -> list[Problem]:
     """Validate ``data`` against ``schema`` strictly (no type coercion): the list of problems.
 
     Args:
         schema: a pydantic model or a dataclass (its ``__post_init__`` checks run too).
         data: the mapping to check, e.g. a manifest's ``routing.options``.
-        what: how an unknown key is called in messages ("option of router 'embedding'").
+        what, owner: how an unknown key is named in messages ("option", "of router 'embedding'").
     """
     from pydantic import ValidationError
 
     allowed = schema_fields(schema)
-    problems = [Problem(str(k), unknown_key_message(str(k), allowed, what)) for k in data if k not in allowed]
+    problems = [Problem(str(k), unknown_key_message(str(k), allowed, what, owner)) for k in data if k not in allowed]
     known = {k: v for k, v in data.items() if k in allowed}
     try:
         _strict_model(schema).model_validate(known)

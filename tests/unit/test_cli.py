@@ -93,3 +93,45 @@ def test_unreachable_lm_endpoint(runner, pool_file):
     err = _err(res)
     assert "cannot reach the LM endpoint http://127.0.0.1:9/v1" in err and "--endpoint" in err
     assert "Traceback" not in res.output
+
+
+# -- manifest typos: one `error:` line naming the field and the allowed ones, exit code 1 ---------
+MANIFEST_TYPOS = [
+    pytest.param({"routing": {"router": "embedding", "options": {"temprature": 0.05}}},
+                 "routing.options.temprature: unknown option 'temprature' of router 'embedding'. "
+                 "Did you mean 'temperature'? Allowed: cache, model, temperature, threshold, top.",
+                 id="routing-option-typo"),
+    pytest.param({"routing": {"router": "embedding", "options": {"temperature": "low"}}},
+                 "routing.options.temperature: Input should be a valid number (got 'low')", id="routing-option-type"),
+    pytest.param({"routing": {"router": "embeding"}},
+                 "routing.router: unknown router 'embeding'. Did you mean 'embedding'? Known: cascade, embedding, prompt.",
+                 id="unknown-router"),
+    pytest.param({"routing": {"router": "prompt", "descriptions": "examples"}},
+                 "routing.descriptions: Input should be 'simple', 'abstract' or 'all' (got 'examples')",
+                 id="router-descriptions"),
+    pytest.param({"backbone": {"kind": "metaworld-mlp", "config": {"horizon": 4, "hiden": 256}}},
+                 "backbone.config.hiden: unknown setting 'hiden' of backbone kind 'metaworld-mlp'. Did you mean "
+                 "'hidden'? Allowed: action_dim, hidden, horizon, state_dim, text_dim, text_proj.",
+                 id="backbone-config-typo"),
+    pytest.param({"backbone": {"kind": "metaworld-mlp", "config": {"horizon": "4"}}},
+                 "backbone.config.horizon: Input should be a valid integer (got '4')", id="backbone-config-type"),
+    pytest.param({"backbone": {"kind": "metaworld-mpl", "config": {"horizon": 4}}},
+                 "backbone.config: backbone kind 'metaworld-mpl' is a display-only name, so nothing reads its "
+                 "config. Did you mean 'metaworld-mlp'?", id="backbone-kind-typo"),
+    pytest.param({"confidence_treshold": 0.5},
+                 "confidence_treshold: unknown field 'confidence_treshold' at the top level. "
+                 "Did you mean 'confidence_threshold'?", id="top-level-typo"),
+]
+
+
+@pytest.mark.parametrize(("overrides", "expected"), MANIFEST_TYPOS)
+def test_manifest_typo_is_one_error_line(runner, tmp_path, overrides, expected):
+    path = tmp_path / "pool.yaml"
+    path.write_text(yaml.safe_dump({**TINY_POOL, **overrides}))
+    res = runner.invoke(app, ["route", "open the drawer", "--pool", str(path)])
+    assert res.exit_code == 1
+    lines = _err(res).strip().splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"error: {path}: invalid pool manifest: ")
+    assert expected in lines[0]
+    assert "Traceback" not in res.output

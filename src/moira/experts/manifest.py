@@ -6,13 +6,20 @@ reported with the file, the field path and the offending value.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+import difflib
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from moira.errors import UnknownNameError
+from moira.schemas import Problem, check_schema, schema_fields, unknown_key_message
 from moira.types import NonBlankStr
 
 _ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$"
+# The router-facing text kinds (``ExpertPool.texts``); the prompt router takes all but "examples".
+DESCRIPTION_KINDS: tuple[str, ...] = ("simple", "abstract", "examples", "all")
 
 
 class _Strict(BaseModel):
@@ -49,11 +56,13 @@ class AdapterRef(_Strict):
 class BackboneRef(_Strict):
     """The shared base model the adapters are trained on."""
 
-    # A registered policy/backbone kind (e.g. "metaworld-mlp"), or a free-form name for display.
+    # A registered backbone kind (e.g. "metaworld-mlp"), or a free-form name for display ("pi0-base").
     kind: str
     path: str | None = None
     sha256: str | None = None
-    # Constructor settings of the backbone (sizes, horizon, ...).
+    # Constructor settings of the backbone (sizes, horizon, ...): the fields of the kind's registered
+    # config class (``moira.schemas.BACKBONE_CONFIGS``), checked when the pool loads; a display-only
+    # kind has none.
     config: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -107,7 +116,8 @@ class RoutingDefaults(_Strict):
     router: str = "embedding"
     # Which texts that router compares with: simple | abstract | examples | all.
     descriptions: Literal["simple", "abstract", "examples", "all"] = "simple"
-    # Further make_router keyword arguments for that router (e.g. temperature, mode).
+    # Further make_router keyword arguments for that router (e.g. temperature, mode): the fields of
+    # its options model (``moira.schemas.ROUTER_OPTIONS``), checked when the pool loads.
     options: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -146,3 +156,87 @@ class PoolManifest(_Strict):
                     raise ValueError(f"task {t!r} belongs to both {owner[t]!r} and {e.id!r}")
                 owner[t] = e.id
         return self
+
+
+# -- checks that need the router and backbone registries ------------------------------------------
+def _model_of(annotation: Any) -> type[BaseModel] | None:
+    """The pydantic model inside ``annotation`` (``X``, ``X | None``, ``list[X]``), if any."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in get_args(annotation):
+        found = _model_of(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def allowed_fields(loc: Sequence[str | int]) -> list[str]:
+    """The field names the manifest accepts at ``loc`` (e.g. ``["experts", 0]`` → ExpertSpec's)."""
+    model: type[BaseModel] | None = PoolManifest
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        field = model.model_fields.get(part) if model is not None else None
+        model = _model_of(field.annotation) if field is not None else None
+    return list(model.model_fields) if model is not None else []
+
+
+def plugin_problems(data: Mapping[str, Any]) -> list[Problem]:
+    """Problems of ``routing`` and ``backbone`` that only the registered routers and backbone kinds
+    can see: an unknown router, options it does not take, a backbone config that does not fit its
+    kind. Parts that are malformed as such are left to the manifest's own schema.
+
+    The schemas are looked up in ``moira.schemas`` (a registry below ``experts`` that the routers and
+    backbones fill where they are defined), so this module never imports ``moira.routers``.
+    """
+    from moira.schemas import BACKBONE_CONFIGS, ROUTER_OPTIONS
+
+    problems: list[Problem] = []
+    routing = data.get("routing")
+    if isinstance(routing, Mapping):
+        router = routing.get("router", RoutingDefaults.model_fields["router"].default)
+        options = routing.get("options") or {}
+        if isinstance(router, str) and isinstance(options, Mapping):
+            try:
+                schema = ROUTER_OPTIONS[router]
+            except UnknownNameError as err:
+                problems.append(Problem("routing.router", str(err)))
+            else:
+                problems += _router_problems(router, schema, routing, options)
+    backbone = data.get("backbone")
+    if isinstance(backbone, Mapping) and isinstance(backbone.get("kind"), str):
+        kind, config = backbone["kind"], backbone.get("config") or {}
+        if isinstance(config, Mapping):
+            if kind in BACKBONE_CONFIGS:
+                for p in check_schema(BACKBONE_CONFIGS[kind], config, "setting", f"of backbone kind {kind!r}"):
+                    problems.append(replace(p, loc=".".join(x for x in ("backbone.config", p.loc) if x)))
+            elif config:
+                known = BACKBONE_CONFIGS.names()
+                close = difflib.get_close_matches(kind, known, n=3)
+                hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+                problems.append(Problem(
+                    "backbone.config",
+                    f"backbone kind {kind!r} is a display-only name, so nothing reads its config.{hint} "
+                    f"Kinds with a config: {', '.join(sorted(known))}; or drop backbone.config",
+                ))
+    return problems
+
+
+def _router_problems(router: str, schema: type, routing: Mapping[str, Any], options: Mapping[str, Any]) -> list[Problem]:
+    # "descriptions" has its own field (routing.descriptions), so it is not an option here.
+    fields = [f for f in schema_fields(schema) if f != "descriptions"]
+    owner = f"of router {router!r}"
+    problems = []
+    for key in options:
+        if key == "descriptions":
+            problems.append(Problem("routing.options.descriptions", "set it as routing.descriptions, not as an option"))
+        elif key not in fields:
+            problems.append(Problem(f"routing.options.{key}", unknown_key_message(str(key), fields, "option", owner)))
+    known = {k: v for k, v in options.items() if k in fields}
+    desc = routing.get("descriptions", RoutingDefaults.model_fields["descriptions"].default)
+    if "descriptions" in schema_fields(schema) and desc in DESCRIPTION_KINDS:  # other values: the schema's error
+        known["descriptions"] = desc
+    for p in check_schema(schema, known, "option", owner):
+        loc = "routing.descriptions" if p.loc == "descriptions" else ".".join(x for x in ("routing.options", p.loc) if x)
+        problems.append(replace(p, loc=loc))
+    return problems

@@ -14,22 +14,39 @@ import yaml
 from pydantic import ValidationError
 
 from moira.errors import PoolError, UnknownNameError
-from moira.experts.manifest import ExpertSpec, PoolManifest
+from moira.experts.manifest import DESCRIPTION_KINDS, ExpertSpec, PoolManifest, allowed_fields, plugin_problems
+from moira.schemas import Problem, unknown_key_message
 
 DescriptionKind = Literal["simple", "abstract", "examples", "all"]
-DESCRIPTION_KINDS: tuple[str, ...] = ("simple", "abstract", "examples", "all")
 
 
-def _format_validation_error(source: str, err: ValidationError) -> str:
-    lines = [f"{source}: invalid pool manifest ({err.error_count()} problem(s))"]
+def _shown(value: object) -> str:
+    shown = repr(value) if not isinstance(value, dict | list) else type(value).__name__
+    return shown if len(shown) <= 80 else shown[:77] + "..."
+
+
+def _pydantic_problems(err: ValidationError) -> list[Problem]:
+    """pydantic's errors as problems; an unknown field names the allowed ones ("did you mean")."""
+    out = []
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        got = e.get("input")
-        shown = repr(got) if not isinstance(got, dict | list) else type(got).__name__
-        if len(shown) > 80:
-            shown = shown[:77] + "..."
-        lines.append(f"  - {loc}: {e['msg']} (got {shown})")
-    return "\n".join(lines)
+        parts = list(e["loc"])
+        loc = ".".join(str(p) for p in parts) or "(top level)"
+        if e["type"] == "extra_forbidden" and parts:
+            where = ".".join(str(p) for p in parts[:-1])
+            allowed = allowed_fields(parts[:-1])
+            owner = f"of {where}" if where else "at the top level"
+            out.append(Problem(loc, unknown_key_message(str(parts[-1]), allowed, "field", owner)))
+        else:
+            out.append(Problem(loc, e["msg"].removeprefix("Value error, "), e.get("input"), has_value=True))
+    return out
+
+
+def format_problems(source: str, problems: list[Problem]) -> str:
+    """One line for one problem (``<file>: <field>: <what> (got <value>)``), else one line each."""
+    lines = [f"{p.loc}: {p.message}" + (f" (got {_shown(p.value)})" if p.has_value else "") for p in problems]
+    if len(lines) == 1:
+        return f"{source}: invalid pool manifest: {lines[0]}"
+    return "\n".join([f"{source}: invalid pool manifest ({len(lines)} problems)", *(f"  - {x}" for x in lines)])
 
 
 class ExpertPool:
@@ -50,13 +67,21 @@ class ExpertPool:
     # -- construction -------------------------------------------------------------------------
     @classmethod
     def from_dict(cls, data: object, root: Path | None = None, source: str = "<memory>") -> ExpertPool:
-        """Validate ``data`` (the parsed YAML) into a pool; errors name ``source``, field and value."""
+        """Validate ``data`` (the parsed YAML) into a pool, whole; errors name ``source``, field and value.
+
+        Besides the manifest's own schema, ``routing.options`` are checked against the options
+        of ``routing.router`` and ``backbone.config`` against the config of ``backbone.kind``
+        (``moira.schemas``), so a typo fails here, in one line per problem.
+        """
         if not isinstance(data, dict):
             raise PoolError(f"{source}: a pool manifest must be a mapping, got {type(data).__name__}")
+        problems = plugin_problems(data)  # routing options and backbone config, per router / kind
         try:
             manifest = PoolManifest.model_validate(data)
         except ValidationError as err:
-            raise PoolError(_format_validation_error(source, err)) from None
+            problems = _pydantic_problems(err) + problems
+        if problems:
+            raise PoolError(format_problems(source, problems))
         return cls(manifest, root=root, source=source)
 
     @classmethod
