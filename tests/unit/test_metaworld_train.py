@@ -2,10 +2,13 @@
 with plain PEFT. No simulator; the text encoder is the hashing test double."""
 
 import hashlib
+import json
+from importlib import resources
 
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from moira.benchmarks.metaworld_offline import open_loop_mse
 from moira.tasks.metaworld import families, held_out_tasks, task_by_id
@@ -17,6 +20,11 @@ from moira.policies.metaworld_mlp import MetaWorldMLPConfig, MetaWorldPolicy, Te
 from moira.train.metaworld import TrainConfig, train_pool
 
 ENC = HashingEncoder(384)
+SHIPPED = resources.files("moira.experts") / "pools" / "metaworld" / "pool.yaml"
+
+
+def _shipped() -> dict:
+    return yaml.safe_load(SHIPPED.read_text(encoding="utf-8"))
 
 
 def _dataset(tmp_path, per_family=1):
@@ -29,7 +37,9 @@ def _dataset(tmp_path, per_family=1):
             for _ in range(2):
                 eps.append(Episode(cat[t].instruction, rng.normal(size=(12, 39)).astype(np.float32),
                                    rng.uniform(-1, 1, size=(12, 4)).astype(np.float32)))
-    return write_lerobot_v3(tmp_path / "ds", eps)
+    # The recorder's dataset info (seed, noise, ...), as `moira data record metaworld` writes it.
+    info = {"moira": _shipped()["meta"]["dataset_info"]}
+    return write_lerobot_v3(tmp_path / "ds", eps, extra_info=info)
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +63,40 @@ def test_pool_manifest_is_complete(pool_dir):
         assert hashlib.sha256(blob).hexdigest() == e.adapter.sha256
     bb = pool.manifest.backbone
     assert hashlib.sha256((pool_dir / bb.path).read_bytes()).hexdigest() == bb.sha256
+
+
+def _field_paths(obj, prefix="") -> set[str]:
+    """Every mapping key path in ``obj`` (list items share one path: ``experts[].adapter.sha256``)."""
+    if isinstance(obj, dict):
+        out = set()
+        for k, v in obj.items():
+            path = f"{prefix}.{k}" if prefix else str(k)
+            out |= {path} | _field_paths(v, path)
+        return out
+    if isinstance(obj, list):
+        return set().union(*(_field_paths(v, prefix + "[]") for v in obj)) if obj else set()
+    return set()
+
+
+def test_training_writes_every_field_of_the_shipped_manifest(pool_dir):
+    shipped, text = _shipped(), (pool_dir / "pool.yaml").read_text()
+    written = yaml.safe_load(text)
+    missing = _field_paths(shipped) - _field_paths(written)
+    assert not missing, f"the shipped manifest has fields training does not write: {sorted(missing)}"
+    # The settings a rebuild must not change silently: the default router, abstention, fallback.
+    for key in ("name", "description", "fallback", "routing", "confidence_threshold"):
+        assert written[key] == shipped[key], key
+    assert written["routing"] == {"router": "embedding", "descriptions": "examples"}
+    # The note above the routing default is written too, so the rebuilt file reads like the shipped one.
+    note = next(line for line in SHIPPED.read_text(encoding="utf-8").splitlines() if line.startswith("# Measured"))
+    assert f"{note}\nrouting:\n" in text
+    assert load_pool(pool_dir).manifest.routing.descriptions == "examples"
+
+
+def test_adapter_configs_are_written_in_a_stable_order(pool_dir):
+    for cfg in (pool_dir / "adapters").glob("*/adapter_config.json"):
+        modules = json.loads(cfg.read_text())["target_modules"]
+        assert modules == sorted(modules), cfg
 
 
 def test_adapters_load_with_plain_peft_and_change_the_output(pool_dir):

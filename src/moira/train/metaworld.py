@@ -59,6 +59,13 @@ DESCRIPTIONS: dict[str, dict[str, str]] = {
         "abstract": "relocates the end effector or drives an object across the table surface by contact without lifting it",
     },
 }
+# The pool's routing default (``make_router(None, pool)``), measured best in the README's routing
+# table: MiniLM over the specialists' trained instructions, max similarity. Training writes it, so a
+# rebuild never silently changes the default router; the comment is written above it.
+ROUTING: dict[str, Any] = {"router": "embedding", "descriptions": "examples"}
+ROUTING_COMMENT = "# Measured best (README): MiniLM over the specialists' trained instructions, max similarity."
+# Decisions whose top probability is below this abstain to the generalist; 0: never by default.
+CONFIDENCE_THRESHOLD = 0.0
 GENERALIST_DESCRIPTIONS = {
     "name": "Joint generalist",
     "simple": "does any Meta-World tabletop task: opening, pressing, pulling, picking, placing, pushing, sliding and reaching",
@@ -197,7 +204,17 @@ def fit_adapter(backbone: MetaWorldMLP, samples: Samples, cfg: TrainConfig, seed
         shutil.rmtree(out_dir)
     model.save_pretrained(str(out_dir))
     (out_dir / "README.md").unlink(missing_ok=True)  # PEFT's model-card template: noise in package data
+    _sort_target_modules(out_dir / "adapter_config.json")
     return loss
+
+
+def _sort_target_modules(path: Path) -> None:
+    """PEFT keeps ``target_modules`` as a set and writes it in hash order, which changes with
+    ``PYTHONHASHSEED`` from run to run; sorted, a rebuild writes the same adapter_config.json bytes."""
+    config = json.loads(path.read_text(encoding="utf-8"))
+    if isinstance(config.get("target_modules"), list):
+        config["target_modules"] = sorted(config["target_modules"])
+    path.write_text(json.dumps(config, indent=2, sort_keys=True), encoding="utf-8")  # PEFT's own layout
 
 
 def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, console: Any = None) -> Path:
@@ -300,7 +317,8 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
         "backbone": {"kind": "metaworld-mlp", "path": "backbone.safetensors", "sha256": sha256_file(out / "backbone.safetensors"),
                      "config": asdict(cfg.model)},
         "fallback": GENERALIST_ID,
-        "confidence_threshold": 0.0,
+        "routing": dict(ROUTING),
+        "confidence_threshold": CONFIDENCE_THRESHOLD,
         "experts": experts,
         "meta": {"train_config": cfg_dict, "backbone_loss": round(losses["backbone"], 6),
                  "backbone_tasks": bb_tasks, "missing_tasks": missing,
@@ -310,7 +328,8 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
                             "when the dataset folder does not exist)",
                  "dataset_info": {k: v for k, v in read_lerobot(cfg.dataset).info.get("moira", {}).items() if k != "env_of_task"}},
     }
-    (out / "pool.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False, width=120))
+    text = yaml.safe_dump(manifest, sort_keys=False, width=120)
+    (out / "pool.yaml").write_text(text.replace("\nrouting:\n", f"\n{ROUTING_COMMENT}\nrouting:\n", 1))
     from moira.experts import load_pool
 
     load_pool(out)  # validate what we wrote
