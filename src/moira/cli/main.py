@@ -36,12 +36,15 @@ app.add_typer(bench_app, name="bench")
 def _mount() -> None:
     # Commands that live in their own modules (each imports its heavy libraries lazily).
     from moira.cli import bench_metaworld, data, lm, serving, train
+    from moira.cli import serve as serve_cli
 
     app.add_typer(lm.app, name="lm")
     app.add_typer(train.app, name="train")
     app.add_typer(data.app, name="data")
     bench_app.command("metaworld")(bench_metaworld.bench_metaworld)
     bench_app.command("serving")(serving.serving)
+    app.command("serve")(serve_cli.serve)
+    bench_app.command("server")(serve_cli.bench_server)
 
 
 _mount()

@@ -1,0 +1,117 @@
+"""``moira serve``: the policy server; ``moira bench server``: its latency and throughput under load.
+
+Examples::
+
+    moira serve --pool metaworld
+    moira serve --pool metaworld --regime disk-swap --port 8001 --token s3cret
+    moira serve --pool metaworld --host 0.0.0.0 --token "$MOIRA_TOKEN" --max-batch 32 --batch-window-ms 3
+    moira bench server --json > server-bench.json
+    moira bench server --clients 1,8 --steps 20
+
+Mount them with ``app.command("serve")(serve)`` and ``bench_app.command("server")(bench_server)``.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from moira.cli.common import err_console, handle_errors, print_json, quiet_libraries
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@handle_errors
+def serve(
+    pool: Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")] = "metaworld",
+    regime: Annotated[str, typer.Option(help="resident | disk-swap | multi-lora.")] = "multi-lora",
+    host: Annotated[str, typer.Option(help="Interface to listen on (loopback unless told otherwise).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port (0: a free one, printed).")] = 8000,
+    token: Annotated[
+        str | None, typer.Option(envvar="MOIRA_TOKEN", help="Require 'Authorization: Api-Key <token>' (env MOIRA_TOKEN).")
+    ] = None,
+    max_batch: Annotated[int, typer.Option(help="At most this many episodes per batch.")] = 64,
+    batch_window_ms: Annotated[float, typer.Option(help="How long a batch waits for more robots (ms).")] = 5.0,
+    max_frame_bytes: Annotated[int, typer.Option(help="Refuse websocket frames and HTTP bodies above this size.")] = 8 * 1024 * 1024,
+    episode_timeout_s: Annotated[float, typer.Option(help="End episodes idle for this long (s).")] = 600.0,
+    router: Annotated[str | None, typer.Option("--router", "-r", help="Router name (default: the pool's).")] = None,
+    device: Annotated[str, typer.Option(help="cpu | cuda | cuda:N.")] = "cpu",
+    log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "warning",
+) -> None:
+    """Serve a pool's routed experts: openpi websocket at /, HTTP under /v1, /healthz, /metrics."""
+    from moira.engine import Engine, backend_for_pool
+    from moira.experts import load_pool
+    from moira.routers import make_router
+    from moira.server.app import ServerConfig, bind, build_app
+    from moira.server.app import serve as run
+
+    cfg = ServerConfig(max_batch=max_batch, batch_window_ms=batch_window_ms, token=token,
+                       max_frame_bytes=max_frame_bytes, episode_timeout_s=episode_timeout_s,
+                       reap_every_s=min(10.0, episode_timeout_s / 2))
+    quiet_libraries()
+    sock = bind(host, port)  # fail on a busy port before loading anything
+    p = load_pool(pool)
+    # The pool's experts only (the bare backbone is no expert the router can choose); a bad adapter
+    # file is refused here.
+    backend = backend_for_pool(p, regime=regime, device=device, bare_expert=None)
+    engine = Engine(make_router(router, p), backend)
+    app = build_app(engine, cfg)
+    h, bound = sock.getsockname()[:2]
+    shown = f"[{h}]" if ":" in h else h
+    print(f"moira serve: listening on ws://{shown}:{bound} (HTTP http://{shown}:{bound}/v1, docs /docs, metrics /metrics)",
+          flush=True)
+    print(f"moira serve: pool {p.name!r}, regime {regime}, router {engine.metadata()['router']}, "
+          f"experts {', '.join(backend.expert_ids)}; actions ({backend.horizon}, {backend.action_dim})", flush=True)
+    if not _loopback(h) and token is None:
+        err_console.print(f"warning: listening on {h} without a token: anyone who can reach this port can drive the robots",
+                          markup=False, highlight=False)
+    try:
+        run(app, sock, log_level=log_level)
+    finally:
+        close = getattr(backend, "close", None)
+        if close is not None:
+            close()
+
+
+@handle_errors
+def bench_server(
+    clients: Annotated[str, typer.Option(help="Comma-separated numbers of concurrent clients.")] = "1,8,32",
+    steps: Annotated[int, typer.Option(help="Steps per episode.")] = 50,
+    episodes: Annotated[int, typer.Option(help="Episodes per client (each a new instruction: a re-route).")] = 2,
+    pool: Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")] = "metaworld",
+    regime: Annotated[str, typer.Option(help="resident | disk-swap | multi-lora.")] = "multi-lora",
+    batch_window_ms: Annotated[float, typer.Option(help="The server's batch window (ms).")] = 5.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else on stdout.")] = False,
+    out: Annotated[Path | None, typer.Option("--out", help="Also write the JSON result to this file.")] = None,
+) -> None:
+    """N concurrent loopback clients against a real `moira serve`, beside the same steps in-process."""
+    from moira.benchmarks.server_bench import BenchConfig, markdown_table, run_server_bench
+    from moira.errors import InputError
+
+    try:
+        counts = tuple(int(x) for x in clients.split(",") if x.strip())
+    except ValueError:
+        raise InputError(f"--clients takes comma-separated whole numbers, got {clients!r}") from None
+    cfg = BenchConfig(clients=counts, steps=steps, episodes=episodes, pool=pool, regime=regime,
+                      batch_window_ms=batch_window_ms)
+    quiet_libraries()
+    result = run_server_bench(cfg, progress=lambda msg: err_console.print(msg, markup=False, highlight=False))
+    if out is not None:
+        import json
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(markdown_table(result))

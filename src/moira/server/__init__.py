@@ -1,0 +1,10 @@
+"""MoIRA's policy server: the episode engine behind a websocket (openpi's protocol) and an HTTP API.
+
+* ``moira.server.wire`` — msgpack-numpy frames, byte-compatible with openpi-client (numpy + msgpack only);
+* ``moira.server.batching`` — one worker thread that owns every engine call and forms mixed-expert batches;
+* ``moira.server.metrics`` — Prometheus counters and histograms;
+* ``moira.server.app`` — the FastAPI application (``build_app``) and ``serve``.
+
+This package's ``__init__`` imports nothing, so that ``moira.client`` can use ``wire`` without
+FastAPI, torch or transformers.
+"""

@@ -1,0 +1,242 @@
+"""Dynamic batching: one worker thread owns every engine call and serves concurrent requests together.
+
+Robots on different connections send observations independently. Each request is queued with its
+episode id; the worker takes the first one and keeps collecting until either
+
+* the batch holds one request per connected client that can send one (``expected()``; the clients
+  already waiting need not wait for more: one robot alone is served at once), or ``max_batch``, or
+* ``window_ms`` have passed since the first request arrived,
+
+then serves the whole batch with **one** ``engine.infer`` call, whatever the episodes' experts (the
+engine makes that one ``infer_batch`` of the backend). A second request of an episode already in the
+batch waits for the next batch (an episode has one chunk at a time).
+
+Everything else that touches the engine (starting, ending, routing, reaping) is queued as a call
+and run by the same worker between batches, so torch never runs on the asyncio loop and the
+engine's lock is never contended.
+
+**Isolation.** When a batch fails, its requests are retried per expert (so an adapter file that went
+bad fails only its own expert's requests), and a failing expert group of several requests is retried
+one request at a time (so one bad observation fails only its own request).
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from moira.errors import AdapterError
+
+__all__ = ["BatchStats", "Batcher"]
+
+
+@dataclass
+class _Infer:
+    episode_id: str
+    obs: Mapping[str, Any]
+    future: concurrent.futures.Future
+    t_submit: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
+class _Call:
+    fn: Callable[[], Any]
+    future: concurrent.futures.Future
+
+
+@dataclass
+class BatchStats:
+    """Counters of the batches the worker formed (read them from any thread)."""
+
+    batches: int = 0
+    requests: int = 0
+    retried_batches: int = 0
+    max_size: int = 0
+
+    @property
+    def mean_size(self) -> float:
+        return self.requests / self.batches if self.batches else 0.0
+
+
+class Batcher:
+    """The engine's one worker thread.
+
+    Args:
+        engine: an ``Engine``.
+        max_batch: at most this many episodes per batch.
+        window_ms: how long the first request of a batch may wait for others.
+        expected: how many requests could arrive for this batch (e.g. the open websocket
+            connections); the worker stops waiting once that many are in. None: always wait the window.
+        on_batch: called in the worker after each successful ``engine.infer`` with the results by
+            episode id and the batch size (metrics).
+    """
+
+    def __init__(
+        self, engine: Any, max_batch: int = 64, window_ms: float = 5.0,
+        expected: Callable[[], int] | None = None,
+        on_batch: Callable[[Mapping[str, Any], int], None] | None = None,
+    ):
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be at least 1, got {max_batch}")
+        if window_ms < 0:
+            raise ValueError(f"window_ms must be at least 0, got {window_ms}")
+        self.engine, self.max_batch, self.window_s = engine, int(max_batch), window_ms / 1e3
+        self.expected = expected
+        self.on_batch = on_batch
+        self.stats = BatchStats()
+        self._q: queue.SimpleQueue[_Infer | _Call | None] = queue.SimpleQueue()
+        self._held: collections.deque[_Infer | _Call] = collections.deque()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="moira-batcher", daemon=True)
+        self._thread.start()
+
+    # -- submitting (any thread) -----------------------------------------------------------------------
+    def infer(self, episode_id: str, obs: Mapping[str, Any]) -> concurrent.futures.Future:
+        """Queue one observation; the future resolves to the episode's ``StepResult`` (or its error)."""
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        if self._stop.is_set():
+            fut.set_exception(RuntimeError("the server is shutting down"))
+            return fut
+        self._q.put(_Infer(episode_id, obs, fut))
+        return fut
+
+    def call(self, fn: Callable[[], Any]) -> concurrent.futures.Future:
+        """Run ``fn()`` in the worker (between batches); the future resolves to its result."""
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        if self._stop.is_set():
+            fut.set_exception(RuntimeError("the server is shutting down"))
+            return fut
+        self._q.put(_Call(fn, fut))
+        return fut
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the worker after the work already queued."""
+        self._stop.set()
+        self._q.put(None)
+        self._thread.join(timeout)
+
+    # -- the worker --------------------------------------------------------------------------------
+    def _next(self, timeout: float | None) -> _Infer | _Call | None:
+        if self._held:
+            return self._held.popleft()
+        if timeout is not None and timeout <= 0:
+            return self._q.get_nowait()
+        return self._q.get(timeout=timeout)
+
+    def _target(self) -> int:
+        if self.expected is None:
+            return self.max_batch
+        return max(1, min(self.max_batch, int(self.expected())))
+
+    def _run(self) -> None:
+        while True:
+            try:
+                item = self._next(None)
+            except queue.Empty:  # pragma: no cover - a blocking get does not time out
+                continue
+            if item is None:
+                if self._q.empty() and not self._held:
+                    return
+                continue
+            if isinstance(item, _Call):
+                self._run_call(item)
+                continue
+            self._gather_and_serve(item)
+
+    def _gather_and_serve(self, first: _Infer) -> None:
+        batch: dict[str, _Infer] = {first.episode_id: first}
+        later: list[_Infer | _Call] = []
+        deadline = first.t_submit + self.window_s
+        stopping = False
+        while len(batch) < self.max_batch:
+            # Stop waiting once every client that can send has sent (one robot: at once).
+            wait = 0.0 if len(batch) >= self._target() else deadline - time.perf_counter()
+            try:
+                nxt = self._next(wait)
+            except queue.Empty:
+                break
+            if nxt is None:
+                stopping = True
+                break
+            if isinstance(nxt, _Call) or nxt.episode_id in batch:
+                later.append(nxt)
+                continue
+            batch[nxt.episode_id] = nxt
+        self._serve(batch)
+        self._held.extend(later)
+        if stopping:
+            self._q.put(None)
+
+    @staticmethod
+    def _run_call(item: _Call) -> None:
+        if not item.future.set_running_or_notify_cancel():
+            return
+        try:
+            item.future.set_result(item.fn())
+        except BaseException as err:  # noqa: BLE001 - delivered to the caller
+            item.future.set_exception(err)
+
+    def _serve(self, batch: dict[str, _Infer]) -> None:
+        # A request whose caller went away (a disconnected client) is dropped before serving.
+        live = {e: r for e, r in batch.items() if r.future.set_running_or_notify_cancel()}
+        if not live:
+            return
+        try:
+            results = self.engine.infer({e: r.obs for e, r in live.items()})
+        except Exception as err:  # noqa: BLE001 - isolated below
+            self.stats.retried_batches += 1
+            self._isolate(live, err)
+            return
+        self._deliver(live, results)
+
+    def _deliver(self, reqs: Mapping[str, _Infer], results: Mapping[str, Any]) -> None:
+        n = len(reqs)
+        self.stats.batches += 1
+        self.stats.requests += n
+        self.stats.max_size = max(self.stats.max_size, n)
+        if self.on_batch is not None:
+            try:
+                self.on_batch(results, n)
+            except Exception:  # noqa: BLE001 - metrics never fail a request
+                pass
+        for e, r in reqs.items():
+            r.future.set_result(results[e])
+
+    def _isolate(self, reqs: dict[str, _Infer], err: Exception) -> None:
+        """Serve a failed batch again per expert, then per request, so only the culprits fail."""
+        if len(reqs) == 1:
+            next(iter(reqs.values())).future.set_exception(err)
+            return
+        groups: dict[str, dict[str, _Infer]] = {}
+        for e, r in reqs.items():
+            try:
+                key = self.engine.decision(e).expert_id
+            except Exception:  # noqa: BLE001 - not live yet (its start failed): a group of its own
+                key = f"\0{e}"
+            groups.setdefault(key, {})[e] = r
+        for group in groups.values():
+            try:
+                results = self.engine.infer({e: r.obs for e, r in group.items()})
+            except AdapterError as gerr:  # the expert's adapter is bad: its requests fail, no others
+                for r in group.values():
+                    r.future.set_exception(gerr)
+                continue
+            except Exception as gerr:  # noqa: BLE001
+                if len(group) == 1:
+                    next(iter(group.values())).future.set_exception(gerr)
+                    continue
+                for e, r in group.items():
+                    try:
+                        one = self.engine.infer({e: r.obs})
+                    except Exception as rerr:  # noqa: BLE001
+                        r.future.set_exception(rerr)
+                    else:
+                        self._deliver({e: r}, one)
+                continue
+            self._deliver(group, results)

@@ -1,0 +1,54 @@
+"""Prometheus metrics of one server: requests, errors, batch sizes, per-expert latencies.
+
+Each app has its own ``CollectorRegistry`` (several apps in one process, as in tests, never clash).
+Latencies are in seconds, as Prometheus names them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST as CONTENT_TYPE  # noqa: N811
+
+__all__ = ["CONTENT_TYPE", "ServerMetrics"]
+
+# From a pointer change (multi-LoRA, ~µs) to a cold disk swap or a routing LM call (~s).
+_LATENCY_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+_BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+class ServerMetrics:
+    """The server's counters and histograms, and their text exposition."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter("moira_requests", "Requests served or refused.", ["transport", "endpoint"], registry=r)
+        self.errors = Counter("moira_errors", "Requests answered with an error.", ["transport", "kind"], registry=r)
+        self.batch_size = Histogram("moira_batch_size", "Episodes per engine batch.", buckets=_BATCH_BUCKETS, registry=r)
+        self.route = Histogram("moira_route_seconds", "Routing time charged to a request.", ["expert"],
+                               buckets=_LATENCY_BUCKETS, registry=r)
+        self.switch = Histogram("moira_switch_seconds", "Expert switch time charged to a request.", ["expert"],
+                                buckets=_LATENCY_BUCKETS, registry=r)
+        self.infer = Histogram("moira_infer_seconds", "Batched forward pass a request took part in.", ["expert"],
+                               buckets=_LATENCY_BUCKETS, registry=r)
+        self.connections = Counter("moira_websocket_connections", "Websocket connections accepted.", registry=r)
+
+    def observe_batch(self, results: Mapping[str, Any], n: int) -> None:
+        """Record one engine batch (called by the batcher's worker)."""
+        self.batch_size.observe(n)
+        for res in results.values():
+            t = res.timing
+            if res.routed:
+                self.route.labels(res.expert).observe(t["route_ms"] / 1e3)
+                self.switch.labels(res.expert).observe(t["switch_ms"] / 1e3)
+            self.infer.labels(res.expert).observe(t["infer_ms"] / 1e3)
+
+    def error(self, transport: str, err: BaseException | str) -> None:
+        kind = err if isinstance(err, str) else type(err).__name__
+        self.errors.labels(transport, kind).inc()
+
+    def exposition(self) -> bytes:
+        return generate_latest(self.registry)
