@@ -54,8 +54,13 @@ class RegimeBase:
     """What every built-in regime shares: validation at registration, switch timing, batching.
 
     Subclasses implement ``_install(expert_id)`` (make it active; raise ``AdapterError`` leaving
-    the previous state intact), ``_forward(inputs)`` (run with the active expert) and
-    ``_held_objects()`` (what ``resident_bytes`` counts); ``multi-lora`` overrides ``infer_batch``.
+    the previous state intact), ``_forward(inputs)`` (run with the active expert), ``_register``
+    (one more expert at run time) and ``_held_objects()`` (what ``resident_bytes`` counts);
+    ``multi-lora`` overrides ``infer_batch``.
+
+    ``layouts`` maps every expert id to its validated adapter, or to None for an expert that is the
+    bare backbone (no adapter): every regime serves that like any other expert — ``activate``,
+    ``infer``, mixed batches, ``stats`` — rather than through a side door that skips the regime.
     """
 
     name = "base"
@@ -63,7 +68,7 @@ class RegimeBase:
     def __init__(
         self,
         backbone: nn.Module,
-        adapters: Mapping[str, str | Path],
+        adapters: Mapping[str, str | Path | None],
         device: str | torch.device = "cpu",
         checksums: Mapping[str, str | None] | None = None,
     ):
@@ -75,13 +80,23 @@ class RegimeBase:
         self.backbone_bytes = module_bytes(backbone)
         self._modules_by_name = dict(backbone.named_modules())
         checksums = dict(checksums or {})
-        self.layouts: dict[str, AdapterLayout] = {}
+        # Expert id → its validated adapter, or None: the bare backbone served under that id.
+        self.layouts: dict[str, AdapterLayout | None] = {}
         for eid, path in adapters.items():
-            self.layouts[eid] = inspect_adapter(path, self._modules_by_name, sha256=checksums.get(eid))
+            self.layouts[eid] = self._inspect(eid, path, checksums.get(eid))
         self.active: str | None = None
         self._switch_ns: list[int] = []
         self._lock = threading.RLock()
         self._closed = False
+
+    def _inspect(self, expert_id: str, adapter: str | Path | None, sha256: str | None) -> AdapterLayout | None:
+        if adapter is None:
+            if sha256 is not None:
+                raise InputError(
+                    f"expert {expert_id!r} has no adapter (it is the bare backbone) but a checksum was given for it"
+                )
+            return None
+        return inspect_adapter(adapter, self._modules_by_name, sha256=sha256)
 
     # -- the protocol -------------------------------------------------------------------------------
     @property
@@ -137,13 +152,20 @@ class RegimeBase:
             parts.append((idx, self.infer(take(inputs, idx), e)))
         return scatter(parts, n)
 
-    def add_expert(self, expert_id: str, adapter: str | Path, sha256: str | None = None) -> None:
+    def add_expert(self, expert_id: str, adapter: str | Path | None, sha256: str | None = None) -> None:
+        """Register one more expert at run time (validated first; a refusal changes nothing).
+
+        Args:
+            expert_id: the new id.
+            adapter: its PEFT adapter folder, or None to serve the bare backbone under ``expert_id``.
+            sha256: expected sha256 of the adapter's weights file (None: not checked).
+        """
         with self._lock:
             if self._closed:
                 raise InputError(f"the {self.name} regime was closed; build a new one to serve experts")
             if expert_id in self.layouts:
                 raise InputError(f"expert {expert_id!r} is already registered with the {self.name} regime")
-            layout = inspect_adapter(adapter, self._modules_by_name, sha256=sha256)
+            layout = self._inspect(expert_id, adapter, sha256)
             self._register(expert_id, layout)
             self.layouts[expert_id] = layout
 
@@ -155,7 +177,7 @@ class RegimeBase:
                 device=str(self.device),
                 resident_bytes=module_bytes(*self._held_objects()),
                 backbone_bytes=self.backbone_bytes,
-                adapter_bytes=sum(lay.nbytes for lay in self.layouts.values()),
+                adapter_bytes=sum(lay.nbytes for lay in self.layouts.values() if lay is not None),
                 experts=len(self.layouts),
                 adapters_held=self._adapters_held(),
                 active=self.active,
@@ -186,14 +208,14 @@ class RegimeBase:
     def _forward(self, inputs: Inputs) -> Outputs:
         raise NotImplementedError
 
-    def _register(self, expert_id: str, layout: AdapterLayout) -> None:
+    def _register(self, expert_id: str, layout: AdapterLayout | None) -> None:
         raise NotImplementedError
 
     def _held_objects(self) -> list[Any]:
         raise NotImplementedError
 
     def _adapters_held(self) -> int:
-        return len(self.layouts)
+        return sum(1 for lay in self.layouts.values() if lay is not None)
 
     def _extra_stats(self) -> dict[str, Any]:
         return {}

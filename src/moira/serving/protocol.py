@@ -56,8 +56,11 @@ class ServingRegime(Protocol):
         """One batch whose sample ``i`` runs with ``expert_ids[i]``; outputs in input order."""
         ...
 
-    def add_expert(self, expert_id: str, adapter: str | Path, sha256: str | None = None) -> None:
-        """Register one more expert at run time (validated first; a refusal changes nothing)."""
+    def add_expert(self, expert_id: str, adapter: str | Path | None, sha256: str | None = None) -> None:
+        """Register one more expert at run time (validated first; a refusal changes nothing).
+
+        ``adapter=None`` serves the bare backbone under ``expert_id``.
+        """
         ...
 
     def stats(self) -> RegimeStats:

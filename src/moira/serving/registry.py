@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from moira.errors import AdapterError
+from moira.errors import AdapterError, InputError
 from moira.registry import Registry
 
 if TYPE_CHECKING:
@@ -41,7 +41,7 @@ def regime_names() -> list[str]:
 def make_regime(
     name: str,
     backbone: nn.Module,
-    adapters: Mapping[str, str | Path],
+    adapters: Mapping[str, str | Path | None],
     device: str | torch.device = "cpu",
     checksums: Mapping[str, str | None] | None = None,
     **opts: Any,
@@ -53,7 +53,9 @@ def make_regime(
         backbone: the base model. ``disk-swap`` and ``multi-lora`` wrap its targeted ``nn.Linear``
             modules in place (weights shared, not copied); ``close()`` restores them. ``resident``
             deep-copies it per expert and leaves it untouched.
-        adapters: expert id → PEFT adapter folder.
+        adapters: expert id → PEFT adapter folder, or None: serve the bare backbone under that id
+            (resident: an unmerged copy; disk-swap: every swap slot cleared; multi-lora: a slot of
+            zero factors), so "the backbone alone" is an expert like any other, batches included.
         device: where forward passes run ("cpu", "cuda", "cuda:1", ...). The backbone is moved there.
         checksums: expert id → expected sha256 of ``adapter_model.safetensors`` (None: not checked).
         **opts: regime options (e.g. ``lru_size`` for disk-swap).
@@ -72,6 +74,7 @@ def regime_from_pool(
     pool: Any,
     device: str | torch.device = "cpu",
     experts: Sequence[str] | None = None,
+    bare_expert: str | None = None,
     **opts: Any,
 ) -> RegimeBase:
     """Build a regime over an ``ExpertPool``'s adapters (manifest sha256 checksums verified).
@@ -82,10 +85,15 @@ def regime_from_pool(
         pool: an ``ExpertPool``.
         device: where forward passes run.
         experts: a subset of expert ids (default: every expert that has an adapter).
+        bare_expert: also serve the backbone without any adapter under this id (None: not served).
         **opts: regime options.
+
+    Raises:
+        AdapterError: an expert asked for has no adapter, or an adapter is refused.
+        InputError: ``bare_expert`` is already the id of one of the pool's served experts.
     """
     ids = list(experts) if experts is not None else [e.id for e in pool if e.adapter is not None]
-    adapters: dict[str, Path] = {}
+    adapters: dict[str, Path | None] = {}
     sums: dict[str, str | None] = {}
     for eid in ids:
         path = pool.adapter_path(eid)
@@ -93,4 +101,11 @@ def regime_from_pool(
             raise AdapterError(f"expert {eid!r} of pool {pool.name!r} has no adapter; it cannot be served by a LoRA regime")
         adapters[eid] = path
         sums[eid] = pool[eid].adapter.sha256
+    if bare_expert is not None:
+        if bare_expert in adapters:
+            raise InputError(
+                f"bare_expert {bare_expert!r} is already an expert of pool {pool.name!r} with an adapter; "
+                f"pick another id for the backbone alone"
+            )
+        adapters[bare_expert] = None
     return make_regime(name, backbone, adapters, device=device, checksums=sums, **opts)

@@ -25,7 +25,7 @@ class ResidentRegime(RegimeBase):
 
     Args:
         backbone: the base model; deep-copied per expert and left untouched.
-        adapters: expert id → PEFT adapter folder.
+        adapters: expert id → PEFT adapter folder (None: an unmerged copy, the bare backbone).
         device: where the copies live.
         checksums: expert id → sha256 of the weights file.
     """
@@ -33,7 +33,7 @@ class ResidentRegime(RegimeBase):
     def __init__(
         self,
         backbone: nn.Module,
-        adapters: Mapping[str, str | Path],
+        adapters: Mapping[str, str | Path | None],
         device: str | torch.device = "cpu",
         checksums: Mapping[str, str | None] | None = None,
     ):
@@ -45,8 +45,10 @@ class ResidentRegime(RegimeBase):
         for eid, lay in self.layouts.items():
             self.models[eid] = self._merged_copy(lay)
 
-    def _merged_copy(self, layout: AdapterLayout) -> nn.Module:
+    def _merged_copy(self, layout: AdapterLayout | None) -> nn.Module:
         model = copy.deepcopy(self._template).to(self.device).eval()
+        if layout is None:
+            return model  # the bare backbone: nothing to merge
         buf = read_packed(layout)
         with torch.no_grad():
             for m in layout.modules:
@@ -57,7 +59,7 @@ class ResidentRegime(RegimeBase):
                 w.add_(b @ a, alpha=m.scaling)  # PEFT's merge: W + scaling * B @ A
         return model
 
-    def _register(self, expert_id: str, layout: AdapterLayout) -> None:
+    def _register(self, expert_id: str, layout: AdapterLayout | None) -> None:
         self.models[expert_id] = self._merged_copy(layout)
 
     def _install(self, expert_id: str) -> None:
