@@ -6,6 +6,7 @@ from moira.experts.manifest import (
     Descriptions,
     Example,
     ExpertSpec,
+    PolicyRef,
     PoolManifest,
     RoutingDefaults,
 )
@@ -19,6 +20,7 @@ __all__ = [
     "Example",
     "ExpertPool",
     "ExpertSpec",
+    "PolicyRef",
     "PoolManifest",
     "RoutingDefaults",
     "builtin_pool_names",

@@ -66,6 +66,48 @@ class BackboneRef(_Strict):
     config: dict[str, Any] = Field(default_factory=dict)
 
 
+class PolicyRef(_Strict):
+    """An expert that is a whole policy of its own instead of an adapter on the pool's backbone.
+
+    ``kind: lerobot`` — a LeRobot pretrained policy folder (``config.json`` + ``model.safetensors``
+    and its processor files, as ``save_pretrained`` writes them), optionally with a PEFT adapter on
+    it; experts naming the same ``path`` share one loaded backbone and are served by one regime.
+    ``kind: remote`` — an openpi-protocol websocket policy server (``moira serve``, openpi's
+    ``serve_policy.py``); MoIRA is its client. Relative paths are relative to the manifest's folder.
+    """
+
+    kind: Literal["lerobot", "remote"]
+    # lerobot: the pretrained policy folder (the backbone).
+    path: str | None = None
+    # lerobot: a PEFT LoRA adapter folder trained on that policy (none: the policy as it is).
+    adapter: AdapterRef | None = None
+    # lerobot: LeRobot input feature → the observation key that feeds it. Unnamed features
+    # ``observation.X`` read ``observation/X`` (openpi's spelling) or ``observation.X``.
+    inputs: dict[str, str] = Field(default_factory=dict)
+    # remote: ``ws://host:port`` of the server.
+    url: str | None = Field(default=None, pattern=r"^wss?://[^/\s]+(/.*)?$")
+    # remote: sent as ``Authorization: Api-Key <token>``; ``$NAME`` reads the environment variable NAME.
+    token: str | None = None
+    # remote: seconds to wait for the connection and for each reply before the expert's episodes fail.
+    timeout_s: float = Field(default=10.0, gt=0)
+
+    @field_validator("adapter", mode="before")
+    @classmethod
+    def _adapter_from_string(cls, v: Any) -> Any:
+        return {"path": v} if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _fields_of_kind(self) -> PolicyRef:
+        own = {"lerobot": {"path", "adapter", "inputs"}, "remote": {"url", "token", "timeout_s"}}[self.kind]
+        other = sorted(f for f in self.model_fields_set if f != "kind" and f not in own)
+        if other:
+            raise ValueError(f"{', '.join(other)} not used by a {self.kind} policy (its fields: {', '.join(sorted(own))})")
+        need = {"lerobot": "path", "remote": "url"}[self.kind]
+        if getattr(self, need) is None:
+            raise ValueError(f"a {self.kind} policy needs {need!r}")
+        return self
+
+
 class ExpertSpec(_Strict):
     """One expert the router can choose."""
 
@@ -80,6 +122,8 @@ class ExpertSpec(_Strict):
     # measure generalisation).
     held_out_tasks: list[str] = Field(default_factory=list)
     adapter: AdapterRef | None = None
+    # A policy of its own (a LeRobot policy, a remote server) instead of ``adapter``.
+    policy: PolicyRef | None = None
     embodiment: str | None = None
     tags: list[str] = Field(default_factory=list)
     # Free metadata (training seed, step budget, ...); never read by routers.
@@ -100,6 +144,8 @@ class ExpertSpec(_Strict):
 
     @model_validator(mode="after")
     def _tasks_disjoint(self) -> ExpertSpec:
+        if self.adapter is not None and self.policy is not None:
+            raise ValueError("an expert has either 'adapter' (on the pool's backbone) or 'policy', not both")
         both = sorted(set(self.tasks) & set(self.held_out_tasks))
         if both:
             raise ValueError(f"tasks {both} are listed in both 'tasks' and 'held_out_tasks'")
