@@ -193,7 +193,7 @@ class MultiLoraRegime(RegimeBase):
 
     Args:
         backbone: wrapped in place (targeted ``nn.Linear`` modules replaced; weights shared).
-        adapters: expert id → PEFT adapter folder.
+        adapters: expert id → PEFT adapter folder (None: the bare backbone, a slot of zero factors).
         device: where the backbone and the stacked adapters live.
         checksums: expert id → sha256 of the weights file.
     """
@@ -201,7 +201,7 @@ class MultiLoraRegime(RegimeBase):
     def __init__(
         self,
         backbone: nn.Module,
-        adapters: Mapping[str, str | Path],
+        adapters: Mapping[str, str | Path | None],
         device: str | torch.device = "cpu",
         checksums: Mapping[str, str | None] | None = None,
     ):
@@ -214,12 +214,13 @@ class MultiLoraRegime(RegimeBase):
         n = len(self.layouts)
         ranks: dict[str, int] = {}
         for lay in self.layouts.values():
-            for m in lay.modules:
+            for m in lay.modules if lay is not None else ():
                 ranks[m.module] = max(ranks.get(m.module, 0), m.rank)
         for name, r in ranks.items():
             self._wrap(name, n, r)
         for i, (eid, lay) in enumerate(self.layouts.items()):
-            self._fill(i, lay)
+            if lay is not None:  # the bare backbone's slot stays zero: rank 0 at every layer
+                self._fill(i, lay)
             self.slots[eid] = i
 
     def _wrap(self, name: str, n: int, rank: int) -> None:
@@ -238,15 +239,17 @@ class MultiLoraRegime(RegimeBase):
             b = tensor_view(buf, m.b, dtype).to(self.device)
             layer.set_slot(slot, a, b, m.scaling)
 
-    def _register(self, expert_id: str, layout: AdapterLayout) -> None:
+    def _register(self, expert_id: str, layout: AdapterLayout | None) -> None:
         n = len(self.slots) + 1
-        for m in layout.modules:
+        modules = layout.modules if layout is not None else ()  # None: the bare backbone, zeros
+        for m in modules:
             if m.module not in self.layers:
                 self._wrap(m.module, n, m.rank)
         for name, layer in self.layers.items():
-            need = next((m.rank for m in layout.modules if m.module == name), 0)
+            need = next((m.rank for m in modules if m.module == name), 0)
             layer.grow(n, max(need, layer.lora_a.shape[2]))
-        self._fill(n - 1, layout)
+        if layout is not None:
+            self._fill(n - 1, layout)
         self.slots[expert_id] = n - 1
 
     def _install(self, expert_id: str) -> None:
