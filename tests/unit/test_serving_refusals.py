@@ -12,7 +12,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from moira.errors import AdapterError
+from moira.errors import AdapterError, InputError
 from moira.experts import ExpertPool
 from moira.provenance import sha256_file
 from moira.serving import make_regime, regime_from_pool, regime_names
@@ -298,3 +298,18 @@ def test_regime_from_pool_verifies_checksums(setup, name):
     torch.testing.assert_close(regime.infer(x, "b"), refs["b"], atol=ATOL, rtol=0)
     with pytest.raises(AdapterError, match="checksum mismatch"):
         regime_from_pool(name, copy.deepcopy(backbone), _pool(adapters, {**sums, "b": "ab" * 32}))
+
+
+@pytest.mark.parametrize("name", regime_names())
+def test_regime_from_pool_serves_the_bare_backbone(setup, name):
+    backbone, adapters, x, refs = setup
+    pool = _pool(adapters, {})
+    regime = regime_from_pool(name, copy.deepcopy(backbone), pool, bare_expert="__backbone__")
+    assert sorted(regime.expert_ids) == sorted([*adapters, "__backbone__"])
+    with torch.no_grad():
+        base_out = backbone(x)
+    torch.testing.assert_close(regime.infer(x, "__backbone__"), base_out, atol=ATOL, rtol=0)
+    torch.testing.assert_close(regime.infer(x, "b"), refs["b"], atol=ATOL, rtol=0)
+    first = next(iter(adapters))
+    with pytest.raises(InputError, match="already an expert of pool"):
+        regime_from_pool(name, copy.deepcopy(backbone), pool, bare_expert=first)

@@ -12,6 +12,8 @@ from moira.serving import ExpertHandle, RegimeStats, ServingRegime, make_regime,
 from moira.testing.serving import AdapterSpec, TinyMLP, peft_reference, write_random_adapters
 
 ATOL = 1e-5
+# The id under which the tests serve the backbone alone (an expert with no adapter).
+BARE = "__backbone__"
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +85,57 @@ def test_contract(mlp_setup, name):
     # dict inputs are forward kwargs
     torch.testing.assert_close(regime.infer({"x": x}, "d"), refs["d"], atol=ATOL, rtol=0)
     assert s.to_dict()["regime"] == name
+
+
+@pytest.mark.parametrize("name", regime_names())
+def test_bare_expert_is_the_untouched_backbone(mlp_setup, name):
+    """``None`` for an adapter serves the bare backbone as an expert: infer, activate, mixed
+    batches, stats and add_expert all see it like any other."""
+    backbone, adapters, x, refs, base_out = mlp_setup
+    plain = make_regime(name, copy.deepcopy(backbone), adapters).stats()
+    regime = make_regime(name, copy.deepcopy(backbone), {**adapters, BARE: None})
+    assert BARE in regime.expert_ids
+    torch.testing.assert_close(regime.infer(x, BARE), base_out, atol=ATOL, rtol=0)
+    for eid in ("a", BARE, "c", BARE, "d"):  # no adapter leaks into the bare expert, nor out of it
+        torch.testing.assert_close(regime.activate(eid)(x), refs.get(eid, base_out), atol=ATOL, rtol=0)
+    ids = ["a", BARE, "c", BARE, "d", "b"]
+    y = regime.infer_batch(x, ids)
+    for i, eid in enumerate(ids):
+        torch.testing.assert_close(y[i], (base_out if eid == BARE else refs[eid])[i], atol=ATOL, rtol=0)
+    regime.activate(BARE)
+    s = regime.stats()
+    assert s.active == BARE and s.experts == 5
+    assert s.adapter_bytes == plain.adapter_bytes  # the bare expert holds no adapter
+    regime.add_expert("also-bare", None)
+    torch.testing.assert_close(regime.infer(x, "also-bare"), base_out, atol=ATOL, rtol=0)
+    y = regime.infer_batch(x, ["also-bare", "b", BARE, "b", "also-bare", "a"])
+    for i, eid in enumerate(["also-bare", "b", BARE, "b", "also-bare", "a"]):
+        torch.testing.assert_close(y[i], refs.get(eid, base_out)[i], atol=ATOL, rtol=0)
+    assert regime.stats().experts == 6
+    with pytest.raises(InputError, match="no adapter .* but a checksum"):
+        regime.add_expert("bare-with-sum", None, sha256="ab" * 32)
+
+
+def test_only_bare_experts(mlp_setup):
+    """A regime may serve nothing but the backbone (no layer is ever wrapped)."""
+    backbone, _, x, _, base_out = mlp_setup
+    for name in regime_names():
+        regime = make_regime(name, copy.deepcopy(backbone), {BARE: None})
+        torch.testing.assert_close(regime.infer(x, BARE), base_out, atol=ATOL, rtol=0)
+        assert regime.stats().adapters_held == 0
+
+
+def test_disk_swap_bare_expert_clears_every_slot(mlp_setup):
+    backbone, adapters, x, refs, base_out = mlp_setup
+    regime = make_regime("disk-swap", copy.deepcopy(backbone), {**adapters, BARE: None}, lru_size=2)
+    regime.activate("a")
+    regime.activate(BARE)
+    assert all(layer.factors.a is None and layer.factors.b is None for layer in regime.layers.values())
+    s = regime.stats()
+    assert s.adapters_held == 1  # a's bytes stay in the LRU; the bare expert holds none
+    assert regime.prefetch(BARE).done()  # nothing to read
+    torch.testing.assert_close(regime.infer(x, "a"), refs["a"], atol=ATOL, rtol=0)
+    assert regime.stats().extra["lru_hits"] == 1
 
 
 def test_unknown_regime_did_you_mean(mlp_setup):
@@ -161,19 +214,20 @@ def llama_setup(tmp_path_factory):
     inputs = {"input_ids": ids, "use_cache": False}
     with torch.no_grad():
         refs = {eid: peft_reference(model, p)(**inputs).logits for eid, p in adapters.items()}
+        refs[BARE] = model(**inputs).logits
     return model, adapters, inputs, refs
 
 
 @pytest.mark.parametrize("name", regime_names())
 def test_transformer_matches_peft(llama_setup, name):
     model, adapters, inputs, refs = llama_setup
-    regime = make_regime(name, copy.deepcopy(model), adapters)
-    for eid in ("x", "y", "z", "x"):
+    regime = make_regime(name, copy.deepcopy(model), {**adapters, BARE: None})
+    for eid in ("x", "y", "z", BARE, "x"):
         torch.testing.assert_close(regime.infer(inputs, eid).logits, refs[eid], atol=ATOL, rtol=0)
-    mixed = ["z", "x", "y"]
-    out = regime.infer_batch(inputs, mixed).logits
-    for i, eid in enumerate(mixed):
-        torch.testing.assert_close(out[i], refs[eid][i], atol=ATOL, rtol=0)
+    for mixed in (["z", "x", "y"], ["z", BARE, "x"]):
+        out = regime.infer_batch(inputs, mixed).logits
+        for i, eid in enumerate(mixed):
+            torch.testing.assert_close(out[i], refs[eid][i], atol=ATOL, rtol=0)
 
 
 # -- policies on top of a regime ---------------------------------------------------------------------

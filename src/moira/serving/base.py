@@ -13,7 +13,8 @@ regime          memory                                       switch
 
 Callers see the protocol (:mod:`moira.serving.protocol`) and build regimes through the registry
 (:mod:`moira.serving.registry`); a regime module builds on :class:`RegimeBase` and imports what it
-needs from here (``Inputs``, ``Outputs``, ``call_backbone``, ``register_regime``, ``to_device``).
+needs from here (``Inputs``, ``Outputs``, ``call_backbone``, ``register_regime``, ``scatter``,
+``take``, ``to_device``).
 
 Usage::
 
@@ -47,7 +48,7 @@ from moira.serving.registry import register_regime
 from moira.serving.stats import RegimeStats, module_bytes
 
 # What a regime module needs, importable from one place.
-__all__ = ["Inputs", "Outputs", "RegimeBase", "call_backbone", "register_regime", "to_device"]
+__all__ = ["Inputs", "Outputs", "RegimeBase", "call_backbone", "register_regime", "scatter", "take", "to_device"]
 
 
 class RegimeBase:
