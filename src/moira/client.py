@@ -55,6 +55,8 @@ class WebsocketClient:
 
     def __init__(self, host: str = "127.0.0.1", port: int | None = 8000, token: str | None = None,
                  open_timeout: float = 30.0):
+        import inspect
+
         from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
@@ -62,9 +64,11 @@ class WebsocketClient:
         if port is not None and not host.startswith(("ws://", "wss://")):
             uri += f":{port}"
         self.uri = uri
+        # websockets >= 17 asks long-lived connections (not a `with` block) to say so.
+        legacy = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
         try:
             self._ws = connect(uri, compression=None, max_size=None, additional_headers=_auth(token) or None,
-                               open_timeout=open_timeout)
+                               open_timeout=open_timeout, **legacy)
         except InvalidStatus as err:
             body = (err.response.body or b"").decode("utf-8", "replace").strip()
             raise ServerError(f"{uri} refused the connection (HTTP {err.response.status_code}): {body}",

@@ -1,0 +1,508 @@
+"""The server over test doubles: HTTP and websocket paths, every bad input, isolation, reaping, metrics,
+dynamic batching across connections. No real model: tiny policies whose actions depend on the
+expert and the observation, so a reply from the wrong expert or the wrong robot shows."""
+
+import contextlib
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from starlette.testclient import WebSocketDenialResponse
+from starlette.websockets import WebSocketDisconnect
+
+from moira.engine import Engine, PolicyBackend, check_state
+from moira.errors import AdapterError
+from moira.routers import make_router
+from moira.server import wire
+from moira.server.app import ServerConfig, bind, build_app
+from moira.server.batching import Batcher
+from moira.testing import hashing_encoder, tiny_pool
+
+STATE = "observation/state"
+DRAWER, BOWL = "open the top drawer", "put the black bowl on the plate"
+
+
+class LinearPolicy:
+    """actions (4, 2) = W_expert @ state: depends on both the expert and the observation."""
+
+    def __init__(self, seed: int):
+        self.w = np.random.default_rng(seed).normal(size=(8, 3)).astype(np.float32)
+        self.broken = False
+
+    def infer(self, obs):
+        if self.broken:
+            raise AdapterError("adapters/x/adapter_model.safetensors: checksum changed since registration; refusing it")
+        return {"actions": (self.w @ np.asarray(obs[STATE], np.float32)).reshape(4, 2)}
+
+    def reset(self):
+        pass
+
+
+class Backend(PolicyBackend):
+    def check_observation(self, obs):
+        check_state(obs, STATE, 3)
+
+    def observation_spec(self):
+        return {STATE: {"shape": [3], "dtype": "float32"}, "prompt": {"shape": [], "dtype": "str"}}
+
+
+def make_engine():
+    pool = tiny_pool()
+    policies = {eid: LinearPolicy(i) for i, eid in enumerate(pool.ids)}
+    router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False)
+    engine = Engine(router, Backend(policies, horizon=4, action_dim=2))
+    return engine, policies
+
+
+def expected(policies, expert, state):
+    return policies[expert].infer({STATE: state})["actions"]
+
+
+@pytest.fixture
+def server():
+    engine, policies = make_engine()
+    app = build_app(engine, ServerConfig(token=None, max_frame_bytes=4096))
+    with TestClient(app) as client:
+        yield client, engine, policies, app
+
+
+def obs(state=(0.1, 0.2, 0.3), prompt=None):
+    o = {STATE: np.asarray(state, np.float32)}
+    if prompt is not None:
+        o["prompt"] = prompt
+    return o
+
+
+# -- HTTP -------------------------------------------------------------------------------------------
+def test_http_episode_life(server):
+    c, engine, policies, _ = server
+    assert c.get("/healthz").json()["status"] == "ok"
+    ex = c.get("/v1/experts").json()
+    assert [e["id"] for e in ex["experts"]] == ["drawer", "bowl", "generalist"] and ex["action_horizon"] == 4
+    d = c.post("/v1/route", json={"instruction": DRAWER}).json()
+    assert d["expert"] == "drawer" and set(d["probabilities"]) == {"drawer", "bowl", "generalist"}
+    r = c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "robot-1"})
+    assert r.status_code == 201 and r.json()["episode_id"] == "robot-1" and r.json()["decision"]["expert"] == "drawer"
+    a = c.post("/v1/episodes/robot-1/act", json={"observation": {STATE: [1.0, 2.0, 3.0]}}).json()
+    np.testing.assert_allclose(a["actions"], expected(policies, "drawer", np.array([1, 2, 3], np.float32)), rtol=1e-6)
+    assert a["routed"] is True and a["server_timing"]["batch_size"] == 1
+    # a prompt change re-routes the episode
+    a = c.post("/v1/episodes/robot-1/act", json={"observation": {STATE: [1, 2, 3], "prompt": BOWL}}).json()
+    assert a["expert"] == "bowl" and a["routed"] is True
+    rec = c.delete("/v1/episodes/robot-1").json()
+    assert rec["steps"] == 2 and [x["expert"] for x in rec["decisions"]] == ["drawer", "bowl"]
+    assert engine.live == []
+
+
+def test_http_fixed_expert_and_generated_ids(server):
+    c, *_ = server
+    r = c.post("/v1/episodes", json={"instruction": "anything", "expert_id": "bowl"}).json()
+    assert r["decision"]["router"] == "fixed" and r["episode_id"].startswith("http-")
+    assert c.post("/v1/episodes", json={"instruction": "x", "episode_id": r["episode_id"]}).status_code == 409
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "body", "status", "match"),
+    [
+        ("post", "/v1/episodes", {"instruction": "x", "expert_id": "nope"}, 404, "unknown expert"),
+        ("post", "/v1/episodes/ghost/act", {"observation": {STATE: [1, 2, 3]}}, 404, "ghost"),
+        ("delete", "/v1/episodes/ghost", None, 404, "ghost"),
+        ("post", "/v1/route", {"instruction": "   "}, 422, "empty"),
+        ("post", "/v1/episodes", {"instruction": ""}, 422, "empty"),
+        ("post", "/v1/episodes", {"instruction": "x", "episode_id": "bad id!"}, 422, None),
+        ("post", "/v1/route", {"text": "x"}, 422, None),
+    ],
+)
+def test_http_bad_requests_are_clear_4xx(server, method, path, body, status, match):
+    c, *_ = server
+    r = getattr(c, method)(path, **({"json": body} if body is not None else {}))
+    assert r.status_code == status, r.text
+    if match:
+        assert match in r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    ("observation", "match"),
+    [
+        ({STATE: [1, 2]}, "shape"),
+        ({"state": [1, 2, 3]}, "no 'observation/state'"),
+        ({STATE: [1, "a", 3]}, "numbers only"),
+        ({STATE: [[1, 2], [3]]}, "rectangular"),
+        ('{"observation/state": [1e400, 0, 0]}', "NaN or infinite"),
+        ('{"observation/state": [NaN, 0, 0]}', "NaN or infinite"),
+        ({STATE: [1, 2, 3], "prompt": 5}, "must be a string"),
+        ({STATE: "abc"}, "must"),
+    ],
+)
+def test_http_bad_observations(server, observation, match):
+    c, *_ = server
+    c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "r"})
+    if isinstance(observation, str):  # JSON text that Python's encoder would not write
+        r = c.post("/v1/episodes/r/act", content='{"observation": %s}' % observation,
+                   headers={"content-type": "application/json"})
+    else:
+        r = c.post("/v1/episodes/r/act", json={"observation": observation})
+    assert r.status_code == 422, r.text
+    assert match in r.json()["detail"]
+    # the episode and the server are unharmed
+    assert c.post("/v1/episodes/r/act", json={"observation": {STATE: [0, 0, 0]}}).status_code == 200
+
+
+def test_http_malformed_json_and_oversized_bodies(server):
+    c, *_ = server
+    r = c.post("/v1/route", content=b"{not json", headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    r = c.post("/v1/route", content=b"x" * 5000, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "limit of 4096" in r.json()["detail"]
+
+
+def test_http_token():
+    engine, _ = make_engine()
+    with TestClient(build_app(engine, ServerConfig(token="s3cret"))) as c:
+        assert c.get("/healthz").status_code == 200
+        assert c.get("/v1/experts").status_code == 401
+        assert c.get("/v1/experts", headers={"Authorization": "Api-Key wrong"}).status_code == 401
+        r = c.post("/v1/route", json={"instruction": DRAWER}, headers={"Authorization": "Api-Key s3cret"})
+        assert r.status_code == 200
+
+
+def test_metrics(server):
+    c, *_ = server
+    c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "m"})
+    c.post("/v1/episodes/m/act", json={"observation": {STATE: [1, 2, 3]}})
+    c.post("/v1/episodes/m/act", json={"observation": {STATE: [1, 2]}})
+    text = c.get("/metrics").text
+    assert 'moira_requests_total{endpoint="act",transport="http"} 2.0' in text
+    assert 'moira_errors_total{kind="InputError",transport="http"} 1.0' in text
+    assert "moira_batch_size_count 1.0" in text
+    assert 'moira_infer_seconds_count{expert="drawer"} 1.0' in text
+    assert 'moira_route_seconds_count{expert="drawer"} 1.0' in text
+
+
+def test_openapi_schema_is_served(server):
+    c, *_ = server
+    paths = c.get("/openapi.json").json()["paths"]
+    assert {"/v1/route", "/v1/episodes", "/v1/episodes/{episode_id}/act", "/v1/episodes/{episode_id}", "/v1/experts"} <= set(paths)
+
+
+# -- websocket --------------------------------------------------------------------------------------
+def test_websocket_metadata_routing_and_reroute(server):
+    c, engine, policies, _ = server
+    with c.websocket_connect("/") as ws:
+        meta = wire.unpackb(ws.receive_bytes())
+        assert meta["pool"] == "tiny" and meta["experts"] == ["drawer", "bowl", "generalist"]
+        assert meta["action_horizon"] == 4 and meta["action_dim"] == 2 and STATE in meta["observation"]
+        ws.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))
+        r = wire.unpackb(ws.receive_bytes())
+        assert r["expert"] == "drawer" and r["routed"] and r["actions"].dtype == np.float32
+        np.testing.assert_allclose(r["actions"], expected(policies, "drawer", np.float32([1, 2, 3])), rtol=1e-6)
+        assert set(r["server_timing"]) >= {"infer_ms", "batch_size"} and "route_ms" in r and "switch_ms" in r
+        ws.send_bytes(wire.packb(obs((1, 2, 3))))  # the prompt may be left out after the first step
+        assert wire.unpackb(ws.receive_bytes())["routed"] is False
+        ws.send_bytes(wire.packb(obs((1, 2, 3), BOWL)))
+        r = wire.unpackb(ws.receive_bytes())
+        assert r["expert"] == "bowl" and r["routed"]
+        assert len(engine.live) == 1
+    _wait(lambda: engine.live == [])  # the connection's episode ends with it
+
+
+def _refusal(ws):
+    """The text frame of a refusal, then the close."""
+    text = ws.receive_text()
+    with pytest.raises(WebSocketDisconnect) as info:
+        ws.receive_bytes()
+    return text, info.value.code
+
+
+def _raw_array(dtype, data=b"\0" * 12, shape=(3,)):
+    return msgpack.packb({STATE: {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": list(shape)},
+                          "prompt": DRAWER}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    ("frame", "match", "code"),
+    [
+        (b"\xc1\xc1", "malformed msgpack", 1003),
+        (wire.packb([1, 2, 3]), "map with string keys", 1008),
+        (msgpack.packb({1: 2}, use_bin_type=True, strict_types=False), "malformed msgpack", 1003),
+        (wire.packb(obs((1, 2, 3))), "first observation of an episode must carry a 'prompt'", 1008),
+        (wire.packb({"state": [1, 2, 3], "prompt": DRAWER}), "no 'observation/state'", 1008),
+        (wire.packb(obs((1, 2), DRAWER)), "shape (3,), got (2,)", 1008),
+        (wire.packb(obs((np.nan, 0, 0), DRAWER)), "NaN or infinite", 1008),
+        (wire.packb(obs((np.inf, 0, 0), DRAWER)), "NaN or infinite", 1008),
+        (wire.packb({STATE: np.array(["a", "b", "c"]), "prompt": DRAWER}), "real numbers", 1008),
+        (wire.packb({STATE: np.zeros(3, np.float32), "prompt": 7}), "must be a string", 1008),
+        (wire.packb({STATE: np.zeros(3, np.float32), "prompt": "  "}), "empty", 1008),
+        (_raw_array("|O", b"\0" * 24), "not accepted", 1003),
+        (_raw_array("|V4"), "not accepted", 1003),
+        (_raw_array("<c8", b"\0" * 24), "not accepted", 1003),
+        (_raw_array("<f4", b"\0" * 11), "needs 12 bytes", 1003),
+        (b"\x00" * 5000, "limit of 4096", 1009),
+    ],
+)
+def test_websocket_bad_input_is_a_text_frame_then_close(server, frame, match, code):
+    c, engine, *_ = server
+    with c.websocket_connect("/") as ws, c.websocket_connect("/") as other:
+        ws.receive_bytes()
+        other.receive_bytes()
+        ws.send_bytes(frame)
+        text, got = _refusal(ws)
+        assert match in text and "\n" not in text and got == code
+        # every other client keeps being served
+        other.send_bytes(wire.packb(obs((1, 2, 3), BOWL)))
+        assert wire.unpackb(other.receive_bytes())["expert"] == "bowl"
+
+
+def test_websocket_text_frame_is_refused(server):
+    c, *_ = server
+    with c.websocket_connect("/") as ws:
+        ws.receive_bytes()
+        ws.send_text("hello")
+        text, code = _refusal(ws)
+        assert "binary msgpack frame" in text and code == 1003
+
+
+def test_websocket_token():
+    engine, _ = make_engine()
+    with TestClient(build_app(engine, ServerConfig(token="s3cret"))) as c:
+        for headers in ({}, {"Authorization": "Api-Key nope"}, {"Authorization": "s3cret"}):
+            with pytest.raises(WebSocketDenialResponse) as info, c.websocket_connect("/", headers=headers):
+                pass
+            assert info.value.status_code == 401 and "token" in info.value.text
+        with c.websocket_connect("/", headers={"Authorization": "Api-Key s3cret"}) as ws:
+            assert wire.unpackb(ws.receive_bytes())["token_required"] is True
+
+
+def test_abstention_without_fallback_is_refused_for_that_robot_only():
+    pool = tiny_pool(fallback=None)
+    policies = {eid: LinearPolicy(i) for i, eid in enumerate(pool.ids)}
+    router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False,
+                         threshold=0.99)  # every decision abstains
+    engine = Engine(router, Backend(policies, horizon=4, action_dim=2))
+    with TestClient(build_app(engine)) as c:
+        with c.websocket_connect("/") as ws:
+            ws.receive_bytes()
+            ws.send_bytes(wire.packb(obs((1, 2, 3), "juggle three oranges")))
+            text, code = _refusal(ws)
+            assert text.startswith("AbstentionError:") and "no fallback" in text and code == 1008
+        r = c.post("/v1/episodes", json={"instruction": "juggle three oranges"})
+        assert r.status_code == 422 and "no fallback" in r.json()["detail"]
+
+
+def test_an_adapter_that_goes_bad_fails_only_its_experts_requests(server):
+    c, engine, policies, _ = server
+    with c.websocket_connect("/") as good, c.websocket_connect("/") as bad:
+        good.receive_bytes()
+        bad.receive_bytes()
+        good.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))
+        wire.unpackb(good.receive_bytes())
+        policies["bowl"].broken = True
+        bad.send_bytes(wire.packb(obs((1, 2, 3), BOWL)))
+        text, code = _refusal(bad)
+        assert text.startswith("AdapterError:") and "checksum" in text and code == 1011
+        good.send_bytes(wire.packb(obs((3, 2, 1))))
+        assert wire.unpackb(good.receive_bytes())["expert"] == "drawer"
+    r = c.post("/v1/episodes", json={"instruction": BOWL, "episode_id": "b"})
+    assert c.post("/v1/episodes/b/act", json={"observation": {STATE: [1, 2, 3]}}).status_code == 503
+
+
+def test_disconnect_mid_request_ends_its_episode_and_harms_no_one(server):
+    c, engine, policies, app = server
+    with c.websocket_connect("/") as other:
+        other.receive_bytes()
+        for _ in range(3):
+            with c.websocket_connect("/") as ws:
+                ws.receive_bytes()
+                ws.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))
+            # closed without reading the reply
+        other.send_bytes(wire.packb(obs((1, 2, 3), BOWL)))
+        assert wire.unpackb(other.receive_bytes())["expert"] == "bowl"
+        _wait(lambda: len(engine.live) == 1)
+
+
+def test_abandoned_episodes_are_reaped():
+    engine, _ = make_engine()
+    with TestClient(build_app(engine, ServerConfig(episode_timeout_s=0.05, reap_every_s=0.02))) as c:
+        c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "gone"})
+        _wait(lambda: engine.live == [])  # polling the episode would keep it alive
+        assert c.post("/v1/episodes/gone/act", json={"observation": {STATE: [0, 0, 0]}}).status_code == 404
+
+
+# -- batching ---------------------------------------------------------------------------------------
+def test_batcher_serves_waiting_requests_in_one_engine_call_and_isolates_a_bad_expert():
+    engine, policies = make_engine()
+    calls = []
+    real = engine.infer
+
+    def counting(reqs):
+        calls.append(sorted(reqs))
+        return real(reqs)
+
+    engine.infer = counting
+    for eid, text in (("a", DRAWER), ("b", BOWL), ("c", DRAWER)):
+        engine.start(text, episode_id=eid)
+    b = Batcher(engine, max_batch=8, window_ms=10_000, expected=lambda: 3)
+    try:
+        futs = {e: b.infer(e, obs((1, 2, 3))) for e in "abc"}
+        res = {e: f.result(timeout=10) for e, f in futs.items()}
+        assert calls == [["a", "b", "c"]] and b.stats.mean_size == 3
+        assert {e: r.expert for e, r in res.items()} == {"a": "drawer", "b": "bowl", "c": "drawer"}
+        assert all(r.timing["batch_size"] == 3 for r in res.values())
+        # the bowl adapter goes bad: the mixed batch fails, is retried per expert, only "b" fails
+        policies["bowl"].broken = True
+        calls.clear()
+        futs = {e: b.infer(e, obs((1, 2, 3))) for e in "abc"}
+        with pytest.raises(AdapterError):
+            futs["b"].result(timeout=10)
+        assert futs["a"].result(timeout=10).expert == "drawer" and futs["c"].result(timeout=10).expert == "drawer"
+        assert calls[0] == ["a", "b", "c"] and sorted(calls[1:]) == [["a", "c"], ["b"]]
+        # a second request of an episode already in the batch waits for the next batch
+        policies["bowl"].broken = False
+        calls.clear()
+        b.window_s = 0.05  # the batch of the held-back request waits no longer for others
+        f1, f2, f3 = b.infer("a", obs((1, 2, 3))), b.infer("a", obs((3, 2, 1))), b.infer("b", obs((1, 1, 1)))
+        assert f1.result(timeout=10).chunk is not f2.result(timeout=10).chunk and f3.result(timeout=10).expert == "bowl"
+        assert all(len(set(c)) == len(c) for c in calls)
+    finally:
+        b.close()
+
+
+def test_batcher_isolates_one_bad_observation_in_a_batch():
+    engine, _ = make_engine()
+    for eid in "ab":
+        engine.start(DRAWER, episode_id=eid)
+    b = Batcher(engine, max_batch=8, window_ms=10_000, expected=lambda: 2)
+    try:
+        good, bad = b.infer("a", obs((1, 2, 3))), b.infer("b", {STATE: np.zeros(2, np.float32)})
+        assert good.result(timeout=10).expert == "drawer"
+        with pytest.raises(Exception, match="shape"):
+            bad.result(timeout=10)
+    finally:
+        b.close()
+
+
+@contextlib.contextmanager
+def running(app):
+    """``app`` under a real uvicorn on a free loopback port, in a thread."""
+    import uvicorn
+
+    sock = bind("127.0.0.1", 0)
+    srv = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on", ws_per_message_deflate=False))
+    t = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
+    t.start()
+    _wait(lambda: srv.started)
+    try:
+        yield sock.getsockname()[1]
+    finally:
+        srv.should_exit = True
+        t.join(10)
+        sock.close()
+
+
+def test_sixteen_concurrent_robots_on_different_experts_get_their_own_actions_in_mixed_batches():
+    from moira.client import WebsocketClient
+
+    engine, policies = make_engine()
+    app = build_app(engine, ServerConfig(batch_window_ms=50))
+    texts = [DRAWER, BOWL, "close the bottom drawer"]
+    errors, results = [], {}
+    with running(app) as port:
+        start = threading.Barrier(16)
+
+        def robot(i):
+            try:
+                rng = np.random.default_rng(i)
+                with WebsocketClient("127.0.0.1", port) as cl:
+                    start.wait(timeout=30)
+                    got = []
+                    for step in range(10):
+                        s = rng.normal(size=3).astype(np.float32)
+                        r = cl.infer({STATE: s, "prompt": texts[i % 3] if step < 5 else texts[(i + 1) % 3]})
+                        got.append((s, r))
+                    results[i] = got
+            except Exception as err:  # noqa: BLE001
+                errors.append(err)
+
+        threads = [threading.Thread(target=robot, args=(i,)) for i in range(16)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    assert not errors and len(results) == 16
+    route = {t: engine.router.route(t).expert_id for t in texts}
+    assert set(route.values()) == {"drawer", "bowl"}
+    for i, got in results.items():
+        for step, (s, r) in enumerate(got):
+            want = route[texts[i % 3] if step < 5 else texts[(i + 1) % 3]]
+            assert r["expert"] == want
+            np.testing.assert_allclose(r["actions"], expected(policies, want, s), rtol=1e-5, atol=1e-6)
+    stats = app.state.moira.batcher.stats
+    assert stats.requests == 160 and stats.mean_size > 1
+
+
+# -- property-based: random input never crashes the server nor gets a 5xx ----------------------------
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-(10**20), 10**20) | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=10),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+    max_leaves=10,
+)
+
+
+@pytest.fixture(scope="module")
+def shared_client():
+    engine, _ = make_engine()
+    with TestClient(build_app(engine, ServerConfig(max_frame_bytes=4096))) as c:
+        c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "p"})
+        yield c
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(st.dictionaries(st.sampled_from([STATE, "prompt", "x"]) | st.text(max_size=6), _json, max_size=4))
+def test_random_json_observations_never_get_a_5xx(shared_client, observation):
+    r = shared_client.post("/v1/episodes/p/act", json={"observation": observation})
+    assert r.status_code < 500, r.text
+    if r.status_code == 404:  # a random prompt may not re-route into... anything but a clean answer
+        shared_client.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "p"})
+
+
+_arrays = st.builds(
+    lambda dtype, shape, seed: (np.random.default_rng(seed).normal(size=shape) * 10).astype(dtype),
+    st.sampled_from(["<f4", "<f8", "|u1", "<i8", "|b1", "<f2"]),
+    st.lists(st.integers(0, 4), max_size=2).map(tuple) | st.just((3,)),
+    st.integers(0, 2**32 - 1),
+)
+_frame_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**63 - 1) | st.floats() | st.text(max_size=10)
+    | st.binary(max_size=10) | _arrays,
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+    max_leaves=10,
+)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(st.one_of(st.binary(max_size=300), st.dictionaries(st.sampled_from([STATE, "prompt"]) | st.text(max_size=6),
+                                                          _frame_values, max_size=4).map(wire.packb)))
+def test_random_frames_get_a_reply_or_a_text_frame(shared_client, frame):
+    with shared_client.websocket_connect("/") as ws:
+        ws.receive_bytes()
+        ws.send_bytes(frame)
+        msg = ws.receive()
+        assert msg["type"] == "websocket.send"
+        if msg.get("text") is not None:
+            assert "\n" not in msg["text"]
+        else:
+            assert wire.unpackb(msg["bytes"])["actions"].shape == (4, 2)
+    assert shared_client.get("/healthz").status_code == 200
+
+
+def _wait(cond, timeout=10.0):
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("condition not reached in time")
+        time.sleep(0.01)
