@@ -1,84 +1,113 @@
-"""``moira bench serving``: memory and switch latency of every regime, measured against the floors.
+"""``moira bench serving``: memory, switch cost and forward cost of every regime, against their floors.
 
-For each backbone (the Meta-World MLP policy and SmolLM2-135M as a transformer trunk) and each
-number of adapters K, every regime is built over K genuine PEFT adapters (random weights, written
-by PEFT) and measured:
+For each backbone (the shipped Meta-World MLP pool with its trained rank-16 adapters, and
+SmolLM2-135M as a transformer trunk with random rank-16 PEFT adapters; see
+:mod:`moira.benchmarks.serving_backbones`) and each number of adapters K, every regime is built and
+measured (:mod:`moira.benchmarks.serving_measure`); the plot and the Markdown table are made from the
+result (:mod:`moira.benchmarks.serving_report`).
 
-* ``resident_bytes``: every tensor the regime holds (``RegimeStats``), beside backbone + adapters;
-* switch latency: wall time of ``activate()`` to a different expert, p50 / p99;
-* disk-swap: with the LRU off every switch reads the adapter file; the raw read of the same files
-  (open + one ``readinto`` into a preallocated buffer, warm page cache) is timed in the same run
-  as its floor; LRU hits are timed too;
-* mixed batches: multi-LoRA throughput over 8 experts in one batch beside a single-expert batch
-  of the same size.
+The summary holds, per backbone, figures that *can* fail:
 
-Resident copies that do not fit the memory budget are not built: their bytes are given
-analytically (K x backbone) and the row says so (``measured: false``).
+* ``switch_to_first_action_ms`` per regime: activate a different expert, then its first inference;
+  ``switch_to_first_action_over_step``: that over a warm step of the same expert and batch, timed in
+  the same rounds (disk-swap also beside the raw read of an adapter file in those rounds);
+* ``multi_lora_step_over_merged`` per batch size: one expert's step under multi-LoRA (unmerged) over
+  the same step on its merged resident copy, timed alternately;
+* ``disk_swap_over_raw_read``: a swap (LRU off) over the raw read of the file, interleaved;
+* ``mixed_batch_throughput_ratio``: one batch over several experts over the same batch on one.
+
+Every compared pair is timed interleaved in one process (the machine drifts) and compared by medians.
+Resident copies that do not fit the memory budget are not built: their bytes are given analytically
+(K x backbone) and the row says so (``measured: false``).
 """
 
 from __future__ import annotations
 
-import copy
 import gc
 import json
 import os
 import platform
-import random
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from torch import nn
 
-from moira.provenance import git_revision
+from moira.benchmarks.serving_backbones import BACKBONES, make_backbone
+from moira.benchmarks.serving_measure import DISK_FLOOR_STEPS, REGIMES, Progress, bench_backbone
+from moira.benchmarks.serving_report import markdown_table, plot_memory_vs_switch
 from moira.errors import InputError
-from moira.serving import make_regime
-from moira.serving.packed import empty_buffer, read_into
-from moira.serving.stats import module_bytes
-from moira.testing.serving import AdapterSpec, write_random_adapters
+from moira.provenance import git_revision
 
-BACKBONES = ("metaworld-mlp", "smollm2-135m")
-REGIMES = ("resident", "disk-swap", "multi-lora")
-# The paper's quoted switch times, drawn on the plot for comparison.
-QUOTED_MS = {"disk swap (quoted)": 10_000.0, "multi-LoRA (quoted)": 20.0}
-TARGETS = {
-    "hot_switch_p50_ms": ("<=", 0.2),
-    "hot_switch_flatness": ("within", (0.8, 1.2)),
-    "disk_swap_over_raw_read": ("<=", 2.0),
-    "multi_lora_memory_ratio": ("<=", 1.1),
-    "mixed_batch_throughput_ratio": (">=", 0.8),
-}
+__all__ = [
+    "BACKBONES", "FULL", "QUICK", "REGIMES", "TARGETS", "ServingBenchConfig", "Target", "check_targets", "config_for",
+    "dumps", "markdown_table", "plot_memory_vs_switch", "run_serving_bench", "summarise",
+]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Target:
+    """One acceptance target on one backbone's summary.
+
+    ``key`` and a string ``goal`` are summary paths (``"a.b"`` reads ``summary["a"]["b"]``): a goal
+    may be another measured figure (the disk-swap floor is measured in the same run).
+    """
+
+    backbone: str
+    key: str
+    op: str
+    goal: float | str
+    # What the target means, for the result file and the CLI.
+    why: str = ""
+
+
+TARGETS: tuple[Target, ...] = (
+    Target("smollm2-135m", "switch_to_first_action_over_step.multi-lora", "<=", 1.05,
+           "a multi-LoRA switch adds at most 5% to the first action"),
+    Target("smollm2-135m", "switch_to_first_action_ms.disk-swap", "<=", "disk_swap_first_action_floor_ms",
+           f"a disk swap's first action costs at most the raw read + {DISK_FLOOR_STEPS} x a warm step"),
+    Target("smollm2-135m", "multi_lora_step_over_merged.batch_1", "<=", 1.05,
+           "unmerged multi-LoRA step within 5% of the merged copy, batch 1"),
+    Target("smollm2-135m", "multi_lora_step_over_merged.batch_8", "<=", 1.05,
+           "unmerged multi-LoRA step within 5% of the merged copy, batch 8"),
+    Target("smollm2-135m", "disk_swap_over_raw_read", "<=", 2.0, "a swap costs at most twice the raw read"),
+    Target("smollm2-135m", "mixed_batch_throughput_ratio", ">=", 0.9, "8 experts in one batch keep 90% of one expert's throughput"),
+    Target("metaworld-mlp", "mixed_batch_throughput_ratio", ">=", 0.8, "8 experts in one batch keep 80% of one expert's throughput"),
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
 class ServingBenchConfig:
     """What ``moira bench serving`` measures."""
 
-    # Numbers of adapters; 2 and the largest give the flatness ratio, the largest >= 8 the mixed batch.
+    # Numbers of adapters; every regime is built at each (resident only while it fits the budget).
     ks: tuple[int, ...] = (1, 2, 4, 16, 64)
-    # Which backbones to run (both by default; the summary is the transformer's when it ran).
+    # Which backbones to run (both by default).
     backbones: tuple[str, ...] = BACKBONES
-    # Timed switches per regime and K (after a short warm-up); in-memory switches take microseconds,
-    # so thousands of them make a stable median.
+    # Timed activate() calls per regime and K (after a short warm-up); in-memory switches take
+    # microseconds, so thousands of them make a stable median.
     switches: int = 5000
     # Disk-swap and raw-read timings are slower; fewer of them suffice.
     disk_switches: int = 400
-    # LoRA rank of the transformer's adapters (the paper's setting) and of the MLP's.
+    # Switch-to-first-action rounds per regime and K (each: a switch + first inference, a warm step).
+    first_action_rounds: int = 40
+    # The MLP's step takes well under a millisecond: many more rounds cost nothing.
+    mlp_first_action_rounds: int = 400
+    # Batch of the switch-to-first-action rounds: one robot's observation.
+    switch_batch: int = 1
+    # Batch sizes of the multi-LoRA-vs-merged step comparison.
+    merged_batches: tuple[int, ...] = (1, 8)
+    # LoRA rank of the transformer's random adapters (the paper's setting; the MLP's come from the pool).
     lm_rank: int = 16
-    mlp_rank: int = 8
-    # Mixed-batch shape: MLP samples; transformer sequences x tokens.
+    # Mixed-batch shape: MLP samples; transformer sequences (x lm_tokens tokens, every LM input).
     mlp_batch: int = 256
     lm_batch: int = 8
     lm_tokens: int = 16
     # Experts in the mixed batch.
     mixed_experts: int = 8
-    # Timed forward passes per throughput measurement, alternating single and mixed (median taken).
+    # Timed forward passes per compared call (mixed batch, step over merged), alternating (median taken).
     throughput_reps: int = 30
     # The MLP's forward takes about a millisecond: many more repetitions cost nothing.
     mlp_throughput_reps: int = 300
@@ -99,362 +128,111 @@ class ServingBenchConfig:
             raise InputError(f"unknown backbone(s) {bad}; choose from {list(BACKBONES)}")
         if self.mixed_experts < 2:
             raise InputError(f"mixed_experts must be >= 2, got {self.mixed_experts}")
+        if self.switch_batch < 1 or any(b < 1 for b in self.merged_batches):
+            raise InputError(f"batch sizes must be >= 1, got switch_batch={self.switch_batch}, "
+                             f"merged_batches={self.merged_batches}")  # fmt: skip
 
 
 FULL = ServingBenchConfig()
 QUICK = ServingBenchConfig(
-    ks=(1, 2, 16, 64), switches=2000, disk_switches=200, mlp_batch=128, lm_batch=8, lm_tokens=16, throughput_reps=8,
-    mlp_throughput_reps=100,
-)
+    ks=(1, 2, 16, 64), switches=2000, disk_switches=200, first_action_rounds=12, mlp_first_action_rounds=150,
+    mlp_batch=128, throughput_reps=8, mlp_throughput_reps=100,
+)  # fmt: skip
 
 
-# -- backbones -----------------------------------------------------------------------------------
-@dataclass
-class _Backbone:
-    name: str
-    module: nn.Module
-    targets: tuple[str, ...]
-    rank: int
-    inputs: dict[str, Any]
-    std: float
-
-
-def _mlp_backbone(cfg: ServingBenchConfig) -> _Backbone:
-    g = torch.Generator().manual_seed(cfg.seed)
-    try:
-        from moira.policies.metaworld_mlp import LORA_TARGETS, MetaWorldMLP, MetaWorldMLPConfig
-
-        mc = MetaWorldMLPConfig()
-        net: nn.Module = MetaWorldMLP(mc)
-        targets = tuple(LORA_TARGETS)
-        inputs = {"state": torch.randn(cfg.mlp_batch, mc.state_dim, generator=g),
-                  "text": torch.randn(cfg.mlp_batch, mc.text_dim, generator=g)}  # fmt: skip
-    except ImportError:  # the Meta-World policy is optional; a generic MLP of its size stands in
-        from moira.testing.serving import TinyMLP
-
-        net = TinyMLP(d_in=423, hidden=256, d_out=16, depth=3, seed=cfg.seed)
-        targets = ("layers.0", "layers.1", "layers.2", "head")
-        inputs = {"x": torch.randn(cfg.mlp_batch, 423, generator=g)}
-    return _Backbone("metaworld-mlp", net.eval(), targets, cfg.mlp_rank, inputs, std=0.05)
-
-
-def _lm_backbone(cfg: ServingBenchConfig) -> _Backbone:
-    from moira.policies.lm_backbone import SMOLLM2_LORA_TARGETS, lm_inputs, load_smollm2
-
-    model = load_smollm2()
-    inputs = lm_inputs(cfg.lm_batch, cfg.lm_tokens, vocab=model.config.vocab_size, seed=cfg.seed)
-    return _Backbone("smollm2-135m", model, SMOLLM2_LORA_TARGETS, cfg.lm_rank, inputs, std=0.02)
-
-
-# -- measurement helpers ---------------------------------------------------------------------------
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _pct(xs: Sequence[float], q: float) -> float | None:
-    return float(np.percentile(np.asarray(xs), q)) if len(xs) else None
-
-
-def _switch_sequence(ids: Sequence[str], n: int, rng: random.Random) -> list[str]:
-    """``n`` activations, each to a different expert than the one before."""
-    seq, prev = [], None
-    for _ in range(n):
-        choices = [e for e in ids if e != prev]
-        prev = rng.choice(choices)
-        seq.append(prev)
-    return seq
-
-
-def _time_switches(regime: Any, seq: Sequence[str], warmup: int = 5) -> list[float]:
-    for e in seq[:warmup]:
-        regime.activate(e)
-    out = []
-    for e in seq[warmup:]:
-        t0 = time.perf_counter_ns()
-        regime.activate(e)
-        out.append((time.perf_counter_ns() - t0) / 1e6)
-    return out
-
-
-def _time_swaps_and_reads(
-    regime: Any, seq: Sequence[str], files: dict[str, Path], buffer: torch.Tensor, warmup: int = 4
-) -> tuple[list[float], list[float]]:
-    """Raw reads (the floor) and disk swaps, interleaved step by step so that machine load hits
-    both alike. Step i raw-reads the file of ``seq[i]`` and swaps to ``seq[i + n/2]``: the same
-    files overall, but never one that was read a moment ago (it could still sit in the CPU cache)."""
-    n = len(seq)
-    off = n // 2 if (n // 2) % 2 else n // 2 + 1  # odd: with two experts, the other one's file
-    raw, swap = [], []
-    for i in range(n):
-        f = files[seq[i]]
-        target = seq[(i + off) % n]
-        switches = target != regime.active  # False only where the rotation wraps around
-        t0 = time.perf_counter_ns()
-        read_into(f, buffer[: f.stat().st_size])
-        t1 = time.perf_counter_ns()
-        regime.activate(target)
-        t2 = time.perf_counter_ns()
-        if i >= warmup and switches:
-            raw.append((t1 - t0) / 1e6)
-            swap.append((t2 - t1) / 1e6)
-    return raw, swap
-
-
-def _available_bytes(device: torch.device) -> int:
-    if device.type == "cuda":
-        free, _ = torch.cuda.mem_get_info(device)
-        return int(free)
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-
-
-@contextmanager
-def _regime(name: str, bb: _Backbone, adapters: dict[str, Path], device: str, **opts: Any) -> Iterator[Any]:
-    regime = make_regime(name, bb.module, adapters, device=device, **opts)
-    try:
-        yield regime
-    finally:
-        regime.close()
-        del regime
-        gc.collect()
-        if torch.device(device).type == "cuda":
-            torch.cuda.empty_cache()
-
-
-def _paired_throughput(
-    fa: Callable[[], Any], fb: Callable[[], Any], n: int, reps: int, device: torch.device
-) -> tuple[float, float]:
-    """Samples per second of two calls, timed alternately (so machine load hits both alike);
-    median over ``reps`` timed calls each, after one warm-up call each."""
-    fa(), fb()
-    _sync(device)
-    ta, tb = [], []
-    for _ in range(reps):
-        for f, out in ((fa, ta), (fb, tb)):
-            t0 = time.perf_counter()
-            f()
-            _sync(device)
-            out.append(time.perf_counter() - t0)
-    return n / float(np.median(ta)), n / float(np.median(tb))
-
-
-# -- the benchmark ---------------------------------------------------------------------------------
-Progress = Callable[[str, float], None]
-
-
-def _bench_backbone(bb: _Backbone, cfg: ServingBenchConfig, tmp: Path, progress: Progress) -> list[dict[str, Any]]:
-    device = torch.device(cfg.device)
-    bb.module.to(device)
-    rows: list[dict[str, Any]] = []
-    kmax = max(cfg.ks)
-    specs = [AdapterSpec(r=bb.rank, alpha=2 * bb.rank, targets=bb.targets, seed=cfg.seed + i, std=bb.std) for i in range(kmax)]
-    progress(f"{bb.name}: writing {kmax} PEFT adapters", 0.0)
-    paths = write_random_adapters(bb.module.cpu(), tmp / bb.name, specs)
-    bb.module.to(device)
-    gc.collect()
-    backbone_bytes = module_bytes(bb.module)
-    budget = cfg.resident_budget_bytes or _available_bytes(device) // 4
-    rng = random.Random(cfg.seed)
-    steps = len(cfg.ks) * len(REGIMES)
-    done = 0
-    base = {"backbone": bb.name, "device": str(device), "backbone_bytes": backbone_bytes}
-
-    for k in sorted(cfg.ks):
-        adapters = dict(list(paths.items())[:k])
-        ids = list(adapters)
-        files = [p / "adapter_model.safetensors" for p in adapters.values()]
-        for f in files:  # warm the page cache: the floor and the swap both read from memory
-            f.read_bytes()
-        for name in REGIMES:
-            progress(f"{bb.name}: K={k} {name}", done / steps)
-            done += 1
-            row: dict[str, Any] = {**base, "kind": "regime", "regime": name, "k": k, "measured": True, "note": None}
-            if name == "resident" and k * backbone_bytes > budget:
-                row.update(
-                    resident_bytes=k * backbone_bytes, adapter_bytes=None, switch_p50_ms=None, switch_p99_ms=None,
-                    switches=0, build_s=None, measured=False,
-                    note=f"not built: {k} copies need {k * backbone_bytes / 1e9:.1f} GB, budget {budget / 1e9:.1f} GB; "
-                    f"bytes are K x backbone (analytical)",
-                )  # fmt: skip
-                rows.append(row)
-                continue
-            opts = {"lru_size": 0} if name == "disk-swap" else {}
-            t0 = time.perf_counter()
-            with _regime(name, bb, adapters, cfg.device, **opts) as regime:
-                build_s = time.perf_counter() - t0
-                n = cfg.disk_switches if name == "disk-swap" else cfg.switches
-                switch_ms: list[float] = []
-                raw_ms: list[float] = []
-                if k >= 2:
-                    seq = _switch_sequence(ids, n + 5, rng)
-                    if name == "disk-swap":
-                        by_id = dict(zip(ids, files, strict=True))
-                        buf = empty_buffer(max(f.stat().st_size for f in files), pin=device.type == "cuda")
-                        buf.fill_(0)  # touch the pages once, as the swap's reused buffer is
-                        raw_ms, switch_ms = _time_swaps_and_reads(regime, seq, by_id, buf)
-                    else:
-                        switch_ms = _time_switches(regime, seq)
-                else:
-                    regime.activate(ids[0])
-                st = regime.stats()
-                row.update(
-                    resident_bytes=st.resident_bytes, adapter_bytes=st.adapter_bytes,
-                    memory_ratio=st.resident_bytes / (st.backbone_bytes + st.adapter_bytes),
-                    switch_p50_ms=_pct(switch_ms, 50), switch_p99_ms=_pct(switch_ms, 99), switches=len(switch_ms),
-                    build_s=build_s, adapters_held=st.adapters_held,
-                )  # fmt: skip
-                if k == 1:
-                    row["note"] = "one adapter: nothing to switch to"
-                if name == "disk-swap" and raw_ms:
-                    size = float(np.mean([f.stat().st_size for f in files]))
-                    row.update(
-                        note="LRU off: every switch reads the adapter file (warm page cache)",
-                        file_bytes=size, raw_read_p50_ms=_pct(raw_ms, 50), raw_read_p99_ms=_pct(raw_ms, 99),
-                        over_raw_read=_pct(switch_ms, 50) / _pct(raw_ms, 50),
-                    )  # fmt: skip
-                    rows.append({**base, "kind": "raw_read", "k": k, "file_bytes": size, "reads": len(raw_ms),
-                                 "read_p50_ms": _pct(raw_ms, 50), "read_p99_ms": _pct(raw_ms, 99),
-                                 "read_gb_per_s": size / (_pct(raw_ms, 50) / 1e3) / 1e9})  # fmt: skip
-                    # LRU hits: bounce between two experts with room for both.
-                    regime.lru_size = 2
-                    hits = _time_switches(regime, [ids[i % 2] for i in range(min(n, 200) + 4)], warmup=4)
-                    row.update(lru_hit_p50_ms=_pct(hits, 50), lru_hit_p99_ms=_pct(hits, 99))
-                rows.append(row)
-                if name == "multi-lora" and k == kmax and k >= cfg.mixed_experts:
-                    progress(f"{bb.name}: mixed batch over {cfg.mixed_experts} experts", done / steps)
-                    rows.append(_mixed_row(regime, bb, ids, cfg, device, base))
-
-    if 2 in cfg.ks and kmax > 2:
-        progress(f"{bb.name}: switch flatness, K=2 vs K={kmax} interleaved", 1.0)
-        rows.append(_flatness_row(bb, paths, cfg, rng, base))
-    progress(f"{bb.name}: done", 1.0)
-    return rows
-
-
-def _flatness_row(bb: _Backbone, paths: dict[str, Path], cfg: ServingBenchConfig, rng: random.Random, base: dict) -> dict:
-    """Multi-LoRA switch latency with 2 and with K_max adapters, timed in alternating rounds.
-
-    Microsecond timings drift with machine state between the K rows (measured minutes apart), so
-    the flatness ratio comes from two live regimes (the small one on a copy of the backbone) timed
-    round by round.
-    """
-    kmax = len(paths)
-    ids = list(paths)
-    small = make_regime("multi-lora", copy.deepcopy(bb.module), dict(list(paths.items())[:2]), device=cfg.device)
-    big = make_regime("multi-lora", bb.module, paths, device=cfg.device)
-    try:
-        t_small: list[float] = []
-        t_big: list[float] = []
-        per_round = max(cfg.switches // 10, 50)
-        for _ in range(10):
-            t_small += _time_switches(small, _switch_sequence(ids[:2], per_round + 5, rng))
-            t_big += _time_switches(big, _switch_sequence(ids, per_round + 5, rng))
-    finally:
-        big.close()
-        small.close()
-        del small
-        gc.collect()
-    p_small, p_big = _pct(t_small, 50), _pct(t_big, 50)
-    return {
-        **base, "kind": "flatness", "regime": "multi-lora", "k_small": 2, "k_large": kmax,
-        "switch_p50_ms_small": p_small, "switch_p50_ms_large": p_big, "switches": len(t_small) + len(t_big),
-        "ratio": p_big / p_small,
-        "note": "two live multi-LoRA regimes timed in alternating rounds",
-    }  # fmt: skip
-
-
-def _mixed_row(regime: Any, bb: _Backbone, ids: list[str], cfg: ServingBenchConfig, device: torch.device, base: dict) -> dict:
-    inputs = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in bb.inputs.items()}
-    n = next(v.shape[0] for v in inputs.values() if isinstance(v, torch.Tensor))
-    mixed_ids = [ids[i % cfg.mixed_experts] for i in range(n)]
-    single_ids = [ids[0]] * n
-    s, m = _paired_throughput(
-        lambda: regime.infer_batch(inputs, single_ids), lambda: regime.infer_batch(inputs, mixed_ids),
-        n, cfg.mlp_throughput_reps if bb.name == "metaworld-mlp" else cfg.throughput_reps, device,
-    )  # fmt: skip
-    return {
-        **base, "kind": "mixed_batch", "regime": "multi-lora", "k": len(ids), "experts": cfg.mixed_experts,
-        "batch": n, "single_samples_per_s": s, "mixed_samples_per_s": m, "ratio": m / s,
-        "note": "one forward pass with per-sample gathered LoRA factors (bmm) vs one adapter for the whole batch",
-    }  # fmt: skip
-
-
+# -- summary and targets ---------------------------------------------------------------------------
 def summarise(rows: list[dict[str, Any]], backbone: str) -> dict[str, Any]:
     """The headline numbers of one backbone (see the module docstring); None where not measured."""
-
-    def get(regime: str, k: int, key: str) -> Any:
-        for r in rows:
-            if r["backbone"] == backbone and r.get("kind") == "regime" and r["regime"] == regime and r["k"] == k:
-                return r.get(key)
-        return None
-
-    ks = sorted({r["k"] for r in rows if r["backbone"] == backbone and r.get("kind") == "regime"})
-    if not ks:
+    mine = [r for r in rows if r["backbone"] == backbone]
+    regime_rows = [r for r in mine if r.get("kind") == "regime"]
+    if not regime_rows:
         return {}
-    kmax = ks[-1]
-    p2, pmax = get("multi-lora", 2, "switch_p50_ms"), get("multi-lora", kmax, "switch_p50_ms")
-    mixed = [r for r in rows if r["backbone"] == backbone and r.get("kind") == "mixed_batch"]
-    flat = [r for r in rows if r["backbone"] == backbone and r.get("kind") == "flatness"]
-    flatness = flat[0]["ratio"] if flat else ((pmax / p2) if (p2 and pmax) else None)
-    disk = [r["over_raw_read"] for r in rows if r["backbone"] == backbone and r.get("kind") == "regime"
-            and r["regime"] == "disk-swap" and r.get("over_raw_read") is not None]  # fmt: skip
+    kmax = max(r["k"] for r in regime_rows)
+
+    def at(regime: str, k: int) -> dict[str, Any]:
+        return next((r for r in regime_rows if r["regime"] == regime and r["k"] == k), {})
+
+    def largest_measured(regime: str) -> dict[str, Any]:
+        done = [r for r in regime_rows if r["regime"] == regime and r.get("first_action_p50_ms") is not None]
+        return max(done, key=lambda r: r["k"]) if done else {}
+
+    first = {reg: largest_measured(reg) for reg in REGIMES}
+    disk = at("disk-swap", kmax)
+    mixed = [r for r in mine if r.get("kind") == "mixed_batch"]
+    disk_all = [r["over_raw_read"] for r in regime_rows if r["regime"] == "disk-swap" and r.get("over_raw_read") is not None]
     return {
         "backbone": backbone,
         "k_max": kmax,
-        "hot_switch_p50_ms": pmax,
-        "hot_switch_flatness": flatness,
-        "hot_switch_flatness_from_rows": (pmax / p2) if (p2 and pmax) else None,
-        "disk_swap_over_raw_read": get("disk-swap", kmax, "over_raw_read"),
-        "disk_swap_over_raw_read_worst": max(disk) if disk else None,
-        "disk_swap_p50_ms": get("disk-swap", kmax, "switch_p50_ms"),
-        "raw_read_p50_ms": get("disk-swap", kmax, "raw_read_p50_ms"),
-        "lru_hit_p50_ms": get("disk-swap", kmax, "lru_hit_p50_ms"),
-        "multi_lora_memory_ratio": get("multi-lora", kmax, "memory_ratio"),
-        "mixed_batch_throughput_ratio": mixed[0]["ratio"] if mixed else None,
-        "resident_bytes_at_k_max": {
-            reg: get(reg, kmax, "resident_bytes") for reg in REGIMES
+        "adapters": regime_rows[0].get("adapters"),
+        "switch_to_first_action_ms": {reg: r.get("first_action_p50_ms") for reg, r in first.items()},
+        "warm_step_ms": {reg: r.get("warm_step_p50_ms") for reg, r in first.items()},
+        "switch_to_first_action_over_step": {reg: r.get("first_action_over_step") for reg, r in first.items()},
+        # K each regime's switch-to-first-action figure comes from (the largest it was built at).
+        "switch_to_first_action_k": {reg: r.get("k") for reg, r in first.items()},
+        "disk_swap_first_action_raw_read_ms": first["disk-swap"].get("first_action_raw_read_p50_ms"),
+        "disk_swap_first_action_floor_ms": first["disk-swap"].get("first_action_floor_ms"),
+        "multi_lora_step_over_merged": {
+            f"batch_{r['batch']}": r["ratio"] for r in mine if r.get("kind") == "step_over_merged"
         },
+        "disk_swap_over_raw_read": disk.get("over_raw_read"),
+        "disk_swap_over_raw_read_worst": max(disk_all) if disk_all else None,
+        "disk_swap_p50_ms": disk.get("switch_p50_ms"),
+        "raw_read_p50_ms": disk.get("raw_read_p50_ms"),
+        "lru_hit_p50_ms": disk.get("lru_hit_p50_ms"),
+        "mixed_batch_throughput_ratio": mixed[0]["ratio"] if mixed else None,
+        "resident_bytes_at_k_max": {reg: at(reg, kmax).get("resident_bytes") for reg in REGIMES},
     }
 
 
-def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
-    """Each target with its value and whether it is met (None: not measured)."""
+def _lookup(summary: dict[str, Any], path: str) -> Any:
+    v: Any = summary
+    for part in path.split("."):
+        if not isinstance(v, dict):
+            return None
+        v = v.get(part)
+    return v
+
+
+def check_targets(summaries: dict[str, dict[str, Any]], targets: tuple[Target, ...] = TARGETS) -> dict[str, Any]:
+    """Each target (``"<backbone>/<key>"``) with its value, its goal and whether it is met.
+
+    Args:
+        summaries: backbone → :func:`summarise` output (a backbone not run leaves its targets unmeasured).
+
+    Returns:
+        name → ``{"backbone", "value", "goal", "target", "met", "why"}``; ``met`` is None when not measured.
+    """
     out = {}
-    for key, (op, goal) in TARGETS.items():
-        v = summary.get(key)
-        if v is None:
-            met = None
-        elif op == "<=":
-            met = v <= goal
-        elif op == ">=":
-            met = v >= goal
-        else:
-            met = goal[0] <= v <= goal[1]
-        out[key] = {"value": v, "target": f"{op} {goal}", "met": met}
+    for t in targets:
+        s = summaries.get(t.backbone) or {}
+        v = _lookup(s, t.key)
+        goal = _lookup(s, t.goal) if isinstance(t.goal, str) else t.goal
+        met = None if v is None or goal is None else (v <= goal if t.op == "<=" else v >= goal)
+        shown = f"{t.op} {goal:.4g}" if goal is not None else f"{t.op} (not measured)"
+        if isinstance(t.goal, str):
+            shown += f" ({t.goal})"
+        out[f"{t.backbone}/{t.key}"] = {"backbone": t.backbone, "value": v, "goal": goal, "target": shown, "met": met, "why": t.why}
     return out
 
 
+# -- running ---------------------------------------------------------------------------------------
 def _run_all(cfg: ServingBenchConfig, progress: Progress) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
-    makers = {"metaworld-mlp": _mlp_backbone, "smollm2-135m": _lm_backbone}
     with tempfile.TemporaryDirectory(prefix="moira-serving-") as tmp:
         for name in cfg.backbones:
-            progress(f"{name}: loading backbone", 0.0)
-            bb = makers[name](cfg)
-            rows += _bench_backbone(bb, cfg, Path(tmp), progress)
+            progress(f"{name}: loading backbone and {max(cfg.ks)} adapters", 0.0)
+            bb = make_backbone(name, max(cfg.ks), Path(tmp), cfg)
+            rows += bench_backbone(bb, cfg, progress)
             del bb
             gc.collect()
     return rows
 
 
 def run_serving_bench(cfg: ServingBenchConfig, progress: Progress | None = None) -> dict[str, Any]:
-    """Run the benchmark; returns one JSON-ready object (``config``, ``summary``, ``rows``, ...)."""
+    """Run the benchmark; returns one JSON-ready object (``config``, ``summary``, ``targets``, ``rows``, ...).
+
+    ``summary`` maps each backbone to its :func:`summarise` figures; ``targets`` is :func:`check_targets`.
+    """
     progress = progress or (lambda msg, frac: None)
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError(f"device {cfg.device!r} requested but CUDA is not available; use --device cpu")
@@ -467,10 +245,7 @@ def run_serving_bench(cfg: ServingBenchConfig, progress: Progress | None = None)
         torch_threads = torch.get_num_threads()
     finally:
         torch.set_num_threads(threads_before)
-    by_backbone = {b: summarise(rows, b) for b in cfg.backbones}
-
-    headline = "smollm2-135m" if "smollm2-135m" in cfg.backbones else cfg.backbones[0]
-    summary = by_backbone[headline]
+    summary = {b: summarise(rows, b) for b in cfg.backbones}
     return {
         "benchmark": "serving",
         "config": asdict(cfg),
@@ -485,96 +260,9 @@ def run_serving_bench(cfg: ServingBenchConfig, progress: Progress | None = None)
         },
         "summary": summary,
         "targets": check_targets(summary),
-        "summary_by_backbone": by_backbone,
         "rows": rows,
         "wall_s": time.perf_counter() - t_start,
     }
-
-
-def plot_memory_vs_switch(result: dict[str, Any], path: str | Path) -> Path:
-    """The paper's Figure 3, measured: resident memory (x) against switch latency p50 (y), per regime."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    backbones = result["config"]["backbones"]
-    fig, axes = plt.subplots(1, len(backbones), figsize=(6.2 * len(backbones), 4.6), squeeze=False)
-    colors = {"resident": "tab:red", "disk-swap": "tab:blue", "multi-lora": "tab:green"}
-    for ax, bb in zip(axes[0], backbones, strict=True):
-        rows = [r for r in result["rows"] if r["backbone"] == bb and r.get("kind") == "regime"]
-        for reg in REGIMES:
-            pts = sorted((r["resident_bytes"] / 1e6, r["switch_p50_ms"], r["k"]) for r in rows
-                         if r["regime"] == reg and r["measured"] and r.get("switch_p50_ms"))  # fmt: skip
-            if not pts:
-                continue
-            xs, ys, ks = zip(*pts, strict=True)
-            ax.plot(xs, ys, "o-", color=colors[reg], label=reg)
-            for x, y, k in pts:
-                ax.annotate(f"K={k}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
-            if reg == "disk-swap":
-                hits = [(r["resident_bytes"] / 1e6, r["lru_hit_p50_ms"]) for r in rows
-                        if r["regime"] == reg and r.get("lru_hit_p50_ms")]  # fmt: skip
-                if hits:
-                    hx, hy = zip(*sorted(hits), strict=True)
-                    ax.plot(hx, hy, "s--", color=colors[reg], alpha=0.5, label="disk-swap, LRU hit")
-        analytic = [(r["resident_bytes"] / 1e6, r["k"]) for r in rows if r["regime"] == "resident" and not r["measured"]]
-        for x, k in analytic:
-            ax.axvline(x, color=colors["resident"], ls=":", lw=0.8)
-            ax.annotate(f"resident K={k}\n(not built)", (x, 1), fontsize=7, color=colors["resident"], rotation=90,
-                        xycoords=("data", "axes fraction"), va="top", ha="right")  # fmt: skip
-        raw = [r["read_p50_ms"] for r in result["rows"] if r["backbone"] == bb and r.get("kind") == "raw_read"]
-        if raw:
-            ax.axhline(float(np.median(raw)), color="gray", ls="--", lw=0.8, label="raw read of the adapter file (floor)")
-        for label, ms in QUOTED_MS.items():
-            ax.axhline(ms, color="black", ls=":", lw=0.8)
-            ax.annotate(label, (0.01, ms), xycoords=("axes fraction", "data"), fontsize=7, va="bottom")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("resident memory (MB)")
-        ax.set_ylabel("switch latency p50 (ms)")
-        ax.set_title(f"{bb} ({result['environment']['device']})")
-        ax.grid(True, which="both", alpha=0.2)
-        ax.legend(fontsize=7, loc="center right")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
-
-
-def markdown_table(result: dict[str, Any]) -> str:
-    """The rows as a Markdown table (for the README)."""
-    lines = [
-        "| backbone | regime | K | resident MB | switch p50 ms | switch p99 ms | note |",
-        "|---|---|---:|---:|---:|---:|---|",
-    ]
-
-    def f(v: Any, nd: int = 3) -> str:
-        return "—" if v is None else f"{v:.{nd}f}"
-
-    for r in result["rows"]:
-        if r.get("kind") != "regime":
-            continue
-        note = r.get("note") or ""
-        if r.get("over_raw_read") is not None:
-            note = f"{r['over_raw_read']:.2f}x raw read ({r['raw_read_p50_ms']:.3f} ms); LRU hit {f(r.get('lru_hit_p50_ms'))} ms"
-        lines.append(
-            f"| {r['backbone']} | {r['regime']} | {r['k']} | {r['resident_bytes'] / 1e6:.1f} | {f(r['switch_p50_ms'])} | "
-            f"{f(r['switch_p99_ms'])} | {note} |"
-        )
-    for r in result["rows"]:
-        if r.get("kind") == "flatness":
-            lines.append(
-                f"| {r['backbone']} | multi-lora switch flatness | 2 vs {r['k_large']} | | {f(r['switch_p50_ms_small'], 4)} vs "
-                f"{f(r['switch_p50_ms_large'], 4)} | | K={r['k_large']} / K=2 = {r['ratio']:.2f} (alternating rounds) |"
-            )
-        if r.get("kind") == "mixed_batch":
-            lines.append(
-                f"| {r['backbone']} | multi-lora mixed batch | {r['k']} | | | | {r['experts']} experts: "
-                f"{r['mixed_samples_per_s']:.0f}/s vs one expert {r['single_samples_per_s']:.0f}/s = {r['ratio']:.2f}x |"
-            )
-    return "\n".join(lines)
 
 
 def config_for(quick: bool, **overrides: Any) -> ServingBenchConfig:
@@ -584,4 +272,5 @@ def config_for(quick: bool, **overrides: Any) -> ServingBenchConfig:
 
 
 def dumps(result: dict[str, Any]) -> str:
+    """The result as indented JSON."""
     return json.dumps(result, indent=2)

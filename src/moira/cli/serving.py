@@ -33,11 +33,12 @@ def serving(
     threads: Annotated[int | None, typer.Option(help="torch CPU threads (default 1: stable timings on a shared CPU).")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Also write the JSON result to this file.")] = None,
 ) -> None:
-    """Measure resident bytes, switch p50/p99, disk swap vs raw read and mixed-batch throughput."""
+    """Measure resident bytes, switch cost (alone and to the first action), multi-LoRA vs merged steps,
+    disk swap vs raw read and mixed-batch throughput; say which targets are met."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from moira.errors import InputError
-    from moira.benchmarks.serving_bench import check_targets, config_for, dumps, markdown_table, plot_memory_vs_switch, run_serving_bench
+    from moira.benchmarks.serving_bench import config_for, dumps, markdown_table, plot_memory_vs_switch, run_serving_bench
 
     quiet_libraries()
     k_values = None
@@ -64,7 +65,7 @@ def serving(
         print_json(result)
         return
     err_console.print(markdown_table(result), markup=False, highlight=False, soft_wrap=True)
-    for key, t in check_targets(result["summary"]).items():
+    for key, t in result["targets"].items():
         v = t["value"]
         shown = "not measured" if v is None else f"{v:.3f}"
         mark = {True: "met", False: "MISSED", None: "—"}[t["met"]]
