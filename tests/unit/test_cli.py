@@ -1,5 +1,6 @@
 """CLI behaviour on bad input: one clear message, non-zero exit, no traceback."""
 
+import copy
 import json
 
 import pytest
@@ -134,4 +135,31 @@ def test_manifest_typo_is_one_error_line(runner, tmp_path, overrides, expected):
     assert len(lines) == 1, lines
     assert lines[0].startswith(f"error: {path}: invalid pool manifest: ")
     assert expected in lines[0]
+    assert "Traceback" not in res.output
+
+
+def _typo_cases():
+    from test_pool_manifest import BAD_MANIFESTS, TYPOS
+
+    def override(overrides):
+        return lambda d: d.update(copy.deepcopy(overrides))
+
+    cases = [pytest.param(mutate, needles, id=f"bad-manifest-{i}") for i, (mutate, needles) in enumerate(BAD_MANIFESTS)]
+    cases += [pytest.param(override(p.values[0]), p.values[1], id=p.id) for p in TYPOS]
+    return cases
+
+
+@pytest.mark.parametrize(("mutate", "needles"), _typo_cases())
+def test_every_manifest_case_is_one_error_line_and_exit_1(runner, tmp_path, mutate, needles):
+    """Each case of test_pool_manifest's tables, through `moira route`: one `error:` line, exit 1."""
+    data = copy.deepcopy(TINY_POOL)
+    mutate(data)
+    path = tmp_path / "pool.yaml"
+    path.write_text(yaml.safe_dump(data))
+    res = runner.invoke(app, ["route", "open the drawer", "--pool", str(path)])
+    assert res.exit_code == 1
+    lines = _err(res).strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {path}: "), lines
+    for needle in needles:
+        assert needle in lines[0], lines[0]
     assert "Traceback" not in res.output

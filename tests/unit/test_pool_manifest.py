@@ -27,22 +27,22 @@ def _write(tmp_path, data):
     return path
 
 
-@pytest.mark.parametrize(
-    ("mutate", "needles"),
-    [
-        (lambda d: d["experts"][1].update(id="drawer"), ["duplicate expert ids", "drawer"]),
-        (lambda d: d["experts"][0]["descriptions"].update(simple="   "), ["experts.0.descriptions.simple", "empty"]),
-        (lambda d: d.update(fallback="nobody"), ["fallback 'nobody'", "generalist"]),
-        (lambda d: d["experts"][0].pop("descriptions"), ["experts.0.descriptions", "Field required"]),
-        (lambda d: d["experts"][0].update(id="has space"), ["experts.0.id", "'has space'"]),
-        (lambda d: d["experts"][1]["tasks"].append("open-drawer"), ["open-drawer", "'drawer'", "'bowl'"]),
-        (lambda d: d["experts"][1].update(held_out_tasks=["bowl-plate"]), ["both 'tasks' and 'held_out_tasks'"]),
-        (lambda d: d.update(confidence_threshold=1.5), ["confidence_threshold", "1.5"]),
-        (lambda d: d["experts"][0].update(colour="red"),
-         ["experts.0.colour", "unknown field 'colour'", "Allowed: adapter, descriptions, embodiment"]),
-        (lambda d: d.update(experts=[]), ["experts", "at least 1"]),
-    ],
-)
+BAD_MANIFESTS = [
+    (lambda d: d["experts"][1].update(id="drawer"), ["duplicate expert ids", "drawer"]),
+    (lambda d: d["experts"][0]["descriptions"].update(simple="   "), ["experts.0.descriptions.simple", "empty"]),
+    (lambda d: d.update(fallback="nobody"), ["fallback 'nobody'", "generalist"]),
+    (lambda d: d["experts"][0].pop("descriptions"), ["experts.0.descriptions", "Field required"]),
+    (lambda d: d["experts"][0].update(id="has space"), ["experts.0.id", "'has space'"]),
+    (lambda d: d["experts"][1]["tasks"].append("open-drawer"), ["open-drawer", "'drawer'", "'bowl'"]),
+    (lambda d: d["experts"][1].update(held_out_tasks=["bowl-plate"]), ["both 'tasks' and 'held_out_tasks'"]),
+    (lambda d: d.update(confidence_threshold=1.5), ["confidence_threshold", "1.5"]),
+    (lambda d: d["experts"][0].update(colour="red"),
+     ["experts.0.colour", "unknown field 'colour'", "Allowed: adapter, descriptions, embodiment"]),
+    (lambda d: d.update(experts=[]), ["experts", "at least 1"]),
+]
+
+
+@pytest.mark.parametrize(("mutate", "needles"), BAD_MANIFESTS)
 def test_bad_manifest_names_file_field_and_value(tmp_path, mutate, needles):
     data = _data()
     mutate(data)

@@ -232,8 +232,9 @@ def plugin_problems(data: Mapping[str, Any]) -> list[Problem]:
     can see: an unknown router, options it does not take, a backbone config that does not fit its
     kind. Parts that are malformed as such are left to the manifest's own schema.
 
-    The schemas are looked up in ``moira.schemas`` (a registry below ``experts`` that the routers and
-    backbones fill where they are defined), so this module never imports ``moira.routers``.
+    The schemas are looked up in ``moira.schemas``: registries below ``experts`` that the routers and
+    backbones fill where they are defined. This module never imports ``moira.routers`` or
+    ``moira.policies``; the registries import the built-in modules by name on first lookup.
     """
     from moira.schemas import BACKBONE_CONFIGS, ROUTER_OPTIONS
 
