@@ -6,14 +6,17 @@ so padding does not change results), and a per-adapter scaling (alpha / r, or al
 rsLoRA). All wrappers share one :class:`Selector`:
 
 * a switch sets ``selector.index`` — one attribute, whatever the number of adapters;
-* a mixed-expert batch sets ``selector.groups``: the batch's rows grouped by adapter and padded
-  to the largest group, (U groups x G rows). Every wrapper gathers its input rows into that
-  (U, G*T, in) layout, computes ``bmm(bmm(x_g, A[slots]), B[slots])`` (scaling folded into B) for all U
-  adapters at once, and gathers the result back into batch order: one forward pass for the whole
-  batch, with exactly the LoRA FLOPs of the rows (plus padding), in the spirit of Punica's SGMV /
-  S-LoRA's MBGMM, written with ``index_select`` + ``torch.bmm`` instead of custom kernels and
-  without a Python loop over sub-batches. (Gathering A and B per *sample* instead would copy
-  B x in x r weights per layer, which costs more than the LoRA product itself for short inputs.)
+* a mixed-expert batch runs *sorted by adapter* (inputs gathered once, outputs scattered back once)
+  with ``selector.groups`` set: each group is then a contiguous run of rows, padded to the largest
+  group, (U groups x G rows). Every wrapper computes ``bmm(bmm(x_g, A[slots]), B[slots])`` (scaling
+  folded into B) for all U adapters at once — on views of its input, added in place with
+  ``baddbmm_``, when the groups are equal in size, through a padding gather otherwise; the factors
+  are read in place when the batch's adapters sit in consecutive slots, gathered otherwise. One
+  forward pass for the whole batch, with exactly the LoRA FLOPs of the rows (plus padding), in the
+  spirit of Punica's SGMV / S-LoRA's MBGMM, written with ``index_select`` + ``torch.bmm`` instead of
+  custom kernels and without a Python loop over sub-batches. (Gathering A and B per *sample*
+  instead would copy B x in x r weights per layer, which costs more than the LoRA product itself
+  for short inputs.)
 """
 
 from __future__ import annotations
@@ -36,41 +39,50 @@ from moira.serving.base import (
     register_regime,
     to_device,
 )
+from moira.serving.batching import scatter, take
 
 
 class Groups:
-    """A mixed batch's rows grouped by adapter, padded to equal group size (computed once per batch).
+    """A mixed batch's rows sorted by adapter, and how the layers see them (computed once per batch).
 
-    The index arithmetic runs in numpy: a batch's grouping is a dozen tiny array operations, and
-    numpy's per-call cost is a fraction of torch's (it showed on a ~1 ms MLP forward).
+    ``infer_batch`` runs the backbone on the batch *sorted by adapter* (one gather of the inputs,
+    one scatter of the outputs), so inside the layers every group is a contiguous run of rows. When
+    the groups are equal in size the layers read them as (U, G*T, in) views and add the LoRA term
+    in place (``baddbmm_``): no gather at all per layer. Otherwise each layer pads the groups to the
+    largest one with a gather and reads the result back with another. The index arithmetic runs in
+    numpy: a dozen tiny array operations, where torch's per-call cost showed on a ~1 ms MLP forward.
 
     Args:
         rows: adapter slot of every sample, in batch order.
         device: where the index tensors go.
     """
 
-    __slots__ = ("gather", "identity", "inverse", "n_groups", "size", "slots")
+    __slots__ = ("first_slot", "gather", "in_order", "inverse", "n_groups", "order", "size", "slots")
 
     def __init__(self, rows: Sequence[int], device: torch.device):
         r = np.asarray(rows, dtype=np.int64)
         n = r.size
-        order = np.argsort(r, kind="stable")  # batch rows sorted by slot
+        order = np.argsort(r, kind="stable")  # batch row of every sorted position
         slots, starts, counts = np.unique(r[order], return_index=True, return_counts=True)
         self.n_groups, self.size = int(slots.size), int(counts.max())
+        # True when the batch already comes sorted (no gather of the inputs, no scatter of the outputs).
+        self.in_order = bool(np.array_equal(order, np.arange(n)))
+        self.order = torch.from_numpy(order).to(device, non_blocking=True)
+        # (U,) adapter slot of every group.
+        self.slots = torch.from_numpy(slots).to(device, non_blocking=True)
+        # The first slot when the groups' slots are consecutive (the factors are then a view), else None.
+        self.first_slot = int(slots[0]) if int(slots[-1]) - int(slots[0]) == self.n_groups - 1 else None
+        if self.n_groups * self.size == n:  # equal groups: the sorted rows are the padded layout
+            self.gather = self.inverse = None
+            return
         group = np.repeat(np.arange(self.n_groups), counts)  # group of each sorted row
         padded = group * self.size + (np.arange(n) - starts[group])  # its padded position
         # Padding repeats the group's first member; those positions are never read back.
-        gather = np.repeat(order[starts], self.size)
-        gather[padded] = order
-        inverse = np.empty_like(order)
-        inverse[order] = padded
-        # True when the batch is already in padded group order (sorted, equal groups): no gathers.
-        self.identity = bool(gather.size == n and np.array_equal(gather, np.arange(n)))
-        # (U*G,) batch row of every padded group position; (B,) padded position of every batch row.
-        self.gather = torch.from_numpy(gather).to(device, non_blocking=True)
-        self.inverse = torch.from_numpy(inverse).to(device, non_blocking=True)
-        # (U,) adapter slot of every group.
-        self.slots = torch.from_numpy(slots).to(device, non_blocking=True)
+        gather = np.repeat(starts, self.size)
+        gather[padded] = np.arange(n)
+        # (U*G,) sorted row of every padded group position; (B,) padded position of every sorted row.
+        self.gather: torch.Tensor | None = torch.from_numpy(gather).to(device, non_blocking=True)
+        self.inverse: torch.Tensor | None = torch.from_numpy(padded).to(device, non_blocking=True)
 
 
 class Selector:
@@ -151,19 +163,23 @@ class MultiLoraLinear(nn.Module):
         p = self._base_params
         y = F.linear(x, p["weight"], p.get("bias"))
         g = self.selector.groups
-        if g is not None:
+        if g is not None:  # rows arrive sorted by adapter (see Groups)
             n = x.shape[0]
             xb = x.reshape(n, -1, x.shape[-1])  # (B, T, in): per-sample adapter on dim 0
             t = xb.shape[1]
-            if not g.identity:
-                xb = xb.index_select(0, g.gather)
-            xg = xb.view(g.n_groups, g.size * t, -1)  # (U, G*T, in)
-            a = self.lora_a.index_select(0, g.slots)  # (U, in, r)
-            b = self.lora_b.index_select(0, g.slots)  # (U, r, out)
-            d = torch.bmm(torch.bmm(xg, a), b).view(g.n_groups * g.size, t, -1)  # scaling is folded into B
-            if not g.identity:
-                d = d.index_select(0, g.inverse)  # back to batch order
-            return y.add_(d.view(y.shape))
+            if g.first_slot is not None:  # consecutive slots: the stacked factors in place
+                a = self.lora_a.narrow(0, g.first_slot, g.n_groups)  # (U, in, r)
+                b = self.lora_b.narrow(0, g.first_slot, g.n_groups)  # (U, r, out); scaling folded into B
+            else:
+                a = self.lora_a.index_select(0, g.slots)
+                b = self.lora_b.index_select(0, g.slots)
+            if g.gather is None:  # equal groups: views in, the update lands in y in place
+                xa = torch.bmm(xb.view(g.n_groups, g.size * t, -1), a)
+                y.view(g.n_groups, g.size * t, -1).baddbmm_(xa, b)
+                return y
+            xg = xb.index_select(0, g.gather).view(g.n_groups, g.size * t, -1)  # (U, G*T, in)
+            d = torch.bmm(torch.bmm(xg, a), b).view(g.n_groups * g.size, t, -1)
+            return y.add_(d.index_select(0, g.inverse).view(y.shape))  # back to sorted row order
         i = self.selector.index
         if i is None:
             return y
@@ -259,17 +275,27 @@ class MultiLoraRegime(RegimeBase):
         return call_backbone(self.backbone, inputs)
 
     def infer_batch(self, inputs: Inputs, expert_ids: Sequence[str]) -> Outputs:
-        """One forward pass; sample ``i`` uses ``expert_ids[i]``'s adapter (gathered factors, bmm)."""
-        _, distinct = self._batch_groups(inputs, expert_ids)
+        """One forward pass; sample ``i`` uses ``expert_ids[i]``'s adapter.
+
+        The batch runs sorted by adapter (inputs gathered once, outputs scattered back once; see
+        :class:`Groups`), so every output field must be a batched tensor or None, as in the other
+        regimes (pass ``use_cache=False`` to a transformers model).
+        """
+        n, distinct = self._batch_groups(inputs, expert_ids)
         if len(distinct) == 1:
             return self.infer(inputs, expert_ids[0])
         slots = self.slots
         with self._lock, torch.inference_mode():
-            self.selector.groups = Groups([slots[e] for e in expert_ids], self.device)
+            g = Groups([slots[e] for e in expert_ids], self.device)
+            inputs = to_device(inputs, self.device)
+            if not g.in_order:
+                inputs = take(inputs, g.order)
+            self.selector.groups = g
             try:
-                return call_backbone(self.backbone, to_device(inputs, self.device))
+                out = call_backbone(self.backbone, inputs)
             finally:
                 self.selector.groups = None
+            return out if g.in_order else scatter([(g.order, out)], n)
 
     def _held_objects(self) -> list[Any]:
         return [self.backbone]
