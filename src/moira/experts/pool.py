@@ -21,7 +21,7 @@ DescriptionKind = Literal["simple", "abstract", "examples", "all"]
 
 
 def _shown(value: object) -> str:
-    shown = repr(value) if not isinstance(value, dict | list) else type(value).__name__
+    shown = repr(value)
     return shown if len(shown) <= 80 else shown[:77] + "..."
 
 
@@ -37,7 +37,8 @@ def _pydantic_problems(err: ValidationError) -> list[Problem]:
             owner = f"of {where}" if where else "at the top level"
             out.append(Problem(loc, unknown_key_message(str(parts[-1]), allowed, "field", owner)))
         else:
-            out.append(Problem(loc, e["msg"].removeprefix("Value error, "), e.get("input"), has_value=True))
+            got = e.get("input")  # a whole mapping or list says nothing the field path does not
+            out.append(Problem(loc, e["msg"].removeprefix("Value error, "), got, has_value=not isinstance(got, dict | list)))
     return out
 
 
