@@ -441,7 +441,7 @@ def test_sixteen_concurrent_robots_on_different_experts_get_their_own_actions_in
             want = route[texts[i % 3] if step < 5 else texts[(i + 1) % 3]]
             assert r["expert"] == want
             np.testing.assert_allclose(r["actions"], expected(policies, want, s), rtol=1e-5, atol=1e-6)
-    stats = app.state.moira.batcher.stats
+    stats = app.state.moira.batch_stats
     assert stats.requests == 160 and stats.mean_size > 1
 
 

@@ -30,8 +30,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import http
 import logging
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -40,8 +42,11 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import Depends, FastAPI, Header, Path, Request, WebSocket
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect
 
 from moira.errors import (
@@ -53,7 +58,7 @@ from moira.errors import (
     UnknownNameError,
 )
 from moira.server import wire
-from moira.server.batching import Batcher
+from moira.server.batching import Batcher, BatchStats
 from moira.server.metrics import CONTENT_TYPE, ServerMetrics
 from moira.types import OBS_PROMPT
 
@@ -178,11 +183,16 @@ class ExpertsResponse(BaseModel):
 
 class ErrorBody(BaseModel):
     error: str
-    detail: str
+    detail: str = Field(description="One line saying what is wrong.")
+    # For a request that does not validate: pydantic's error list.
+    errors: list[dict[str, Any]] | None = None
 
 
 _ERRORS = {400: {"model": ErrorBody}, 401: {"model": ErrorBody}, 404: {"model": ErrorBody},
            413: {"model": ErrorBody}, 422: {"model": ErrorBody}, 503: {"model": ErrorBody}}
+
+
+_STATUSES = {s.value for s in http.HTTPStatus}
 
 
 def error_status(err: BaseException) -> int:
@@ -245,13 +255,29 @@ class _State:
         self.engine, self.config = engine, config
         self.metrics = ServerMetrics()
         self.connections = 0
-        self.batcher = Batcher(engine, config.max_batch, config.batch_window_ms,
-                               expected=self._expected, on_batch=self.metrics.observe_batch)
+        self.batch_stats = BatchStats()
+        self._batcher: Batcher | None = None
+        self._batcher_lock = threading.Lock()
         meta = dict(engine.metadata())
         meta.update(server="moira", protocol="openpi-websocket", max_batch=config.max_batch,
                     max_frame_bytes=config.max_frame_bytes, token_required=config.token is not None)
         self.metadata = meta
         self.spec = dict(meta.get("observation") or {})
+
+    @property
+    def batcher(self) -> Batcher:
+        """The engine's worker; started on first use (and again after a lifespan shut it down)."""
+        with self._batcher_lock:
+            if self._batcher is None or self._batcher.closed:
+                self._batcher = Batcher(self.engine, self.config.max_batch, self.config.batch_window_ms,
+                                        expected=self._expected, on_batch=self.metrics.observe_batch,
+                                        stats=self.batch_stats)
+            return self._batcher
+
+    def close(self) -> None:
+        with self._batcher_lock:
+            if self._batcher is not None:
+                self._batcher.close()
 
     def _expected(self) -> int:
         # Each websocket connection has at most one observation in flight.
@@ -335,7 +361,8 @@ class _BodyLimit:
 def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     """The FastAPI application serving ``engine`` (an ``Engine``).
 
-    The batcher's worker thread starts here; the app's lifespan runs the reaper and stops the worker.
+    The batcher's worker thread starts on first use; the app's lifespan runs the reaper and stops the
+    worker at shutdown.
     """
     config = config or ServerConfig()
     state = _State(engine, config)
@@ -349,13 +376,29 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
             reaper.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await reaper
-            state.batcher.close()
+            state.close()
 
     app = FastAPI(title="MoIRA policy server", version="1", lifespan=lifespan,
                   description="Routes robot task instructions to specialist experts and serves their action chunks. "
                               "The websocket at / speaks openpi's msgpack-numpy protocol.")
     app.state.moira = state
     app.add_middleware(_BodyLimit, limit=config.max_frame_bytes)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, err: StarletteHTTPException) -> JSONResponse:
+        state.metrics.error("http", f"HTTP{err.status_code}")
+        phrase = http.HTTPStatus(err.status_code).phrase.replace(" ", "") if err.status_code in _STATUSES else "Error"
+        return JSONResponse({"error": phrase, "detail": str(err.detail)}, status_code=err.status_code,
+                            headers=getattr(err, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, err: RequestValidationError) -> JSONResponse:
+        state.metrics.error("http", "ValidationError")
+        errs = jsonable_encoder(err.errors(), custom_encoder={bytes: lambda b: b.decode("utf-8", "replace")})
+        first = errs[0] if errs else {}
+        where = ".".join(str(x) for x in first.get("loc", []))
+        detail = f"{where}: {first.get('msg', 'invalid request')}" + (f" (and {len(errs) - 1} more)" if len(errs) > 1 else "")
+        return JSONResponse({"error": "ValidationError", "detail": detail, "errors": errs}, status_code=422)
 
     @app.exception_handler(MoiraError)
     async def _moira_error(request: Request, err: MoiraError) -> JSONResponse:

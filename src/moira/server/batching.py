@@ -31,7 +31,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from moira.errors import AdapterError
+from moira.errors import AdapterError, BackendError
 
 __all__ = ["BatchStats", "Batcher"]
 
@@ -75,12 +75,14 @@ class Batcher:
             connections); the worker stops waiting once that many are in. None: always wait the window.
         on_batch: called in the worker after each successful ``engine.infer`` with the results by
             episode id and the batch size (metrics).
+        stats: counters to add to (shared by successive workers of one server).
     """
 
     def __init__(
         self, engine: Any, max_batch: int = 64, window_ms: float = 5.0,
         expected: Callable[[], int] | None = None,
         on_batch: Callable[[Mapping[str, Any], int], None] | None = None,
+        stats: BatchStats | None = None,
     ):
         if max_batch < 1:
             raise ValueError(f"max_batch must be at least 1, got {max_batch}")
@@ -89,7 +91,7 @@ class Batcher:
         self.engine, self.max_batch, self.window_s = engine, int(max_batch), window_ms / 1e3
         self.expected = expected
         self.on_batch = on_batch
-        self.stats = BatchStats()
+        self.stats = stats if stats is not None else BatchStats()
         self._q: queue.SimpleQueue[_Infer | _Call | None] = queue.SimpleQueue()
         self._held: collections.deque[_Infer | _Call] = collections.deque()
         self._stop = threading.Event()
@@ -101,7 +103,7 @@ class Batcher:
         """Queue one observation; the future resolves to the episode's ``StepResult`` (or its error)."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
         if self._stop.is_set():
-            fut.set_exception(RuntimeError("the server is shutting down"))
+            fut.set_exception(BackendError("the server is shutting down"))
             return fut
         self._q.put(_Infer(episode_id, obs, fut))
         return fut
@@ -110,10 +112,14 @@ class Batcher:
         """Run ``fn()`` in the worker (between batches); the future resolves to its result."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
         if self._stop.is_set():
-            fut.set_exception(RuntimeError("the server is shutting down"))
+            fut.set_exception(BackendError("the server is shutting down"))
             return fut
         self._q.put(_Call(fn, fut))
         return fut
+
+    @property
+    def closed(self) -> bool:
+        return self._stop.is_set()
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop the worker after the work already queued."""
