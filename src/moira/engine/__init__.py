@@ -12,15 +12,18 @@ from moira.engine.backends import (
     check_state,
 )
 from moira.engine.episodes import Engine, EpisodeRecord, StepResult, fixed_decision
+from moira.engine.mixed import CompositeBackend, backend_for_mixed_pool
 
 __all__ = [
     "BACKBONE_EXPERT",
+    "CompositeBackend",
     "Engine",
     "EpisodeRecord",
     "ExpertBackend",
     "PolicyBackend",
     "RegimeBackend",
     "StepResult",
+    "backend_for_mixed_pool",
     "backend_for_pool",
     "check_state",
     "fixed_decision",

@@ -8,7 +8,8 @@ The engine (``moira.engine.episodes``) knows experts only by id; a backend runs 
   observation at a time (a remote policy server, a LeRobot policy, a test double).
 
 ``backend_for_pool(pool)`` builds the backend of a pool's own backbone (today ``metaworld-mlp``)
-with the pool's adapters and its bare backbone served through one regime.
+with the pool's adapters and its bare backbone served through one regime; a pool with LeRobot or
+remote experts gets a ``moira.engine.mixed.CompositeBackend`` over one sub-backend per kind.
 
 Usage::
 
@@ -209,6 +210,11 @@ def backend_for_pool(
     Raises:
         InputError: the pool names no backbone this function can build.
     """
+    from moira.engine.mixed import backend_for_mixed_pool, is_mixed_pool
+
+    if is_mixed_pool(pool):  # LeRobot policies or remote servers beside (or instead of) adapters
+        return backend_for_mixed_pool(pool, regime=regime, device=device, encoder=encoder, bare_expert=bare_expert,
+                                      **regime_opts)
     bb = pool.manifest.backbone
     if bb is None or bb.path is None:
         raise InputError(f"pool {pool.name!r} names no backbone weights; it can be served only by policies of its own "
