@@ -5,7 +5,8 @@
 
 Modules: ``protocol`` (what callers see), ``stats``, ``registry``, ``base`` (what regimes share),
 ``batching``; adapters are read by ``peft_config`` (the folder and its config), ``packed`` (the
-safetensors bytes) and ``adapters`` (validation against a backbone); one module per regime.
+safetensors bytes) and ``adapters`` (validation against a backbone); one module per regime
+(disk-swap's buffer ownership in ``host_buffers``, its install plans in ``swap_plan``).
 """
 
 from moira.serving.base import RegimeBase
