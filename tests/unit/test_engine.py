@@ -78,6 +78,25 @@ def test_prompt_change_reroutes_and_the_record_keeps_both_decisions(backend):
     assert rec.expert == "bowl" and {"scores", "confidence", "abstained", "fallback"} <= set(rec.decision)
 
 
+def test_new_and_changed_prompts_of_one_batch_are_routed_in_one_call(backend):
+    router = _router()
+    calls = []
+    real = router.route_batch
+    router.route_batch = lambda texts, *a, **k: calls.append(list(texts)) or real(texts, *a, **k)
+    eng = Engine(router, backend)
+    eng.start(DRAWER, episode_id="old")
+    calls.clear()
+    out = eng.infer({"new1": fake_observation(prompt=DRAWER), "new2": fake_observation(prompt=BOWL),
+                     "old": fake_observation(prompt=BOWL)})
+    assert calls == [[DRAWER, BOWL, BOWL]]  # two new episodes and one re-route: one routing call
+    assert {e: r.expert for e, r in out.items()} == {"new1": "drawer", "new2": "bowl", "old": "bowl"}
+    assert all(r.routed and r.timing["route_ms"] > 0 for r in out.values())
+    assert [d["expert"] for d in eng.end("old").decisions] == ["drawer", "bowl"]
+    calls.clear()
+    eng.infer({"new1": fake_observation(prompt=DRAWER), "new2": fake_observation()})
+    assert calls == []  # nothing new to route
+
+
 def test_abstained_decision_goes_to_the_fallback_or_is_refused(backend):
     eng = Engine(_router(threshold=1.0), backend)
     d = eng.start(DRAWER, episode_id="a")

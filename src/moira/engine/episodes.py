@@ -222,16 +222,19 @@ class Engine:
         out = []
         with self._lock:
             for (_, eid, _, meta), d in zip(specs, decisions, strict=True):
-                eid = eid if eid is not None else f"ep-{next(self._ids)}"
-                now = time.perf_counter()
-                rec = EpisodeRecord(eid, [self._decision_row(d, 0)], 0, 0, started_s=time.time(),
-                                    expert=d.expert_id, meta=dict(meta or {}))
-                ep = _Episode(eid, d, rec, last_seen=now, pending_route_ms=d.latency_ms)
-                ep.pending_switch_ms = self._prepare(d.expert_id)
-                self.backend.reset(d.expert_id)
-                self._episodes[eid] = ep
+                self._begin(eid if eid is not None else f"ep-{next(self._ids)}", d, meta)
                 out.append(d)
         return out
+
+    def _begin(self, eid: str, d: RouteDecision, meta: Mapping[str, Any] | None) -> _Episode:
+        """Make a live episode with decision ``d`` (lock held)."""
+        rec = EpisodeRecord(eid, [self._decision_row(d, 0)], 0, 0, started_s=time.time(),
+                            expert=d.expert_id, meta=dict(meta or {}))
+        ep = _Episode(eid, d, rec, last_seen=time.perf_counter(), pending_route_ms=d.latency_ms)
+        ep.pending_switch_ms = self._prepare(d.expert_id)
+        self.backend.reset(d.expert_id)
+        self._episodes[eid] = ep
+        return ep
 
     def end(self, episode_id: str) -> EpisodeRecord:
         """Finish a live episode and return its record.
@@ -274,9 +277,11 @@ class Engine:
             return {}
         with self._lock:
             eps: dict[str, _Episode] = {}
-            for eid, obs in requests.items():
+            for obs in requests.values():
                 self.backend.check_observation(obs)
-                eps[eid] = self._episode_for(eid, obs)
+            routed = self._route_prompts(requests)
+            for eid, obs in requests.items():
+                eps[eid] = self._episode_for(eid, obs, routed.get(eid))
             need = [e for e, ep in eps.items() if not brokered or ep.chunk is None or ep.pos >= self._replan(ep)]
             infer_ms = 0.0
             if need:
@@ -348,20 +353,39 @@ class Engine:
         self.backend.prepare(expert_id)
         return (time.perf_counter() - t0) * 1e3
 
-    def _episode_for(self, eid: str, obs: Mapping[str, Any]) -> _Episode:
+    def _route_prompts(self, requests: Mapping[str, Mapping[str, Any]]) -> dict[str, RouteDecision]:
+        """Decisions for every episode of a batch that starts or changes its prompt, in one routing call.
+
+        Many robots starting episodes together (a fleet reset, a server's first batch) cost one batched
+        encoder pass instead of one per robot.
+        """
+        todo: dict[str, str] = {}
+        for eid, obs in requests.items():
+            prompt = obs.get(OBS_PROMPT) if isinstance(obs, Mapping) else None
+            if prompt is None:
+                continue
+            text = check_instruction(prompt)
+            ep = self._episodes.get(eid)
+            if ep is None or text != ep.decision.instruction:
+                todo[eid] = text
+        return dict(zip(todo, self.route(list(todo.values())), strict=True)) if todo else {}
+
+    def _episode_for(self, eid: str, obs: Mapping[str, Any], decision: RouteDecision | None = None) -> _Episode:
         prompt = obs.get(OBS_PROMPT) if isinstance(obs, Mapping) else None
         ep = self._episodes.get(eid)
         if ep is None:
             if prompt is None:
                 raise UnknownNameError("live episode", str(eid), self._episodes)
-            self.start(prompt, episode_id=eid)
-            return self._episodes[eid]
+            if decision is None:
+                self.start(prompt, episode_id=eid)
+                return self._episodes[eid]
+            return self._begin(eid, decision, None)
         if prompt is not None and check_instruction(prompt) != ep.decision.instruction:
-            self._reroute(ep, check_instruction(prompt))
+            self._reroute(ep, check_instruction(prompt), decision)
         return ep
 
-    def _reroute(self, ep: _Episode, text: str) -> None:
-        d = self._resolve(self.router.route(text))
+    def _reroute(self, ep: _Episode, text: str, decision: RouteDecision | None = None) -> None:
+        d = decision if decision is not None else self._resolve(self.router.route(text))
         switch_ms = self._prepare(d.expert_id) if d.expert_id != ep.decision.expert_id else 0.0
         self.backend.reset(d.expert_id)  # a new prompt is a new episode for the expert, too
         ep.decision = d
