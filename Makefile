@@ -4,8 +4,11 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# LeRobot experts have their own environment (LeRobot pins another torch; see scripts/setup_lerobot.sh).
+LR_VENV := .venv-lerobot
+LR_STAMP := $(LR_VENV)/.installed
 
-.PHONY: setup demo test test-unit test-integration clean
+.PHONY: setup setup-lerobot demo test test-unit test-integration test-lerobot clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,11 +24,23 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+$(LR_STAMP): pyproject.toml scripts/setup_lerobot.sh scripts/lerobot-pins.txt
+	PYTHON=$(PYTHON) bash scripts/setup_lerobot.sh $(LR_VENV)
+	touch $(LR_STAMP)
+
+setup-lerobot: $(LR_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/moira demo
 
-test: $(STAMP)
+# The core suite in .venv (no LeRobot there: tests/lerobot is not collected), then the LeRobot tests
+# in .venv-lerobot.
+test: $(STAMP) $(LR_STAMP)
 	$(BIN)/python -m pytest tests
+	$(LR_VENV)/bin/python -m pytest tests/lerobot
+
+test-lerobot: $(LR_STAMP)
+	$(LR_VENV)/bin/python -m pytest tests/lerobot
 
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest tests/unit
@@ -34,4 +49,4 @@ test-integration: $(STAMP)
 	$(BIN)/python -m pytest tests/integration
 
 clean:
-	rm -rf $(VENV) build *.egg-info src/*.egg-info
+	rm -rf $(VENV) $(LR_VENV) build *.egg-info src/*.egg-info
