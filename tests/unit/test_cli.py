@@ -163,3 +163,10 @@ def test_every_manifest_case_is_one_error_line_and_exit_1(runner, tmp_path, muta
     for needle in needles:
         assert needle in lines[0], lines[0]
     assert "Traceback" not in res.output
+
+
+def test_error_messages_print_brackets_as_written(runner, pool_file):
+    # The message is text: a name such as "emb[bold]" must not be eaten as rich markup.
+    res = runner.invoke(app, ["route", "--pool", str(pool_file), "--router", "emb[bold]", "open the drawer"])
+    assert res.exit_code == 1
+    assert "unknown router 'emb[bold]'" in res.output
