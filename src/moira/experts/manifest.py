@@ -99,7 +99,9 @@ class PolicyRef(_Strict):
     @model_validator(mode="after")
     def _fields_of_kind(self) -> PolicyRef:
         own = {"lerobot": {"path", "adapter", "inputs"}, "remote": {"url", "token", "timeout_s"}}[self.kind]
-        other = sorted(f for f in self.model_fields_set if f != "kind" and f not in own)
+        # A field of the other kind is refused when given a value (a dumped manifest holds them all at default).
+        other = sorted(f for f, info in type(self).model_fields.items()
+                       if f != "kind" and f not in own and getattr(self, f) != info.get_default(call_default_factory=True))
         if other:
             raise ValueError(f"{', '.join(other)} not used by a {self.kind} policy (its fields: {', '.join(sorted(own))})")
         need = {"lerobot": "path", "remote": "url"}[self.kind]
