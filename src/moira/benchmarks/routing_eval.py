@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel
+from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from moira.tasks import TaskItem
@@ -115,7 +116,8 @@ def evaluate_routing(
         raise InputError("--leave-one-out needs task ids: the task set's rows have no 'task' field")
     decisions: list[RouteDecision] = []
     columns = (TextColumn("[bold]routing[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, disable=not progress, transient=True) as bar:
+    # Progress goes to stderr so that `--json` on stdout stays one clean object.
+    with Progress(*columns, disable=not progress, transient=True, console=Console(stderr=True)) as bar:
         job = bar.add_task(router.name, total=len(items))
         for it in items:
             decisions.append(router.route(it.instruction, exclude_task=it.task if leave_one_out else None))

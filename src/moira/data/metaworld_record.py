@@ -116,10 +116,11 @@ def record_metaworld(config: RecordConfig, progress: bool = True) -> tuple[Path,
         raise UnknownNameError("Meta-World task", unknown[0], catalogue)
     episodes: list[Episode] = []
     stats: list[TaskRecordStats] = []
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(TextColumn("[bold]record[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), disable=not progress, transient=False) as bar:
+                  TimeElapsedColumn(), disable=not progress, transient=False, console=Console(stderr=True)) as bar:
         job = bar.add_task("", total=len(tasks) * config.episodes_per_task)
         for t_i, task in enumerate(tasks):
             bar.update(job, description=task)
