@@ -267,8 +267,8 @@ def test_metaworld_policy_runs_on_every_regime(tmp_path, name):
     fixed = lambda texts: emb[: len(texts)]  # noqa: E731
     regime = make_regime(name, copy.deepcopy(net), adapters)
     for eid, path in adapters.items():
-        ref = mw.MetaWorldPolicy(peft_reference(net, path), fixed).infer_batch(states, ["x"] * 3)
-        got = mw.MetaWorldPolicy(regime.activate(eid), fixed).infer_batch(states, ["x"] * 3)
+        ref = mw.MetaWorldPolicy(peft_reference(net, path), fixed).predict(states, ["x"] * 3)
+        got = mw.MetaWorldPolicy(regime.activate(eid), fixed).predict(states, ["x"] * 3)
         np.testing.assert_allclose(got, ref, atol=ATOL)
         one = mw.MetaWorldPolicy(regime.activate(eid), fixed).infer({"observation/state": states[0], "prompt": "x"})
         np.testing.assert_allclose(one["actions"], ref[0], atol=ATOL)

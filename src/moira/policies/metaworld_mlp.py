@@ -125,7 +125,7 @@ class MetaWorldPolicy:
         self.forward = forward
         self.text = text
 
-    def infer_batch(self, states: np.ndarray, prompts: Sequence[str]) -> np.ndarray:
+    def predict(self, states: np.ndarray, prompts: Sequence[str]) -> np.ndarray:
         """(B, S) states and B prompts → (B, H, A) float32 action chunks."""
         if len(states) != len(prompts):
             raise InputError(f"{len(states)} states for {len(prompts)} prompts")
@@ -142,7 +142,7 @@ class MetaWorldPolicy:
         if OBS_STATE not in obs or OBS_PROMPT not in obs:
             raise InputError(f"a Meta-World observation needs {OBS_STATE!r} and {OBS_PROMPT!r}; got keys {sorted(obs)}")
         t0 = time.perf_counter()
-        actions = self.infer_batch(np.asarray(obs[OBS_STATE])[None], [str(obs[OBS_PROMPT])])[0]
+        actions = self.predict(np.asarray(obs[OBS_STATE])[None], [str(obs[OBS_PROMPT])])[0]
         return {"actions": actions, "policy_timing": {"infer_ms": (time.perf_counter() - t0) * 1e3}}
 
     def reset(self) -> None:
