@@ -174,6 +174,15 @@ def summarise(rows: list[dict[str, Any]], backbone: str) -> dict[str, Any]:
         "multi_lora_step_over_merged": {
             f"batch_{r['batch']}": r["ratio"] for r in mine if r.get("kind") == "step_over_merged"
         },
+        # The same three ratios in process CPU time: contention on a shared CPU left out (diagnostics;
+        # the targets use wall time).
+        "cpu_time": {
+            "switch_to_first_action_over_step": {reg: r.get("first_action_cpu_over_step") for reg, r in first.items()},
+            "multi_lora_step_over_merged": {
+                f"batch_{r['batch']}": r.get("cpu_ratio") for r in mine if r.get("kind") == "step_over_merged"
+            },
+            "mixed_batch_throughput_ratio": mixed[0].get("cpu_ratio") if mixed else None,
+        },
         "disk_swap_over_raw_read": disk.get("over_raw_read"),
         "disk_swap_over_raw_read_worst": max(disk_all) if disk_all else None,
         "disk_swap_p50_ms": disk.get("switch_p50_ms"),

@@ -68,10 +68,13 @@ def _first_action_fields(regime: Any, bb: Backbone, ids: list[str], cfg: Any, rn
     buf = _buffer_for(list(files.values()), device) if files else None
     t = time_first_actions(regime, ids, inputs, rounds, rng, device, files=files, buffer=buf)
     first, warm = pct(t["first"], 50), pct(t["warm"], 50)
+    first_cpu, warm_cpu = pct(t["first_cpu"], 50), pct(t["warm_cpu"], 50)
     out = {
         "first_action_batch": cfg.switch_batch, "first_action_rounds": len(t["first"]),
         "first_action_p50_ms": first, "first_action_p99_ms": pct(t["first"], 99), "warm_step_p50_ms": warm,
         "first_action_over_step": first / warm if first and warm else None,
+        # the same in process CPU time (contention left out): a diagnostic beside the wall-time figure
+        "first_action_cpu_over_step": first_cpu / warm_cpu if first_cpu and warm_cpu else None,
     }  # fmt: skip
     if t["raw"]:
         raw = pct(t["raw"], 50)
@@ -151,11 +154,12 @@ def _multi_lora_rows(bb: Backbone, cfg: Any, device: torch.device, base: dict, p
             for b in cfg.merged_batches:
                 progress(f"{bb.name}: one expert's step, multi-LoRA vs merged, batch {b}", frac)
                 x = bb.inputs_for(b)
-                t = alternate({"multi": lambda x=x: ml.infer(x, e0), "merged": lambda x=x: merged.infer(x, e0)}, reps, device)
+                t, c = alternate({"multi": lambda x=x: ml.infer(x, e0), "merged": lambda x=x: merged.infer(x, e0)}, reps, device)
                 m, r = float(np.median(t["multi"])), float(np.median(t["merged"]))
                 rows.append({
                     **base, "kind": "step_over_merged", "regime": "multi-lora", "k": len(ids), "batch": b, "reps": reps,
                     "multi_lora_step_ms": m * 1e3, "merged_step_ms": r * 1e3, "ratio": m / r,
+                    "cpu_ratio": float(np.median(c["multi"]) / np.median(c["merged"])),
                     "note": "one expert: unmerged stacked factors over the shared backbone vs its merged resident copy, "
                     "timed alternately",
                 })  # fmt: skip
@@ -174,12 +178,13 @@ def _mixed_row(regime: Any, bb: Backbone, ids: list[str], cfg: Any, device: torc
     n = batch_size(inputs)
     mixed_ids = [ids[i % cfg.mixed_experts] for i in range(n)]
     single_ids = [ids[0]] * n
-    t = alternate({"single": lambda: regime.infer_batch(inputs, single_ids),
-                   "mixed": lambda: regime.infer_batch(inputs, mixed_ids)}, reps, device)  # fmt: skip
+    t, c = alternate({"single": lambda: regime.infer_batch(inputs, single_ids),
+                      "mixed": lambda: regime.infer_batch(inputs, mixed_ids)}, reps, device)  # fmt: skip
     s, m = n / float(np.median(t["single"])), n / float(np.median(t["mixed"]))
     return {
         **base, "kind": "mixed_batch", "regime": "multi-lora", "k": len(ids), "experts": cfg.mixed_experts,
         "batch": n, "reps": reps, "single_samples_per_s": s, "mixed_samples_per_s": m, "ratio": m / s,
+        "cpu_ratio": float(np.median(c["single"]) / np.median(c["mixed"])),
         "note": "one forward pass, rows grouped by expert (bmm over gathered factors) vs one adapter for the whole batch",
     }  # fmt: skip
 

@@ -95,9 +95,10 @@ def time_first_actions(
     of the swap, timed in the same round.
 
     Returns:
-        ``first`` and ``warm`` (and ``raw`` with ``files``) milliseconds, one per timed round.
+        ``first`` and ``warm`` (and ``raw`` with ``files``) wall milliseconds, one per timed round;
+        ``first_cpu`` and ``warm_cpu`` the same in process CPU time.
     """
-    out: dict[str, list[float]] = {"first": [], "warm": [], "raw": []}
+    out: dict[str, list[float]] = {"first": [], "warm": [], "raw": [], "first_cpu": [], "warm_cpu": []}
     regime.infer(inputs, ids[0])  # the first call of a backbone pays one-off costs
     for i, e in enumerate(switch_sequence([x for x in ids], rounds + warmup, rng)):
         if e == regime.active:  # the sequence starts where the warm-up left off
@@ -108,37 +109,47 @@ def time_first_actions(
             t0 = time.perf_counter_ns()
             read_into(f, buffer[: f.stat().st_size])
             raw_ms = (time.perf_counter_ns() - t0) / 1e6
-        t0 = time.perf_counter_ns()
+        c0, t0 = time.process_time_ns(), time.perf_counter_ns()
         regime.activate(e)
         regime.infer(inputs, e)
         sync(device)
-        t1 = time.perf_counter_ns()
+        c1, t1 = time.process_time_ns(), time.perf_counter_ns()
         regime.infer(inputs, e)
         sync(device)
-        t2 = time.perf_counter_ns()
+        c2, t2 = time.process_time_ns(), time.perf_counter_ns()
         if i >= warmup:
             out["first"].append((t1 - t0) / 1e6)
             out["warm"].append((t2 - t1) / 1e6)
+            out["first_cpu"].append((c1 - c0) / 1e6)
+            out["warm_cpu"].append((c2 - c1) / 1e6)
             if files is not None:
                 out["raw"].append(raw_ms)
     return out
 
 
-def alternate(calls: dict[str, Callable[[], Any]], reps: int, device: torch.device) -> dict[str, list[float]]:
-    """Seconds of each call, timed in alternating order (forward, then reversed, ...) so that machine
-    load and cache state hit every call alike; one untimed warm-up call each first."""
+def alternate(
+    calls: dict[str, Callable[[], Any]], reps: int, device: torch.device
+) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """Wall and CPU seconds of each call, timed in alternating order (forward, then reversed, ...)
+    so that machine load and cache state hit every call alike; one untimed warm-up call each first.
+
+    CPU time (this process, all threads) leaves out the time the process waited for a core: on a
+    shared, oversubscribed CPU it shows whether a wall-time ratio is compute or contention.
+    """
     names = list(calls)
     for f in calls.values():
         f()
     sync(device)
-    out: dict[str, list[float]] = {k: [] for k in names}
+    wall: dict[str, list[float]] = {k: [] for k in names}
+    cpu: dict[str, list[float]] = {k: [] for k in names}
     for r in range(reps):
         for k in names if r % 2 == 0 else names[::-1]:
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             calls[k]()
             sync(device)
-            out[k].append(time.perf_counter() - t0)
-    return out
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return wall, cpu
 
 
 def available_bytes(device: torch.device) -> int:
