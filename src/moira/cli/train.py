@@ -5,6 +5,10 @@ Examples::
     moira data record metaworld --out data/metaworld --episodes 12 --seed 0
     moira train metaworld --dataset data/metaworld --out src/moira/experts/pools/metaworld --seed 0
     moira train metaworld --dataset data/metaworld --out /tmp/pool --adapter-steps 500   # a quick try
+    # an extra training seed for `moira bench metaworld --profile standard`: own recording seed,
+    # rotated held-out fold, compute- and parameter-matched joint baselines
+    moira train metaworld --dataset runs/data/metaworld-s1 --record-episodes 12 --seed 1 \
+        --out runs/pools/metaworld-s1 --held-out fold:1 --baselines compute,params
 
 Mount with ``app.add_typer(moira.cli.train.app, name="train")``.
 """
@@ -37,12 +41,14 @@ def train_metaworld_cmd(
     lora_rank: int = typer.Option(16, help="LoRA rank."),
     horizon: int = typer.Option(4, help="Action-chunk length H."),
     record_episodes: int = typer.Option(0, help="If > 0 and DATASET does not exist, record this many demos per task first."),
+    held_out: str = typer.Option("", help="Comma-separated held-out tasks, or fold:N (HELD_OUT_FOLDS); default: the catalogue's."),
+    baselines: str = typer.Option("", help="Extra joint adapters, comma-separated: compute (n_families x steps), params (n_families x rank)."),
 ) -> None:
     """Train the Meta-World backbone, one LoRA adapter per family and the joint generalist."""
     from rich.console import Console
 
     from moira.policies.metaworld_mlp import MetaWorldMLPConfig
-    from moira.train.metaworld import TrainConfig, train_pool
+    from moira.train.metaworld import HELD_OUT_FOLDS, TrainConfig, train_pool
 
     console = Console(stderr=True)
     if record_episodes > 0 and not (dataset / "meta" / "info.json").is_file():
@@ -50,8 +56,13 @@ def train_metaworld_cmd(
 
         _, stats = record_metaworld(RecordConfig(out=dataset, episodes_per_task=record_episodes, seed=seed))
         print_record_stats(stats, console)
+    if held_out.startswith("fold:"):
+        held: tuple[str, ...] | None = HELD_OUT_FOLDS[int(held_out.removeprefix("fold:"))]
+    else:
+        held = tuple(t for t in held_out.split(",") if t) or None
     cfg = TrainConfig(dataset=dataset, out=out, seed=seed, backbone_steps=backbone_steps,
                       backbone_demos_per_task=backbone_demos, adapter_steps=adapter_steps, lora_rank=lora_rank,
-                      lora_alpha=2 * lora_rank, model=MetaWorldMLPConfig(horizon=horizon))
+                      lora_alpha=2 * lora_rank, model=MetaWorldMLPConfig(horizon=horizon), held_out=held,
+                      baselines=tuple(b for b in baselines.split(",") if b))
     path = train_pool(cfg, console=console)
     typer.echo(f"wrote pool {path / 'pool.yaml'}")

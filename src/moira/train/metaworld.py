@@ -20,7 +20,7 @@ import copy
 import json
 import shutil
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,19 @@ from moira.policies.metaworld_mlp import LORA_TARGETS, MetaWorldMLP, MetaWorldML
 from moira.provenance import sha256_file
 
 GENERALIST_ID = "mw_generalist"
+# Extra joint adapters that isolate routing from compute and capacity (``TrainConfig.baselines``):
+# ``compute``: as many steps as all specialists together (n_families x adapter_steps), same rank;
+# ``params``: as many LoRA parameters as all specialists together (rank n_families x lora_rank), same steps.
+BASELINE_IDS = {"compute": "mw_generalist_compute", "params": "mw_generalist_params"}
+# Held-out folds: fold 0 is the catalogue's (the shipped pool's); folds 1-3 hold out one other task
+# per family each (disjoint, each with a trained sibling), so three seeds trained on folds 1-3
+# evaluate 12 distinct held-out tasks. Chosen by the sibling rule before any evaluation.
+HELD_OUT_FOLDS: dict[int, tuple[str, ...] | None] = {
+    0: None,
+    1: ("door-close-v3", "button-press-topdown-wall-v3", "pick-out-of-hole-v3", "push-back-v3"),
+    2: ("drawer-close-v3", "handle-press-side-v3", "shelf-place-v3", "plate-slide-side-v3"),
+    3: ("faucet-close-v3", "handle-pull-side-v3", "stick-pull-v3", "reach-wall-v3"),
+}
 
 # Router-facing texts, written by hand: simple = literal actions and objects, abstract = intent.
 DESCRIPTIONS: dict[str, dict[str, str]] = {
@@ -104,8 +117,15 @@ class TrainConfig:
     text_noise: float = 0.04
     # Backbone sizes (horizon = action-chunk length).
     model: MetaWorldMLPConfig = field(default_factory=MetaWorldMLPConfig)
+    # Held-out tasks (None: the catalogue's, as the shipped pool). Trained by nothing.
+    held_out: tuple[str, ...] | None = None
+    # Extra joint adapters, keys of BASELINE_IDS ("compute", "params"); () for the shipped pool.
+    baselines: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        bad = [b for b in self.baselines if b not in BASELINE_IDS]
+        if bad:
+            raise InputError(f"TrainConfig.baselines: unknown {bad}; known: {sorted(BASELINE_IDS)}")
         for k in ("backbone_demos_per_task", "backbone_steps", "adapter_steps", "lora_rank", "lora_alpha", "batch_size"):
             if getattr(self, k) < 1:
                 raise InputError(f"TrainConfig.{k} must be >= 1, got {getattr(self, k)}")
@@ -243,6 +263,12 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
         raise ConfigError(f"the text encoder gives {encoder.dim}-D embeddings but the model expects text_dim={cfg.model.text_dim}")
     text = TextCache(encoder)
     fams, held = families(), held_out_tasks()
+    if cfg.held_out is not None:
+        fam_of = {t: f for f, ts in fams.items() for t in ts}
+        unknown = [t for t in cfg.held_out if t not in fam_of]
+        if unknown:
+            raise InputError(f"TrainConfig.held_out: unknown task(s) {unknown}")
+        held = {f: [t for t in ts if t in cfg.held_out] for f, ts in fams.items()}
     held_all = {t for ts in held.values() for t in ts}
     catalogue = task_by_id()
     trained = {f: [t for t in ts if t not in held_all and t in demos] for f, ts in fams.items()}
@@ -268,7 +294,11 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
     def ad_eps(tasks: Sequence[str]) -> list[Episode]:
         return [e for t in tasks for e in (demos[t][:n_ad] if n_ad else demos[t])]
 
-    jobs = [("backbone", cfg.backbone_steps)] + [(f, cfg.adapter_steps) for f in fams] + [("joint", cfg.adapter_steps)]
+    n_fam = len(fams)
+    extra = {b: (n_fam * cfg.adapter_steps if b == "compute" else cfg.adapter_steps,
+                 n_fam * cfg.lora_rank if b == "params" else cfg.lora_rank) for b in cfg.baselines}
+    jobs = ([("backbone", cfg.backbone_steps)] + [(f, cfg.adapter_steps) for f in fams] + [("joint", cfg.adapter_steps)]
+            + [(f"joint-{b}", steps) for b, (steps, _) in extra.items()])
     losses: dict[str, float] = {}
     with Progress(TextColumn("[bold]train[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), disable=not progress, console=console) as bar:
@@ -282,8 +312,13 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
             losses[f] = fit_adapter(net, make_samples(ad_eps(trained[f]), cfg.model.horizon, text), cfg,
                                     cfg.seed + 1 + k, out / "adapters" / f"mw_{f}", bar, ids[f])
         union = [t for f in fams for t in trained[f]]
-        losses["joint"] = fit_adapter(net, make_samples(ad_eps(union), cfg.model.horizon, text), cfg,
-                                      cfg.seed + 100, out / "adapters" / GENERALIST_ID, bar, ids["joint"])
+        union_samples = make_samples(ad_eps(union), cfg.model.horizon, text)
+        losses["joint"] = fit_adapter(net, union_samples, cfg, cfg.seed + 100, out / "adapters" / GENERALIST_ID,
+                                      bar, ids["joint"])
+        for b, (steps, rank) in extra.items():
+            bcfg = replace(cfg, adapter_steps=steps, lora_rank=rank, lora_alpha=rank * cfg.lora_alpha // cfg.lora_rank)
+            losses[f"joint-{b}"] = fit_adapter(net, union_samples, bcfg, cfg.seed + 100, out / "adapters" / BASELINE_IDS[b],
+                                               bar, ids[f"joint-{b}"])
 
     experts = []
     for k, f in enumerate(fams):
@@ -309,8 +344,36 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
         "meta": {"seed": cfg.seed + 100, "steps": cfg.adapter_steps, "final_loss": round(losses["joint"], 6),
                  "trained_tasks": [t for f in fams for t in trained[f]], "episodes": len(ad_eps(union))},
     })
+    for b, (steps, rank) in extra.items():
+        bid = BASELINE_IDS[b]
+        experts.append({
+            "id": bid, "name": f"Joint generalist, {'compute' if b == 'compute' else 'parameter'}-matched",
+            "descriptions": {"simple": GENERALIST_DESCRIPTIONS["simple"], "abstract": GENERALIST_DESCRIPTIONS["abstract"]},
+            "tasks": [], "held_out_tasks": [],
+            "adapter": {"path": f"adapters/{bid}", "format": "peft", "sha256": sha256_file(out / "adapters" / bid / "adapter_model.safetensors")},
+            "tags": ["generalist", "baseline"],
+            "meta": {"seed": cfg.seed + 100, "steps": steps, "lora_rank": rank, "final_loss": round(losses[f"joint-{b}"], 6),
+                     "trained_tasks": union, "episodes": len(ad_eps(union))},
+        })
+    if cfg.baselines:
+        # Expected training samples drawn from each task's demonstrations (steps x batch x the
+        # task's share of the adapter's frames): the per-task sample budget of every method.
+        frames = {t: sum(len(e.actions) for e in ad_eps([t])) for t in union}
+        bb_frames = {t: sum(len(e.actions) for e in demos[t][: cfg.backbone_demos_per_task]) for t in bb_tasks}
+        for e in experts:
+            ts = e["tasks"] or e["meta"]["trained_tasks"]
+            tot = sum(frames[t] for t in ts)
+            e["meta"]["samples_per_task"] = {t: round(e["meta"]["steps"] * cfg.batch_size * frames[t] / tot, 1) for t in ts}
+        tot = sum(bb_frames.values())
+        backbone_budget = {t: round(cfg.backbone_steps * cfg.batch_size * n / tot, 1) for t, n in bb_frames.items()}
     cfg_dict = asdict(cfg)
     cfg_dict["dataset"], cfg_dict["out"] = str(cfg.dataset), str(cfg.out)
+    # Options added after the shipped pool are written only when set, so its rebuild stays byte-identical.
+    for k in ("held_out", "baselines"):
+        if not cfg_dict[k]:
+            cfg_dict.pop(k)
+        else:
+            cfg_dict[k] = list(cfg_dict[k])
     manifest = {
         "name": "metaworld",
         "description": "Meta-World v3: four skill-family LoRA specialists and a joint generalist on one language-conditioned MLP backbone",
@@ -322,8 +385,12 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
         "experts": experts,
         "meta": {"train_config": cfg_dict, "backbone_loss": round(losses["backbone"], 6),
                  "backbone_tasks": bb_tasks, "missing_tasks": missing,
+                 **({"backbone_samples_per_task": backbone_budget} if cfg.baselines else {}),
                  "rebuild": f"moira train metaworld --dataset {cfg.dataset} --record-episodes "
                             f"{max(len(v) for v in demos.values())} --out {cfg.out} --seed {cfg.seed} "
+                            + (f"--held-out {','.join(cfg.held_out)} " if cfg.held_out is not None else "")
+                            + (f"--baselines {','.join(cfg.baselines)} " if cfg.baselines else "")
+                            + 
                             f"(records the demonstrations with `moira data record metaworld --seed {cfg.seed}` first "
                             "when the dataset folder does not exist)",
                  "dataset_info": {k: v for k, v in read_lerobot(cfg.dataset).info.get("moira", {}).items() if k != "env_of_task"}},
