@@ -33,14 +33,14 @@ setup-lerobot: $(LR_STAMP)
 demo: $(STAMP)
 	$(BIN)/moira demo
 
-# The core suite in .venv (no LeRobot there: tests/lerobot is not collected), then the LeRobot tests
+# The core suite in .venv (no LeRobot there: tests/lerobot_experts is not collected), then the LeRobot tests
 # in .venv-lerobot.
 test: $(STAMP) $(LR_STAMP)
 	$(BIN)/python -m pytest tests
-	$(LR_VENV)/bin/python -m pytest tests/lerobot
+	$(LR_VENV)/bin/python -m pytest tests/lerobot_experts
 
 test-lerobot: $(LR_STAMP)
-	$(LR_VENV)/bin/python -m pytest tests/lerobot
+	$(LR_VENV)/bin/python -m pytest tests/lerobot_experts
 
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest tests/unit

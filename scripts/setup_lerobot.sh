@@ -18,7 +18,7 @@ PIP=("$VENV/bin/python" -m pip install -q)
 "${PIP[@]}" --upgrade pip
 "${PIP[@]}" "torch>=2.4,<2.14"
 # torch 2.N pairs with torchvision 0.(N+15).
-TV=$("$VENV/bin/python" -c "import torch; v = torch.__version__.split('+')[0].split('.'); print(f'0.{int(v[1]) + 15}.*')")
+TV=$("$VENV/bin/python" -c "from importlib.metadata import version; v = version('torch').split('.'); print(f'0.{int(v[1]) + 15}.*')")
 "${PIP[@]}" --no-deps "lerobot==0.4.4"
 "${PIP[@]}" "torchvision==$TV" -r scripts/lerobot-pins.txt -e ".[sim,server,dev]"
 # pip's resolver warns that lerobot's own torch/torchvision pins are not met: that is the point.

@@ -5,7 +5,7 @@ import pytest
 
 # The LeRobot tests run in their own environment (.venv-lerobot, `make setup-lerobot`); the core
 # environment has no LeRobot, so there they are not collected at all.
-collect_ignore = [] if importlib.util.find_spec("lerobot") is not None else ["lerobot"]
+collect_ignore = [] if importlib.util.find_spec("lerobot") is not None else ["lerobot_experts"]
 
 # Tests never reach a hub; every model loads from an installed package.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")

@@ -89,7 +89,7 @@ class RemotePolicy:
         except (OSError, TimeoutError) as err:
             raise self._fail(f"unreachable ({type(err).__name__}: {err})") from None
         self._ws = ws
-        first = self._recv("the metadata frame")
+        first = self._recv("metadata frame")
         meta = wire.unpackb(first, max_bytes=None)
         self.metadata = dict(meta) if isinstance(meta, Mapping) else {}
 

@@ -1,0 +1,174 @@
+"""Mixed pools: the manifest's policy blocks, the composite backend's dispatch, remote-expert failures,
+and LeRobot's absence from the core environment."""
+
+from __future__ import annotations
+
+import importlib.util
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from moira.engine import CompositeBackend, Engine
+from moira.errors import ConfigError, InputError, MissingDependencyError, PoolError
+from moira.experts.pool import ExpertPool
+from moira.testing import TINY_POOL, EchoBackend, fake_observation, hashing_encoder
+
+HAS_LEROBOT = importlib.util.find_spec("lerobot") is not None
+
+
+def _pool_with(policy: dict | None = None, adapter: str | None = None, expert: int = 0) -> ExpertPool:
+    data = {**TINY_POOL, "experts": [dict(e) for e in TINY_POOL["experts"]]}
+    if policy is not None:
+        data["experts"][expert]["policy"] = policy
+    if adapter is not None:
+        data["experts"][expert]["adapter"] = adapter
+    return ExpertPool.from_dict(data)
+
+
+# -- the manifest ---------------------------------------------------------------------------------
+def test_policy_blocks_validate():
+    lr = _pool_with({"kind": "lerobot", "path": "act", "adapter": "act-push",
+                     "inputs": {"observation.environment_state": "observation/state"}})
+    ref = lr["drawer"].policy
+    assert ref.kind == "lerobot" and ref.adapter.path == "act-push" and ref.url is None
+    rm = _pool_with({"kind": "remote", "url": "ws://127.0.0.1:8000", "token": "$TOKEN", "timeout_s": 2})
+    assert rm["drawer"].policy.timeout_s == 2.0
+    again = ExpertPool.from_dict(rm.to_dict())  # a dumped pool loads back
+    assert again["drawer"].policy == rm["drawer"].policy
+
+
+@pytest.mark.parametrize("policy, adapter, message", [
+    ({"kind": "lerobot"}, None, "a lerobot policy needs 'path'"),
+    ({"kind": "remote"}, None, "a remote policy needs 'url'"),
+    ({"kind": "remote", "url": "http://h:1"}, None, "url"),
+    ({"kind": "remote", "url": "ws://h:1", "path": "x"}, None, "path not used by a remote policy"),
+    ({"kind": "lerobot", "path": "p", "token": "t"}, None, "token not used by a lerobot policy"),
+    ({"kind": "lerobot", "path": "p", "adaptor": "a"}, None, "adaptor"),
+    ({"kind": "remote", "url": "ws://h:1", "timeout_s": 0}, None, "timeout_s"),
+    ({"kind": "openvla", "path": "p"}, None, "kind"),
+    ({"kind": "lerobot", "path": "p"}, "adapters/x", "either 'adapter'"),
+])
+def test_bad_policy_blocks_are_refused_with_the_field(policy, adapter, message):
+    with pytest.raises(PoolError, match="experts.0.policy|experts.0") as err:
+        _pool_with(policy, adapter)
+    assert message in str(err.value)
+
+
+# -- the composite backend ------------------------------------------------------------------------
+def test_composite_splits_one_batch_per_sub_backend_and_keeps_row_order():
+    a, b = EchoBackend(["drawer", "pusher"]), EchoBackend(["generalist"])
+    comp = CompositeBackend([a, b])
+    assert comp.expert_ids == ["drawer", "pusher", "generalist"] and (comp.horizon, comp.action_dim) == (4, 2)
+    obs = [fake_observation(float(i)) for i in range(4)]
+    ids = ["generalist", "drawer", "pusher", "generalist"]
+    out = comp.infer_batch(obs, ids)
+    owner = {"drawer": a, "pusher": a, "generalist": b}
+    for i, e in enumerate(ids):
+        np.testing.assert_array_equal(out[i], owner[e].expected(e, obs[i]))
+    assert a.batches == [["drawer", "pusher"]] and b.batches == [["generalist", "generalist"]]
+    comp.prepare("generalist")
+    comp.reset("pusher")
+    assert b.prepared == ["generalist"] and a.resets == ["pusher"]
+
+
+def test_composite_refusals():
+    with pytest.raises(ConfigError, match="served by two backends"):
+        CompositeBackend([EchoBackend(["x"]), EchoBackend(["x"])])
+    with pytest.raises(ConfigError, match="different shapes"):
+        CompositeBackend([EchoBackend(["x"], horizon=4), EchoBackend(["y"], horizon=8)])
+    with pytest.raises(InputError, match="observation"):
+        CompositeBackend([EchoBackend(["x"])]).check_observation({"prompt": "no state"})
+
+
+def test_a_failing_sub_backend_fails_with_its_own_error_and_the_others_still_serve():
+    from moira.policies.remote import RemoteExpertError
+
+    class Down(EchoBackend):
+        def infer_batch(self, observations, expert_ids):
+            raise RemoteExpertError(expert_ids[0], "ws://127.0.0.1:1", "unreachable")
+
+    comp = CompositeBackend([EchoBackend(["drawer", "pusher", "bowl"]), Down(["generalist"])])
+    engine = Engine(_router(), comp)
+    engine.start("open the top drawer", episode_id="local", expert_id="drawer")
+    engine.start("do anything", episode_id="far", expert_id="generalist")
+    with pytest.raises(RemoteExpertError, match="remote expert 'generalist'"):
+        engine.step({"local": fake_observation(), "far": fake_observation()})
+    assert engine.step({"local": fake_observation()})["local"].expert == "drawer"
+
+
+def _router():
+    from moira.routers import make_router
+
+    return make_router("embedding", ExpertPool.from_dict(TINY_POOL), encoder=hashing_encoder())
+
+
+# -- remote experts -------------------------------------------------------------------------------
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_remote_that_is_down_fails_fast_and_clearly():
+    from moira.policies.remote import RemoteExpertError, RemotePolicy
+
+    port = _free_port()
+    p = RemotePolicy(f"ws://127.0.0.1:{port}", timeout_s=2, expert_id="far")
+    t0 = time.monotonic()
+    with pytest.raises(RemoteExpertError, match=rf"remote expert 'far' at ws://127.0.0.1:{port}: unreachable"):
+        p.infer(fake_observation(prompt="x"))
+    assert time.monotonic() - t0 < 5
+
+
+def test_remote_that_is_slow_times_out_then_recovers():
+    pytest.importorskip("websockets")
+    from websockets.sync.server import serve
+
+    from moira.policies.remote import RemoteExpertError, RemotePolicy
+    from moira.server import wire
+
+    calls = []
+
+    def handler(ws):
+        assert ws.request.headers.get("Authorization") == "Api-Key s3cret"
+        ws.send(wire.packb({"action_horizon": 4}))
+        for msg in ws:
+            calls.append(wire.unpackb(msg)["prompt"])
+            if len(calls) == 1:
+                time.sleep(1.5)  # the first request is too slow
+            ws.send(wire.packb({"actions": np.ones((4, 2), np.float32)}))
+
+    server = serve(handler, "127.0.0.1", 0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        port = server.socket.getsockname()[1]
+        p = RemotePolicy(f"ws://127.0.0.1:{port}", token="s3cret", timeout_s=0.5, expert_id="slow")
+        with pytest.raises(RemoteExpertError, match="remote expert 'slow' .*no reply within 0.5 s"):
+            p.infer(fake_observation(prompt="first"))
+        out = p.infer(fake_observation(prompt="second"))  # a new connection, a prompt reply
+        np.testing.assert_array_equal(out["actions"], np.ones((4, 2), np.float32))
+        assert p.metadata == {"action_horizon": 4}
+    finally:
+        server.shutdown()
+
+
+def test_remote_token_from_the_environment(monkeypatch):
+    from moira.policies.remote import RemotePolicy
+
+    monkeypatch.setenv("MY_TOKEN", "abc")
+    assert RemotePolicy("ws://127.0.0.1:1", token="$MY_TOKEN")._token == "abc"
+
+
+# -- LeRobot is optional --------------------------------------------------------------------------
+@pytest.mark.skipif(HAS_LEROBOT, reason="LeRobot is installed here")
+def test_lerobot_expert_without_lerobot_says_what_to_install(tmp_path):
+    from moira.engine import backend_for_pool
+
+    data = {**TINY_POOL, "experts": [{**e, "policy": {"kind": "lerobot", "path": str(tmp_path)}} for e in TINY_POOL["experts"]]}
+    pool = ExpertPool.from_dict(data)
+    with pytest.raises(MissingDependencyError, match="make setup-lerobot"):
+        backend_for_pool(pool, bare_expert=None)
