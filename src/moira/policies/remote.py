@@ -83,7 +83,7 @@ class RemotePolicy:
         headers = {"Authorization": f"Api-Key {self._token}"} if self._token else None
         try:
             ws = connect(self.url, compression=None, max_size=None, additional_headers=headers,
-                         open_timeout=self.timeout_s, close_timeout=1)
+                         open_timeout=self.timeout_s, close_timeout=1).__enter__()  # we close it ourselves
         except InvalidStatus as err:
             raise self._fail(f"refused the connection (HTTP {err.response.status_code})") from None
         except (OSError, TimeoutError) as err:
