@@ -26,3 +26,78 @@ def test_welch():
     assert welch_t_p([0.1, 0.11, 0.09, 0.1], [0.5, 0.52, 0.49, 0.51]) < 1e-4
     assert welch_t_p([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) == pytest.approx(1.0)
     assert welch_t_p([1.0], [2.0, 3.0]) == 1.0
+
+
+# -- paired statistics (the Meta-World benchmark's) --------------------------------------------------
+import numpy as np
+
+from moira.benchmarks.stats import cluster_bootstrap_ci, cmh_p, holm, mcnemar_exact_p, paired_signed_rank_p
+
+
+def test_exact_mcnemar_known_values():
+    # b=9, c=2: two-sided binomial p = 2 * P(X <= 2 | n=11, 1/2) = 2 * (1 + 11 + 55) / 2048.
+    assert mcnemar_exact_p(9, 2) == pytest.approx(134 / 2048)
+    assert mcnemar_exact_p(2, 9) == pytest.approx(134 / 2048)
+    assert mcnemar_exact_p(0, 0) == 1.0
+    assert mcnemar_exact_p(5, 5) == pytest.approx(1.0)
+    # Agresti's presidential-approval table (794, 150 / 86, 570): statsmodels' exact McNemar agrees.
+    from statsmodels.stats.contingency_tables import mcnemar
+
+    assert mcnemar_exact_p(150, 86) == pytest.approx(mcnemar([[794, 150], [86, 570]], exact=True).pvalue)
+    with pytest.raises(InputError):
+        mcnemar_exact_p(-1, 2)
+
+
+def test_cmh_matches_the_textbook_formula():
+    from scipy.stats import chi2
+
+    tables = np.array([[[5, 3], [2, 6]], [[4, 4], [1, 7]], [[6, 1], [3, 4]]], dtype=float)
+    # Mantel-Haenszel (1959), no continuity correction: sum(a - E a)^2 / sum Var a, chi-square 1 df.
+    a = tables[:, 0, 0]
+    n1, n2 = tables[:, 0].sum(1), tables[:, 1].sum(1)
+    m1, m2 = tables[:, :, 0].sum(1), tables[:, :, 1].sum(1)
+    n = n1 + n2
+    stat = (a - n1 * m1 / n).sum() ** 2 / (n1 * n2 * m1 * m2 / (n**2 * (n - 1))).sum()
+    assert cmh_p(tables.tolist()) == pytest.approx(float(chi2.sf(stat, 1)))
+    # Strata with one outcome only carry nothing: adding them changes nothing.
+    assert cmh_p(tables.tolist() + [[[4, 0], [4, 0]], [[0, 3], [0, 3]]]) == pytest.approx(cmh_p(tables.tolist()))
+    assert cmh_p([[[4, 0], [4, 0]]]) == 1.0
+
+
+def test_holm_known_values():
+    # Sorted 0.01, 0.03, 0.04 -> 3 * 0.01, max(2 * 0.03, .), max(1 * 0.04, 0.06): original order back.
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert holm([0.5, None, 0.01]) == [pytest.approx(0.5), None, pytest.approx(0.02)]
+    assert holm([0.9, 0.8]) == pytest.approx([1.0, 1.0])  # 2 * 0.8 capped at 1
+
+
+def test_signed_rank():
+    from scipy.stats import wilcoxon
+
+    a, b = [0.1, 0.3, 0.25, 0.4, 0.2, 0.6], [0.2, 0.35, 0.3, 0.5, 0.1, 0.9]
+    assert paired_signed_rank_p(a, b) == pytest.approx(wilcoxon(a, b).pvalue)
+    assert paired_signed_rank_p([1.0, 2.0], [1.0, 2.0]) == 1.0
+    with pytest.raises(InputError):
+        paired_signed_rank_p([1.0], [1.0, 2.0])
+
+
+def test_cluster_bootstrap_matches_scipy_over_one_seed_and_ignores_episodes_within_a_task():
+    from scipy.stats import bootstrap
+
+    rng = np.random.default_rng(3)
+    task_means = rng.uniform(0, 1, 12)
+    # 20 episodes per task whose mean is the task's: the interval depends on the 12 task means only.
+    cells = {(0, f"t{k}"): np.full(20, m) for k, m in enumerate(task_means)}
+    lo, hi = cluster_bootstrap_ci(cells, n_boot=20000, seed=1)
+    ref = bootstrap((task_means,), np.mean, n_resamples=20000, method="percentile", random_state=2).confidence_interval
+    assert lo == pytest.approx(ref.low, abs=0.01) and hi == pytest.approx(ref.high, abs=0.01)
+    assert lo < task_means.mean() < hi
+    # Identical tasks and seeds: no variation to cover.
+    same = {(s, t): [0.25, 0.75] for s in range(3) for t in "abc"}
+    assert cluster_bootstrap_ci(same, n_boot=200) == pytest.approx((0.5, 0.5))
+    # Seeds that differ widen the interval beyond what their tasks alone give.
+    spread = {(s, t): [0.2 * s + 0.01 * i] for s in range(3) for i, t in enumerate("abcd")}
+    one = {k: v for k, v in spread.items() if k[0] == 1}
+    w_all = np.diff(cluster_bootstrap_ci(spread, n_boot=2000))[0]
+    w_one = np.diff(cluster_bootstrap_ci(one, n_boot=2000))[0]
+    assert w_all > 5 * w_one

@@ -1,10 +1,20 @@
-"""Small statistics helpers for benchmark reports (the paper's tests: Fisher for success, Welch for MSE).
+"""Statistics helpers for benchmark reports.
+
+The paper's tests (Fisher for success, Welch for MSE) assume independent samples; when every method
+runs the same (task, start state) episodes the outcomes are paired, so the Meta-World benchmark uses
+the paired ones: exact McNemar on discordant pairs, Cochran-Mantel-Haenszel stratified by task,
+Wilcoxon signed-rank for a continuous paired measure, Holm's correction across families, and a
+bootstrap over tasks (and training seeds) for intervals.
 
 Usage::
 
     lo, hi = wilson_interval(successes=42, trials=50)
     p = fisher_exact_p(42, 50, 30, 50)                 # two-sided
     p = welch_t_p([0.1, 0.2, 0.15], [0.4, 0.5, 0.3])  # two-sided
+    p = mcnemar_exact_p(b=9, c=2)                      # pairs won by A only / by B only
+    p = cmh_p([[[5, 3], [2, 6]], [[4, 4], [1, 7]]])    # 2x2 tables, one per task
+    adjusted = holm([0.01, 0.04, 0.03])
+    lo, hi = cluster_bootstrap_ci({(seed, task): per_episode_values, ...})
 """
 
 from __future__ import annotations
@@ -16,7 +26,8 @@ import numpy as np
 
 from moira.errors import InputError
 
-__all__ = ["fisher_exact_p", "wilson_interval", "welch_t_p"]
+__all__ = ["cluster_bootstrap_ci", "cmh_p", "fisher_exact_p", "holm", "mcnemar_exact_p", "paired_signed_rank_p",
+           "wilson_interval", "welch_t_p"]
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -59,3 +70,94 @@ def welch_t_p(a: Sequence[float], b: Sequence[float]) -> float:
     from scipy.stats import ttest_ind
 
     return float(ttest_ind(x, y, equal_var=False).pvalue)
+
+
+def mcnemar_exact_p(b: int, c: int) -> float:
+    """Exact (binomial) McNemar test: ``b`` pairs where only A succeeded, ``c`` where only B did.
+
+    Two-sided ``binomtest(b, b + c, 0.5)``; 1.0 when there are no discordant pairs.
+    """
+    if b < 0 or c < 0:
+        raise InputError(f"discordant counts must be >= 0, got b={b}, c={c}")
+    if b + c == 0:
+        return 1.0
+    from scipy.stats import binomtest
+
+    return float(binomtest(int(b), int(b + c), 0.5).pvalue)
+
+
+def cmh_p(tables: Sequence[Sequence[Sequence[int]]], correction: bool = False) -> float:
+    """Cochran-Mantel-Haenszel test of a common odds ratio of 1 over 2x2 tables (one per stratum).
+
+    Each table is ``[[a_success, a_failure], [b_success, b_failure]]``. Strata with a constant
+    outcome or one empty row carry no information and are dropped; 1.0 when none is left.
+    """
+    arr = np.asarray(tables, dtype=np.float64).reshape(-1, 2, 2)
+    if (arr < 0).any():
+        raise InputError("CMH tables must hold counts >= 0")
+    keep = (arr.sum(axis=1) > 0).all(axis=1) & (arr.sum(axis=2) > 0).all(axis=1)
+    arr = arr[keep]
+    if len(arr) == 0:
+        return 1.0
+    from statsmodels.stats.contingency_tables import StratifiedTable
+
+    res = StratifiedTable(np.moveaxis(arr, 0, -1)).test_null_odds(correction=correction)
+    p = float(res.pvalue)
+    return 1.0 if not np.isfinite(p) else p
+
+
+def holm(pvalues: Sequence[float | None]) -> list[float | None]:
+    """Holm's step-down adjusted p-values (family-wise error), ``None`` entries kept as ``None``."""
+    idx = [i for i, p in enumerate(pvalues) if p is not None]
+    out: list[float | None] = list(pvalues)
+    if not idx:
+        return out
+    from statsmodels.stats.multitest import multipletests
+
+    adj = multipletests([float(pvalues[i]) for i in idx], method="holm")[1]  # type: ignore[arg-type]
+    for i, p in zip(idx, adj, strict=True):
+        out[i] = float(p)
+    return out
+
+
+def paired_signed_rank_p(a: Sequence[float], b: Sequence[float]) -> float:
+    """Two-sided Wilcoxon signed-rank test on pairs ``(a[i], b[i])``; 1.0 when every difference is 0."""
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if x.shape != y.shape:
+        raise InputError(f"paired samples need equal lengths, got {len(x)} and {len(y)}")
+    d = x - y
+    if len(d) == 0 or not np.any(d != 0):
+        return 1.0
+    from scipy.stats import wilcoxon
+
+    return float(wilcoxon(x, y).pvalue)
+
+
+def cluster_bootstrap_ci(
+    cells: dict[tuple[object, object], Sequence[float]], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean over clusters, resampling seeds and tasks, not episodes.
+
+    ``cells`` maps ``(seed, task)`` to that cell's per-episode values (a success indicator, a
+    paired difference). The statistic is the mean of the cell means (each task weighs the same).
+    Each replicate draws training seeds with replacement, then, within each drawn seed, its tasks
+    with replacement: the interval covers task-to-task and seed-to-seed variation, which pooled
+    episodes would hide.
+    """
+    if not cells:
+        return float("nan"), float("nan")
+    if not 0 < confidence < 1 or n_boot < 1:
+        raise InputError(f"need 0 < confidence < 1 and n_boot >= 1, got {confidence}, {n_boot}")
+    by_seed: dict[object, list[float]] = {}
+    for (s, _t), v in cells.items():
+        by_seed.setdefault(s, []).append(float(np.mean(v)))
+    seeds = sorted(by_seed, key=str)
+    means = [np.asarray(by_seed[s]) for s in seeds]
+    rng = np.random.default_rng(seed)
+    stats = np.empty(n_boot)
+    for k in range(n_boot):
+        picked = rng.integers(0, len(seeds), len(seeds))
+        vals = [means[i][rng.integers(0, len(means[i]), len(means[i]))] for i in picked]
+        stats[k] = float(np.mean(np.concatenate(vals)))
+    alpha = (1 - confidence) / 2
+    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
