@@ -86,7 +86,7 @@ def serve(
 @handle_errors
 def bench_server(
     clients: Annotated[str, typer.Option(help="Comma-separated numbers of concurrent clients.")] = "1,8,32",
-    steps: Annotated[int, typer.Option(help="Steps per episode.")] = 50,
+    steps: Annotated[int, typer.Option(help="Steps (chunk requests) per episode; 125 = one 500-step Meta-World episode of 4-action chunks.")] = 125,
     episodes: Annotated[int, typer.Option(help="Episodes per client (each a new instruction: a re-route).")] = 2,
     pool: Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")] = "metaworld",
     regime: Annotated[str, typer.Option(help="resident | disk-swap | multi-lora.")] = "multi-lora",

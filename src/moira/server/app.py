@@ -284,7 +284,7 @@ class _State:
         return self.connections
 
     async def call(self, fn: Callable[[], Any]) -> Any:
-        return await asyncio.wrap_future(self.batcher.call(fn))
+        return await self.batcher.call_async(fn)
 
     def token_ok(self, header: str | None) -> bool:
         token = self.config.token
@@ -443,7 +443,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
         from moira.routers.base import check_instruction
 
         text = check_instruction(body.instruction)
-        d = await state.call(lambda: engine.router.route(text))
+        d = (await state.call(lambda: engine.route([text])))[0]  # the fallback rule applied, as for an episode
         return Decision(**d.to_dict())
 
     @app.post("/v1/episodes", dependencies=v1, responses={**_ERRORS, 409: {"model": ErrorBody}}, status_code=201)
@@ -474,7 +474,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
 
         if not await state.call(live):
             raise UnknownNameError("live episode", episode_id, [])
-        res = await asyncio.wrap_future(state.batcher.infer(episode_id, obs))
+        res = await state.batcher.infer_async(episode_id, obs)
         return ActResponse(
             episode_id=episode_id, expert=res.expert, routed=res.routed, actions=np.asarray(res.chunk).tolist(),
             route_ms=res.timing["route_ms"], switch_ms=res.timing["switch_ms"],
@@ -539,6 +539,7 @@ async def _serve_websocket(state: _State, ws: WebSocket) -> None:
     state.connections += 1
     eid = f"ws-{uuid.uuid4().hex[:16]}"
     started = False
+    ws_requests = m.requests.labels("websocket", "infer")
     try:
         await ws.send_bytes(wire.packb(state.metadata))
         while True:
@@ -546,7 +547,7 @@ async def _serve_websocket(state: _State, ws: WebSocket) -> None:
             if msg["type"] == "websocket.disconnect":
                 return
             t0 = time.perf_counter()
-            m.requests.labels("websocket", "infer").inc()
+            ws_requests.inc()
             data = msg.get("bytes")
             try:
                 if data is None:
@@ -555,7 +556,7 @@ async def _serve_websocket(state: _State, ws: WebSocket) -> None:
                 if not started and obs.get(OBS_PROMPT) is None:
                     raise InputError(f"the first observation of an episode must carry a {OBS_PROMPT!r} (the instruction)")
                 try:
-                    res = await asyncio.wrap_future(state.batcher.infer(eid, obs))
+                    res = await state.batcher.infer_async(eid, obs)
                 except UnknownNameError as err:
                     if err.name == eid:
                         raise InputError(f"this connection's episode ended after {state.config.episode_timeout_s:g} s "
@@ -603,13 +604,18 @@ async def _refuse(ws: WebSocket, text: str, code: int) -> None:
 def bind(host: str, port: int) -> socket.socket:
     """A listening TCP socket (``port`` 0: a free one; read it back with ``getsockname()``)."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        socket.getaddrinfo(host, None, family)
+    except socket.gaierror as err:
+        raise InputError(f"cannot listen on {host}:{port}: unknown host ({err.strerror})") from None
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
-    except OSError as err:
+    except (OSError, OverflowError) as err:  # busy, not ours, or not a port number
         sock.close()
-        raise InputError(f"cannot listen on {host}:{port}: {err.strerror or err}") from None
+        reason = getattr(err, "strerror", None) or str(err)
+        raise InputError(f"cannot listen on {host}:{port}: {reason}") from None
     sock.listen(2048)
     sock.set_inheritable(True)
     return sock

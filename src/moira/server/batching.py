@@ -22,6 +22,7 @@ one request at a time (so one bad observation fails only its own request).
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import concurrent.futures
 import queue
@@ -36,18 +37,51 @@ from moira.errors import AdapterError, BackendError
 __all__ = ["BatchStats", "Batcher"]
 
 
+class _LoopSlot:
+    """An asyncio future resolved by the worker: the results of one batch reach each event loop in one
+    ``call_soon_threadsafe`` (one wake-up of the loop per batch, not one per robot)."""
+
+    __slots__ = ("future", "loop", "outbox")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, outbox: dict):
+        self.loop, self.outbox = loop, outbox
+        self.future: asyncio.Future = loop.create_future()
+
+    def set_running_or_notify_cancel(self) -> bool:
+        return not self.future.cancelled()
+
+    def set_result(self, value: Any) -> None:
+        self.outbox.setdefault(self.loop, []).append((self.future, value, None))
+
+    def set_exception(self, err: BaseException) -> None:
+        self.outbox.setdefault(self.loop, []).append((self.future, None, err))
+
+
+def _settle(items: list[tuple[asyncio.Future, Any, BaseException | None]]) -> None:
+    for fut, value, err in items:
+        if fut.done():  # cancelled meanwhile (the client went away)
+            continue
+        if err is not None:
+            fut.set_exception(err)
+        else:
+            fut.set_result(value)
+
+
+Slot = concurrent.futures.Future | _LoopSlot
+
+
 @dataclass
 class _Infer:
     episode_id: str
     obs: Mapping[str, Any]
-    future: concurrent.futures.Future
+    future: Slot
     t_submit: float = field(default_factory=time.perf_counter)
 
 
 @dataclass
 class _Call:
     fn: Callable[[], Any]
-    future: concurrent.futures.Future
+    future: Slot
 
 
 @dataclass
@@ -94,6 +128,8 @@ class Batcher:
         self.stats = stats if stats is not None else BatchStats()
         self._q: queue.SimpleQueue[_Infer | _Call | None] = queue.SimpleQueue()
         self._held: collections.deque[_Infer | _Call] = collections.deque()
+        # Results for asyncio callers, per event loop, sent after each batch (worker thread only).
+        self._outbox: dict[asyncio.AbstractEventLoop, list] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="moira-batcher", daemon=True)
         self._thread.start()
@@ -116,6 +152,24 @@ class Batcher:
             return fut
         self._q.put(_Call(fn, fut))
         return fut
+
+    def infer_async(self, episode_id: str, obs: Mapping[str, Any]) -> asyncio.Future:
+        """``infer`` for a coroutine: an asyncio future of the running loop."""
+        slot = _LoopSlot(asyncio.get_running_loop(), self._outbox)
+        if self._stop.is_set():
+            slot.future.set_exception(BackendError("the server is shutting down"))
+        else:
+            self._q.put(_Infer(episode_id, obs, slot))
+        return slot.future
+
+    def call_async(self, fn: Callable[[], Any]) -> asyncio.Future:
+        """``call`` for a coroutine: an asyncio future of the running loop."""
+        slot = _LoopSlot(asyncio.get_running_loop(), self._outbox)
+        if self._stop.is_set():
+            slot.future.set_exception(BackendError("the server is shutting down"))
+        else:
+            self._q.put(_Call(fn, slot))
+        return slot.future
 
     @property
     def closed(self) -> bool:
@@ -152,8 +206,17 @@ class Batcher:
                 continue
             if isinstance(item, _Call):
                 self._run_call(item)
-                continue
-            self._gather_and_serve(item)
+            else:
+                self._gather_and_serve(item)
+            self._flush()
+
+    def _flush(self) -> None:
+        while self._outbox:
+            loop, items = self._outbox.popitem()
+            try:
+                loop.call_soon_threadsafe(_settle, items)
+            except RuntimeError:  # that loop is closed: nobody is waiting any more
+                pass
 
     def _gather_and_serve(self, first: _Infer) -> None:
         batch: dict[str, _Infer] = {first.episode_id: first}

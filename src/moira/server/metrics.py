@@ -35,16 +35,25 @@ class ServerMetrics:
         self.infer = Histogram("moira_infer_seconds", "Batched forward pass a request took part in.", ["expert"],
                                buckets=_LATENCY_BUCKETS, registry=r)
         self.connections = Counter("moira_websocket_connections", "Websocket connections accepted.", registry=r)
+        self._per_expert: dict[str, tuple[Any, Any, Any]] = {}
+
+    def _children(self, expert: str) -> tuple[Any, Any, Any]:
+        kids = self._per_expert.get(expert)
+        if kids is None:  # labels() costs a lock and a dict lookup per call: once per expert is enough
+            kids = self._per_expert[expert] = (self.route.labels(expert), self.switch.labels(expert),
+                                               self.infer.labels(expert))
+        return kids
 
     def observe_batch(self, results: Mapping[str, Any], n: int) -> None:
         """Record one engine batch (called by the batcher's worker)."""
         self.batch_size.observe(n)
         for res in results.values():
             t = res.timing
+            route, switch, infer = self._children(res.expert)
             if res.routed:
-                self.route.labels(res.expert).observe(t["route_ms"] / 1e3)
-                self.switch.labels(res.expert).observe(t["switch_ms"] / 1e3)
-            self.infer.labels(res.expert).observe(t["infer_ms"] / 1e3)
+                route.observe(t["route_ms"] / 1e3)
+                switch.observe(t["switch_ms"] / 1e3)
+            infer.observe(t["infer_ms"] / 1e3)
 
     def error(self, transport: str, err: BaseException | str) -> None:
         kind = err if isinstance(err, str) else type(err).__name__

@@ -2,8 +2,9 @@
 
 An array travels as a msgpack map ``{b"__ndarray__": True, b"data": <raw bytes>, b"dtype": "<f4",
 b"shape": [H, A]}`` and a numpy scalar as ``{b"__npgeneric__": True, b"data": <item>, b"dtype": ...}``
-(the keys are msgpack *bin*, as openpi packs them; str keys are accepted too). Everything else is plain
-msgpack. Nothing is ever unpickled: object, void (structured) and complex dtypes are refused both ways,
+(the keys are msgpack *bin*, as openpi packs and reads them, so a user's map with a *str* key
+``"__ndarray__"`` stays a map). Everything else is plain msgpack. Nothing is ever unpickled: object,
+void (structured) and complex dtypes are refused both ways,
 and a decoded array must describe exactly the bytes it carries.
 
 This module needs numpy and msgpack only (the torch-free client uses it).
@@ -16,6 +17,7 @@ Usage::
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -35,8 +37,6 @@ DEFAULT_MAX_FRAME_BYTES = 16 * 1024 * 1024
 _ALLOWED_KINDS = "biufUS"
 # numpy accepts at most 64 dimensions; no observation needs more than a few.
 _MAX_NDIM = 32
-_ND = (b"__ndarray__", "__ndarray__")
-_NG = (b"__npgeneric__", "__npgeneric__")
 
 
 class WireError(InputError):
@@ -81,17 +81,8 @@ def packb(obj: Any) -> bytes:
         raise WireError(f"cannot encode the message: {err}") from None
 
 
-def _get(obj: dict, key: str) -> Any:
-    if key in obj:
-        return obj[key]
-    return obj.get(key.encode())
-
-
-def _dtype(raw: Any) -> np.dtype:
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    if not isinstance(raw, str) or not 0 < len(raw) <= 16:
-        raise WireError(f"an array's dtype must be a short dtype string such as '<f4', got {str(raw)[:40]!r}")
+@functools.lru_cache(maxsize=256)
+def _parse_dtype(raw: str) -> np.dtype:
     try:
         dt = np.dtype(raw)
     except (TypeError, ValueError, SyntaxError):
@@ -99,10 +90,19 @@ def _dtype(raw: Any) -> np.dtype:
     return check_dtype(dt)
 
 
+def _dtype(raw: Any) -> np.dtype:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    if not isinstance(raw, str) or not 0 < len(raw) <= 16:
+        raise WireError(f"an array's dtype must be a short dtype string such as '<f4', got {str(raw)[:40]!r}")
+    return _parse_dtype(raw)  # refusals are not cached: lru_cache keeps results only
+
+
 def _decode(obj: dict) -> Any:
-    if any(k in obj for k in _ND):
-        dt = _dtype(_get(obj, "dtype"))
-        shape, data = _get(obj, "shape"), _get(obj, "data")
+    # Called for every map of a frame.
+    if b"__ndarray__" in obj:
+        dt = _dtype(obj.get(b"dtype"))
+        shape, data = obj.get(b"shape"), obj.get(b"data")
         if not isinstance(shape, list | tuple) or len(shape) > _MAX_NDIM or not all(
             isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
         ):
@@ -113,9 +113,9 @@ def _decode(obj: dict) -> Any:
         if need != len(data):
             raise WireError(f"an array of shape {tuple(shape)} and dtype {dt.str} needs {need} bytes, the frame holds {len(data)}")
         return np.frombuffer(data, dtype=dt).reshape(shape)
-    if any(k in obj for k in _NG):
-        dt = _dtype(_get(obj, "dtype"))
-        data = _get(obj, "data")
+    if b"__npgeneric__" in obj:
+        dt = _dtype(obj.get(b"dtype"))
+        data = obj.get(b"data")
         if isinstance(data, bool | int | float | str | bytes):
             try:
                 return dt.type(data)

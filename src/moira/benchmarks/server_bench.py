@@ -1,0 +1,414 @@
+"""``moira bench server``: a real ``moira serve`` process under N concurrent loopback robots.
+
+For each number of clients N, N websocket clients (asyncio, one process) run ``episodes`` episodes
+of ``steps`` steps each, every client with its own instructions (so a batch mixes experts and every
+new episode re-routes). Measured per N:
+
+* server: p50 / p99 step latency (send → reply, at the client), steps per second over the phase,
+  and the server's mean batch size (from its ``/metrics``: engine batches over requests);
+* direct: the same observations through the same kind of engine in this process, N episodes per
+  ``engine.infer`` call (what a caller gets without the network), in the same run;
+* cross-talk: every reply is checked against the action its own expert computes directly for its own
+  observation (``backend.infer_batch`` on that expert alone) and against the expert routing picks;
+  any mismatch counts;
+* crashes: connection errors, error replies, or a server process that died.
+
+Targets: at 1 client the server's p50 is within 2 ms of the direct p50; 32 clients get at least 6x
+the steps per second of 1 client; no cross-talk; no crash.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from moira.errors import InputError
+from moira.provenance import git_revision
+from moira.types import OBS_PROMPT, OBS_STATE
+
+__all__ = ["BenchConfig", "ServerProcess", "check_targets", "markdown_table", "run_server_bench"]
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What ``moira bench server`` runs."""
+
+    # Numbers of concurrent clients, one phase each.
+    clients: tuple[int, ...] = (1, 8, 32)
+    # Steps (chunk requests) per episode: a Meta-World episode is 500 env steps, 125 chunks of 4 actions.
+    steps: int = 125
+    # Episodes per client; each takes the client's next instruction (a re-route on the server).
+    episodes: int = 2
+    pool: str = "metaworld"
+    regime: str = "multi-lora"
+    # The server's batch window (ms).
+    batch_window_ms: float = 5.0
+    # Untimed steps before the phases (both paths), so lazy initialisation is not measured.
+    warmup_steps: int = 30
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.clients or min(self.clients) < 1:
+            raise InputError(f"clients must be positive whole numbers, got {self.clients}")
+        if self.steps < 1 or self.episodes < 1:
+            raise InputError(f"steps and episodes must be at least 1, got {self.steps} and {self.episodes}")
+
+
+# -- the server process ------------------------------------------------------------------------------
+class ServerProcess:
+    """``moira serve`` in a child process on a free loopback port; stops when the block ends.
+
+    Args:
+        args: extra ``moira serve`` options (``--pool``, ``--regime``, ...).
+        timeout_s: how long to wait for it to listen.
+    """
+
+    _LISTEN = re.compile(r"listening on ws://(\S+):(\d+)")
+
+    def __init__(self, args: Sequence[str], timeout_s: float = 180.0, env: dict[str, str] | None = None):
+        self.args, self.timeout_s = list(args), timeout_s
+        self.env = {**os.environ, **(env or {})}
+        self.proc: subprocess.Popen | None = None
+        self.port = 0
+        self.banner: list[str] = []
+
+    def __enter__(self) -> ServerProcess:
+        cmd = [sys.executable, "-m", "moira.cli.main", "serve", "--host", "127.0.0.1", "--port", "0", *self.args]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=self.env)
+        deadline = time.monotonic() + self.timeout_s
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                err = self.proc.stderr.read() if self.proc.stderr else ""
+                raise InputError(f"moira serve exited with code {self.proc.wait()} before listening: {err.strip()[-2000:]}")
+            self.banner.append(line.rstrip())
+            m = self._LISTEN.search(line)
+            if m:
+                self.port = int(m.group(2))
+                # the second banner line names the experts
+                self.banner.append(self.proc.stdout.readline().rstrip())
+                return self
+        self.stop()
+        raise InputError(f"moira serve did not listen within {self.timeout_s:.0f} s")
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        return self.proc.returncode
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+
+# -- workload ----------------------------------------------------------------------------------------
+def _instructions(pool: Any) -> list[tuple[str, str]]:
+    """(instruction, labelled expert) over every example of the pool, experts interleaved."""
+    per = [[(ex.instruction, e.id) for ex in e.examples] for e in pool]
+    out: list[tuple[str, str]] = []
+    for i in range(max((len(p) for p in per), default=0)):
+        out += [p[i] for p in per if i < len(p)]
+    if not out:
+        raise InputError(f"pool {pool.name!r} has no example instructions to drive clients with")
+    return out
+
+
+def _states(cfg: BenchConfig, n: int, dim: int) -> np.ndarray:
+    """(n clients, episodes, steps, dim) float32 observations, reproducible."""
+    rng = np.random.default_rng([cfg.seed, n])
+    return rng.uniform(-1, 1, size=(n, cfg.episodes, cfg.steps, dim)).astype(np.float32)
+
+
+def _prompts(cfg: BenchConfig, n: int, texts: list[tuple[str, str]]) -> list[list[str]]:
+    return [[texts[(c * cfg.episodes + k) % len(texts)][0] for k in range(cfg.episodes)] for c in range(n)]
+
+
+def _run(coro: Any) -> Any:
+    """Run the clients on uvloop where it is installed (as the server does), else on asyncio's loop."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
+
+
+def _pct(xs: Sequence[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs), q))
+
+
+# -- the two paths -----------------------------------------------------------------------------------
+async def _client(port: int, c: int, states: np.ndarray, prompts: list[str], go: asyncio.Event,
+                  ready: Callable[[], None]) -> list[dict[str, Any]]:
+    from websockets.asyncio.client import connect
+
+    from moira.server import wire
+
+    out = []
+    async with connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None) as ws:
+        wire.unpackb(await ws.recv(), max_bytes=None)
+        ready()
+        await go.wait()
+        for k, prompt in enumerate(prompts):
+            for s in range(states.shape[1]):
+                frame = wire.packb({OBS_STATE: states[k, s], OBS_PROMPT: prompt})
+                t0 = time.perf_counter()
+                await ws.send(frame)
+                raw = await ws.recv()
+                dt = (time.perf_counter() - t0) * 1e3
+                if isinstance(raw, str):
+                    raise RuntimeError(f"client {c}: the server answered {raw!r}")
+                r = wire.unpackb(raw, max_bytes=None)
+                out.append({"c": c, "k": k, "s": s, "ms": dt, "expert": r["expert"],
+                            "actions": np.asarray(r["actions"]), "batch": r["server_timing"]["batch_size"]})
+    return out
+
+
+async def _server_phase(port: int, states: np.ndarray, prompts: list[list[str]]) -> tuple[list[dict[str, Any]], float, int]:
+    n = states.shape[0]
+    go = asyncio.Event()
+    connected = 0
+
+    def ready() -> None:
+        nonlocal connected
+        connected += 1
+        if connected == n:
+            go.set()
+
+    tasks = [asyncio.create_task(_client(port, c, states[c], prompts[c], go, ready)) for c in range(n)]
+    await go.wait()
+    t0 = time.perf_counter()
+    done = await asyncio.gather(*tasks, return_exceptions=True)
+    wall = time.perf_counter() - t0
+    rows, errors = [], 0
+    for d in done:
+        if isinstance(d, BaseException):
+            errors += 1
+        else:
+            rows += d
+    return rows, wall, errors
+
+
+def _direct_phase(engine: Any, states: np.ndarray, prompts: list[list[str]]) -> tuple[list[float], float]:
+    n, episodes, steps, _ = states.shape
+    lat = []
+    ids = [f"direct-{c}" for c in range(n)]
+    t_all = time.perf_counter()
+    for k in range(episodes):
+        for s in range(steps):
+            reqs = {ids[c]: {OBS_STATE: states[c, k, s], OBS_PROMPT: prompts[c][k]} for c in range(n)}
+            t0 = time.perf_counter()
+            engine.infer(reqs)
+            lat.append((time.perf_counter() - t0) * 1e3)
+    wall = time.perf_counter() - t_all
+    for e in ids:
+        engine.end(e)
+    return lat, wall
+
+
+def _scrape(port: int) -> tuple[float, float]:
+    """The server's engine batches: (sum of batch sizes, number of batches)."""
+    import httpx
+
+    text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
+    vals = {}
+    for key in ("moira_batch_size_sum", "moira_batch_size_count"):
+        m = re.search(rf"^{key} (\S+)$", text, re.M)
+        vals[key] = float(m.group(1)) if m else 0.0
+    return vals["moira_batch_size_sum"], vals["moira_batch_size_count"]
+
+
+# Largest difference between a reply and its own expert's direct action that is still the same action.
+# Batches of different sizes and compositions round differently (float32 matmuls, and MiniLM's
+# padding when the prompt embeddings were first computed in another batch): ~1e-6. Another expert's
+# or another robot's action differs by ~0.1.
+_ATOL = 1e-3
+
+
+def _cross_talk(engine: Any, rows: list[dict[str, Any]], states: np.ndarray,
+                prompts: list[list[str]]) -> tuple[int, float]:
+    """Replies that differ from their own expert's direct action on their own observation, and the
+    largest difference seen among the replies of the right expert."""
+    texts = sorted({p for ps in prompts for p in ps})
+    # The engine's own decisions (routing plus its fallback rule).
+    want = {p: d.expert_id for p, d in zip(texts, engine.route(texts), strict=True)}
+    bad, worst = 0, 0.0
+    by_expert: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        r["want"] = want[prompts[r["c"]][r["k"]]]
+        if r["expert"] != r["want"]:
+            bad += 1
+            continue
+        by_expert.setdefault(r["want"], []).append(r)
+    for expert, rs in by_expert.items():
+        for i in range(0, len(rs), 256):
+            part = rs[i:i + 256]
+            obs = [{OBS_STATE: states[r["c"], r["k"], r["s"]], OBS_PROMPT: prompts[r["c"]][r["k"]]} for r in part]
+            ref = engine.backend.infer_batch(obs, [expert] * len(part))
+            for r, a in zip(part, ref, strict=True):
+                if r["actions"].shape != a.shape:
+                    bad += 1
+                    continue
+                diff = float(np.max(np.abs(r["actions"] - a))) if a.size else 0.0
+                worst = max(worst, diff)
+                if diff > _ATOL:
+                    bad += 1
+    return bad, worst
+
+
+# -- the benchmark -----------------------------------------------------------------------------------
+def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict[str, Any]:
+    """Run every phase; one JSON-ready object (``config``, ``rows``, ``summary``, ``targets``, ...)."""
+    import torch
+
+    from moira.engine import Engine, backend_for_pool
+    from moira.experts import load_pool
+    from moira.routers import make_router
+
+    say = progress or (lambda msg: None)
+    t_start = time.perf_counter()
+    pool = load_pool(cfg.pool)
+    texts = _instructions(pool)
+    args = ["--pool", cfg.pool, "--regime", cfg.regime, "--batch-window-ms", str(cfg.batch_window_ms),
+            "--max-batch", str(max(max(cfg.clients), 1))]
+    say(f"starting moira serve {' '.join(args)}")
+    with ServerProcess(args) as server:
+        say(f"server on port {server.port}; loading the in-process engine")
+        backend = backend_for_pool(pool, regime=cfg.regime, bare_expert=None)
+        engine = Engine(make_router(None, pool), backend)
+        dim = int(backend.observation_spec()[OBS_STATE]["shape"][0])
+        # warm-up, untimed
+        w = _states(BenchConfig(clients=(1,), steps=cfg.warmup_steps, episodes=1, seed=cfg.seed + 1), 1, dim)
+        wp = [[texts[0][0]]]
+        _direct_phase(engine, w, wp)
+        _run(_server_phase(server.port, w, wp))
+        rows = []
+        for n in cfg.clients:
+            states, prompts = _states(cfg, n, dim), _prompts(cfg, n, texts)
+            say(f"{n} client(s): {cfg.episodes} episode(s) x {cfg.steps} steps each, in-process")
+            d_lat, d_wall = _direct_phase(engine, states, prompts)
+            say(f"{n} client(s): over the server")
+            b0 = _scrape(server.port)
+            s_rows, s_wall, errors = _run(_server_phase(server.port, states, prompts))
+            b1 = _scrape(server.port)
+            batches = b1[1] - b0[1]
+            total = n * cfg.episodes * cfg.steps
+            lat = [r["ms"] for r in s_rows]
+            xt, worst = _cross_talk(engine, s_rows, states, prompts)
+            rows.append({
+                "clients": n,
+                "steps": total,
+                "server": {
+                    "p50_ms": _pct(lat, 50) if lat else None, "p99_ms": _pct(lat, 99) if lat else None,
+                    "steps_per_s": len(s_rows) / s_wall if s_wall > 0 else None,
+                    "mean_batch_size": (b1[0] - b0[0]) / batches if batches else None,
+                    "replies": len(s_rows),
+                },
+                "direct": {
+                    "p50_ms": _pct(d_lat, 50), "p99_ms": _pct(d_lat, 99),
+                    "steps_per_s": total / d_wall,
+                },
+                "cross_talk": xt,
+                "max_abs_diff_from_direct": worst,
+                "errors": errors + (total - len(s_rows) if not errors else 0),
+            })
+            say(f"{n} client(s): server p50 {rows[-1]['server']['p50_ms']:.2f} ms, {rows[-1]['server']['steps_per_s']:.0f} steps/s, "
+                f"mean batch {rows[-1]['server']['mean_batch_size'] or 0:.1f}; direct p50 {rows[-1]['direct']['p50_ms']:.2f} ms; "
+                f"cross-talk {xt}")
+        alive = server.alive
+        banner = server.banner
+    summary = summarise(rows, alive)
+    return {
+        "benchmark": "server",
+        "config": asdict(cfg),
+        "git_revision": git_revision(short=True),
+        "environment": {
+            "python": platform.python_version(), "platform": platform.platform(), "cpu_count": os.cpu_count(),
+            "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+            "MOIRA_NUM_THREADS": os.environ.get("MOIRA_NUM_THREADS"),
+            "transport": "websocket on 127.0.0.1; clients: asyncio in the benchmark's process; server: its own process",
+        },
+        "server_banner": banner,
+        "rows": rows,
+        "summary": summary,
+        "targets": check_targets(summary),
+        "wall_s": time.perf_counter() - t_start,
+    }
+
+
+def summarise(rows: list[dict[str, Any]], server_alive: bool) -> dict[str, Any]:
+    by = {r["clients"]: r for r in rows}
+    one, many = by.get(1), by.get(max(by)) if by else None
+    out: dict[str, Any] = {
+        "cross_talk": sum(r["cross_talk"] for r in rows),
+        "crashes": sum(r["errors"] for r in rows) + (0 if server_alive else 1),
+        "server_alive": server_alive,
+    }
+    if one:
+        out["one_client_server_p50_ms"] = one["server"]["p50_ms"]
+        out["one_client_direct_p50_ms"] = one["direct"]["p50_ms"]
+        out["one_client_overhead_ms"] = (one["server"]["p50_ms"] or 0) - one["direct"]["p50_ms"]
+    if one and many and many is not one and one["server"]["steps_per_s"]:
+        out["max_clients"] = many["clients"]
+        out["throughput_ratio"] = many["server"]["steps_per_s"] / one["server"]["steps_per_s"]
+        out["max_clients_mean_batch_size"] = many["server"]["mean_batch_size"]
+    return out
+
+
+def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
+    """Each acceptance target with its value and whether it is met (None: not measured)."""
+
+    def t(value: Any, goal: str, ok: bool | None) -> dict[str, Any]:
+        return {"value": value, "target": goal, "met": ok if value is not None else None}
+
+    ovh = summary.get("one_client_overhead_ms")
+    ratio = summary.get("throughput_ratio")
+    return {
+        "one_client_overhead_ms": t(ovh, "<= 2 ms (server p50 - direct p50, 1 client)", ovh is not None and ovh <= 2.0),
+        "throughput_ratio": t(ratio, f">= 6 (steps/s at {summary.get('max_clients', 32)} clients over 1)",
+                              ratio is not None and ratio >= 6.0),
+        "cross_talk": t(summary["cross_talk"], "0", summary["cross_talk"] == 0),
+        "crashes": t(summary["crashes"], "0", summary["crashes"] == 0),
+    }
+
+
+def markdown_table(result: dict[str, Any]) -> str:
+    """The rows and targets as Markdown (for the README)."""
+
+    def f(v: Any, nd: int = 2) -> str:
+        return "—" if v is None else f"{v:.{nd}f}"
+
+    lines = ["| clients | server p50 ms | server p99 ms | server steps/s | mean batch | direct p50 ms | direct p99 ms | "
+             "direct steps/s | cross-talk | errors |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in result["rows"]:
+        s, d = r["server"], r["direct"]
+        lines.append(f"| {r['clients']} | {f(s['p50_ms'])} | {f(s['p99_ms'])} | {f(s['steps_per_s'], 0)} | "
+                     f"{f(s['mean_batch_size'], 1)} | {f(d['p50_ms'])} | {f(d['p99_ms'])} | {f(d['steps_per_s'], 0)} | "
+                     f"{r['cross_talk']} | {r['errors']} |")
+    lines += ["", "| target | value | goal | met |", "|---|---:|---|---|"]
+    for k, t in result["targets"].items():
+        mark = {True: "met", False: "**missed**", None: "not measured"}[t["met"]]
+        lines.append(f"| {k} | {f(t['value']) if isinstance(t['value'], float) else t['value']} | {t['target']} | {mark} |")
+    return "\n".join(lines)

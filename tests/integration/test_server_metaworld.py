@@ -1,0 +1,43 @@
+"""`moira serve` with the shipped Meta-World pool, for real: ≥ 16 simultaneous websocket episodes on
+different experts (through `moira bench server --json`, which checks every reply against its own
+expert's directly computed action), and a bad adapter file refused at start-up with one error line."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+
+def test_sixteen_concurrent_episodes_on_different_experts_get_their_own_actions_in_mixed_batches():
+    cmd = [sys.executable, "-m", "moira.cli.main", "bench", "server", "--clients", "16", "--steps", "8",
+           "--episodes", "2", "--batch-window-ms", "20", "--json"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
+                                                                              "MOIRA_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout)
+    (row,) = res["rows"]
+    assert row["clients"] == 16 and row["server"]["replies"] == 16 * 2 * 8
+    assert row["cross_talk"] == 0 and row["errors"] == 0  # every action is its own expert's, computed directly
+    assert row["server"]["mean_batch_size"] > 1  # robots on different experts really shared batches
+    assert res["summary"]["server_alive"] and res["targets"]["cross_talk"]["met"]
+    assert "experts mw_articulate, mw_press, mw_grasp, mw_push" in res["server_banner"][1]
+
+
+def test_a_bad_adapter_file_is_refused_at_start_up_with_one_error_line(tmp_path):
+    from moira.experts import load_pool
+
+    src = load_pool("metaworld").root
+    dst = tmp_path / "pool"
+    shutil.copytree(src, dst)
+    weights = next((dst / "adapters").rglob("adapter_model.safetensors"))
+    weights.write_bytes(b"\0" * 64)  # truncated: not a safetensors file, and not the manifest's checksum
+    r = subprocess.run([sys.executable, "-m", "moira.cli.main", "serve", "--pool", str(dst / "pool.yaml"), "--port", "0"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
+    assert "listening" not in r.stdout
