@@ -86,11 +86,24 @@ def new_env(task: str) -> Any:
     return ALL_V3_ENVIRONMENTS[task]()
 
 
+def block_seed(seed: int, block: int) -> int:
+    """The seed of configuration block ``block`` (episodes ``50 * block ..``) under ``seed``.
+
+    Block 0 is ``seed`` itself (episodes 0-49 are what they always were); later blocks draw fresh
+    configurations from seeds far from any recording or evaluation seed a user would pick.
+    """
+    return seed if block == 0 else 2**30 + (seed * 10_007 + block) % 2**29
+
+
 def reset_to(env: Any, task: str, seed: int, episode: int) -> np.ndarray:
-    """Reset ``env`` to configuration ``episode`` (mod 50) of ``task`` under ``seed``; returns the observation."""
+    """Reset ``env`` to start state ``episode`` of ``task`` under ``seed``; returns the observation.
+
+    Meta-World draws 50 configurations per seed, so episode ``k`` is configuration ``k % 50`` of
+    block ``k // 50`` (``block_seed``): more than 50 episodes get more than 50 distinct start states.
+    """
     if episode < 0:
         raise InputError(f"episode must be >= 0, got {episode}")
-    env.set_task(task_configs(task, seed)[episode % N_CONFIGS])
+    env.set_task(task_configs(task, block_seed(seed, episode // N_CONFIGS))[episode % N_CONFIGS])
     obs, _ = env.reset()
     return np.asarray(obs, dtype=np.float32)
 
