@@ -20,7 +20,7 @@ def lm(tmp_path_factory):
     model = load_smollm2()
     specs = [AdapterSpec(r=16, alpha=32, targets=SMOLLM2_LORA_TARGETS, seed=s, std=0.02) for s in (1, 2)]
     adapters = write_random_adapters(model, tmp_path_factory.mktemp("smol"), specs, ["p", "q"])
-    inputs = lm_inputs(2, 6, vocab=model.config.vocab_size, seed=0)
+    inputs = lm_inputs(4, 6, vocab=model.config.vocab_size, seed=0)
     with torch.inference_mode():
         base = model(**inputs).logits
         refs = {}
@@ -42,9 +42,11 @@ def test_smollm2_regimes_match_peft(lm, name):
             out = regime.infer(inputs, eid).logits
             assert (refs[eid] - base).abs().max() > 1e-2, "the adapter must change the logits"
             torch.testing.assert_close(out, refs[eid], **tol)
-        mixed = regime.infer_batch(inputs, ["q", "p"]).logits
-        torch.testing.assert_close(mixed[0], refs["q"][0], **tol)
-        torch.testing.assert_close(mixed[1], refs["p"][1], **tol)
+        # unequal groups (padding), equal groups unsorted, and already sorted by adapter (views, in place)
+        for ids in (["q", "p", "q", "q"], ["q", "p", "p", "q"], ["p", "p", "q", "q"]):
+            mixed = regime.infer_batch(inputs, ids).logits
+            for row, eid in enumerate(ids):
+                torch.testing.assert_close(mixed[row], refs[eid][row], **tol)
     finally:
         regime.close()
     # closing restored the backbone for the next regime
