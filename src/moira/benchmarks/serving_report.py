@@ -24,6 +24,7 @@ def plot_memory_vs_switch(result: dict[str, Any], path: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     backbones = result["config"]["backbones"]
     fig, axes = plt.subplots(1, len(backbones), figsize=(6.6 * len(backbones), 5.0), squeeze=False)
@@ -70,8 +71,15 @@ def plot_memory_vs_switch(result: dict[str, Any], path: str | Path) -> Path:
         src = rows[0].get("adapters", "") if rows else ""
         ax.set_title(f"{bb} ({result['environment']['device']})\n{src}", fontsize=9)
         ax.grid(True, which="both", alpha=0.2)
-        ax.legend(fontsize=6.5, loc="center left", bbox_to_anchor=(0.0, 0.42), framealpha=0.85)
-    fig.tight_layout()
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    # One legend for all panels, below them: inside an axes it hides the points.
+    handles: dict[str, Any] = {}
+    for ax in axes[0]:
+        for h, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, h)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=4, fontsize=7.5, frameon=False)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     path = Path(path)
     fig.savefig(path, dpi=130)
     plt.close(fig)
