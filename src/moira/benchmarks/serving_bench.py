@@ -246,6 +246,8 @@ def run_serving_bench(cfg: ServingBenchConfig, progress: Progress | None = None)
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError(f"device {cfg.device!r} requested but CUDA is not available; use --device cpu")
     t_start = time.perf_counter()
+    # The revision the run starts at: others may commit while it runs.
+    revision = git_revision(short=True)
     threads_before = torch.get_num_threads()
     if cfg.threads and not cfg.device.startswith("cuda"):
         torch.set_num_threads(cfg.threads)
@@ -265,7 +267,7 @@ def run_serving_bench(cfg: ServingBenchConfig, progress: Progress | None = None)
             "cpus": os.cpu_count(),
             "torch_threads": torch_threads,
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-            "git_revision": git_revision(short=True),
+            "git_revision": revision,
         },
         "summary": summary,
         "targets": check_targets(summary),
