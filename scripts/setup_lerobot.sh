@@ -22,7 +22,12 @@ TV=$("$VENV/bin/python" -c "from importlib.metadata import version; v = version(
 "${PIP[@]}" --no-deps "lerobot==0.4.4"
 "${PIP[@]}" "torchvision==$TV" -r scripts/lerobot-pins.txt -e ".[sim,server,dev]"
 # pip's resolver warns that lerobot's own torch/torchvision pins are not met: that is the point.
+# A CUDA torchvision beside a CPU torch imports only with this hook (see the file); it is inert elsewhere.
+SITE=$("$VENV/bin/python" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
+cp scripts/torchvision_cpu_hook.py "$SITE/_moira_torchvision_cpu.py"
+echo "import _moira_torchvision_cpu" > "$SITE/_moira_torchvision_cpu.pth"
 "$VENV/bin/python" - <<'PYEOF'
+import torchvision  # through the hook
 from moira.policies.lerobot import import_lerobot
 import_lerobot()
 import lerobot, torch

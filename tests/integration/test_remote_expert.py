@@ -7,10 +7,6 @@ expert's requests fail with a clear error, fast, and the local experts' episodes
 
 from __future__ import annotations
 
-import os
-import re
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -21,34 +17,18 @@ from moira.experts import load_pool
 from moira.experts.pool import ExpertPool
 from moira.policies.remote import RemoteExpertError
 from moira.routers import make_router
+from moira.testing.processes import start_moira_serve, stop_process
 
 pytestmark = pytest.mark.integration
 REMOTE = "mw_push"
 
 
-def _serve(*args: str) -> tuple[subprocess.Popen, int]:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "moira.cli.main", "serve", "--port", "0", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line and proc.poll() is not None:
-            break
-        m = re.search(r"listening on ws://[^:]+:(\d+)", line)
-        if m:
-            return proc, int(m.group(1))
-    proc.kill()
-    raise AssertionError(f"moira serve did not start: {proc.stdout.read() if proc.stdout else ''}")
+def _serve(*args: str):
+    return start_moira_serve(*args)
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+def _stop(proc) -> None:
+    stop_process(proc)
 
 
 def mixed_pool(url: str, token: str | None = None) -> ExpertPool:
