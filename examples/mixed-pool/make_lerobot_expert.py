@@ -41,6 +41,8 @@ def main() -> None:
     cfg["base_model_name_or_path"] = "examples/mixed-pool/lerobot/act-base"
     cfg["target_modules"] = sorted(cfg["target_modules"])
     cfg_path.write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+    policy_cfg = out / "act-reach" / "config.json"
+    policy_cfg.write_text(policy_cfg.read_text().replace(str(out / "act-base"), cfg["base_model_name_or_path"]))
     print(f"wrote {out}")
 
 
