@@ -148,7 +148,7 @@ def backend_for_mixed_pool(
         regime: the serving regime of the local adapters and of each LeRobot backbone's adapters.
         device: where local forward passes run.
         encoder: the text encoder of the pool's built-in backbone (default: bundled MiniLM).
-        bare_expert: the id of the pool's bare backbone (served only when the pool has one).
+        bare_expert: the id of the pool's bare backbone (served beside the pool's local adapters).
         **regime_opts: regime options.
     """
     from moira.engine.backends import backend_for_pool
@@ -156,10 +156,9 @@ def backend_for_mixed_pool(
     parts: list[ExpertBackend] = []
     local = [e for e in pool if e.policy is None]
     bb = pool.manifest.backbone
-    if bb is not None and bb.path is not None and (local or bare_expert):
-        sub = pool.with_experts(local) if local else pool
-        parts.append(backend_for_pool(sub, regime=regime, device=device, encoder=encoder, bare_expert=bare_expert,
-                                      **regime_opts))
+    if local and bb is not None and bb.path is not None:
+        parts.append(backend_for_pool(pool.with_experts(local), regime=regime, device=device, encoder=encoder,
+                                      bare_expert=bare_expert, **regime_opts))
     elif local:
         raise ConfigError(f"pool {pool.name!r}: experts {[e.id for e in local]} have neither a policy nor an adapter on "
                           f"a backbone with weights")
