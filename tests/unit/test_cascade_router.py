@@ -29,12 +29,13 @@ def pool() -> ExpertPool:
 
 
 def cascade(pool, lm=None, **kw) -> CascadeRouter:
-    return make_router("cascade", pool, encoder=HashingEncoder(), backend=lm or KeywordLM(), **kw)
+    # gate=10: the LM decides every query (the tests of the LM stage); the gate has its own tests.
+    return make_router("cascade", pool, encoder=HashingEncoder(), backend=lm or KeywordLM(), **{"gate": 10.0, **kw})
 
 
 def test_registered_and_named_by_mode_and_shortlist(pool):
     r = cascade(pool, shortlist=3, mode="score")
-    assert isinstance(r, CascadeRouter) and r.name == "cascade/score/simple/m3"
+    assert isinstance(r, CascadeRouter) and r.name == "cascade/score/simple/m3/g10"
 
 
 def test_decision_covers_every_expert_with_lm_probabilities_on_the_shortlist(pool):
@@ -101,3 +102,30 @@ def test_runs_on_a_real_tiny_transformer_in_channel_mode(pool):
 def test_bad_options_are_input_errors(pool, kw, match):
     with pytest.raises(InputError, match=match):
         cascade(pool, **kw)
+
+
+def test_clear_embedding_decisions_skip_the_lm_and_equal_the_embedding_router(pool):
+    lm = KeywordLM()
+    r = cascade(pool, lm=lm, shortlist=3, mode="channel", gate=0.0)
+    emb = make_router("embedding", pool, encoder=HashingEncoder())
+    for q in QUERIES:
+        d, e = r.route(q), emb.route(q)
+        assert d.predicted_id == e.predicted_id and "embedding-decided" in d.flags
+    assert lm.calls == 0
+
+
+def test_ambiguous_decisions_go_to_the_lm(pool):
+    lm = KeywordLM()
+    r = cascade(pool, lm=lm, shortlist=3, mode="channel", gate=10.0)
+    before = lm.calls
+    d = r.route("open the drawer")
+    assert lm.calls > before and "embedding-decided" not in d.flags
+
+
+def test_cascade_abstains_where_its_embedding_stage_does(pool):
+    r = cascade(pool, shortlist=3, mode="channel", gate=0.0)
+    emb = make_router("embedding", pool, encoder=HashingEncoder(), score_threshold=0.2)
+    r2 = cascade(pool, shortlist=3, mode="channel", gate=0.0, score_threshold=0.2)
+    assert r.score_threshold is None
+    for q in ["open the drawer", "what is the capital of France"]:
+        assert r2.route(q).abstained == emb.route(q).abstained

@@ -16,7 +16,7 @@ from moira.errors import EndpointError, InputError, UnknownNameError
 from moira.experts import ExpertPool
 from moira.routers import make_router
 from moira.routers.lm_openai import OpenAIBackend
-from moira.routers.prompt import PromptRouter, parse_answer
+from moira.routers.prompt import NULL_CHANNEL_PREFIX, PromptRouter, parse_answer
 from moira.testing.lm import KeywordLM, tiny_causal_lm
 
 POOL = {
@@ -127,13 +127,15 @@ def test_content_free_distribution_is_computed_once_per_prefix(pool):
     assert len(r._cf_cache) == 2
 
 
-def test_channel_scores_are_mean_token_logprobs_and_probs_the_posterior(pool):
+def test_channel_scores_are_mean_token_log_likelihood_ratios_and_probs_the_posterior(pool):
     lm = KeywordLM()
     r = PromptRouter(pool, mode="channel", backend=lm, calibrate=False)
     assert r._channel_prefixes[1] == "a robot skill that opens and closes the drawer of the cabinet. An example instruction:"
     scores, probs, _, _ = r.score_batch(["open the drawer"], [None])
-    ll = lm.continuation_logprobs(r._channel_prefixes, " open the drawer")
-    np.testing.assert_allclose(scores[0], [x.mean() for x in ll])
+    *ll, null = lm.continuation_logprobs([*r._channel_prefixes, NULL_CHANNEL_PREFIX], " open the drawer")
+    # Scores are per-token log-likelihood ratios against the expert-free prefix (what calibrated
+    # abstention thresholds); the probabilities are the posterior of the raw likelihoods.
+    np.testing.assert_allclose(scores[0], [x.mean() - null.mean() for x in ll])
     z = np.array([x.sum() for x in ll])
     np.testing.assert_allclose(probs[0], np.exp(z - z.max()) / np.exp(z - z.max()).sum())
     assert route_all(r) == list(QUERIES.values())
@@ -148,6 +150,16 @@ def test_channel_calibration_subtracts_each_experts_content_free_likelihood(pool
     cf = np.mean([[x.mean() for x in lm.continuation_logprobs(r._channel_prefixes, " " + c)]
                   for c in ("N/A", "[MASK]")], axis=0)
     np.testing.assert_allclose(s_cal[0], s_raw[0] - cf)
+
+
+def test_channel_prefixes_are_scored_in_one_batch_with_the_null_prefix(pool):
+    lm = KeywordLM()
+    r = PromptRouter(pool, mode="channel", backend=lm, calibrate=False)
+    seen = []
+    real = lm.continuation_logprobs
+    lm.continuation_logprobs = lambda prefixes, text: seen.append(list(prefixes)) or real(prefixes, text)
+    r.score_batch(["open the drawer"], [None])
+    assert seen == [[*r._channel_prefixes, NULL_CHANNEL_PREFIX]]
 
 
 @pytest.mark.parametrize("text, expect", [

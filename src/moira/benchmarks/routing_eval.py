@@ -172,3 +172,125 @@ def plot_confusion(result: RoutingResult, path: str | Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+# -- out-of-scope evaluation --------------------------------------------------------------------
+class OODRow(BaseModel):
+    instruction: str
+    # The true expert, or None for an out-of-scope row.
+    expert: str | None
+    kind: str
+    # The best expert's native score (what calibrated abstention thresholds).
+    support: float
+    confidence: float
+    abstained: bool
+    predicted: str
+
+
+class OODResult(BaseModel):
+    """Abstention on out-of-scope rows against in-scope rows, for one router."""
+
+    router: str
+    pool: str
+    tasks: str
+    ood: str
+    split: str
+    score_threshold: float | None
+    n_in: int
+    n_out: int
+    # Share of out-of-scope rows abstained on (higher is better).
+    out_abstained: float
+    # Share of in-scope rows abstained on (lower is better; calibration aims at <= alpha).
+    in_abstained: float
+    # AUROC of the best score, in-scope = positive class (1.0: a threshold separates them perfectly).
+    auroc: float
+    # Same, with the softmax confidence instead (what the router thresholded before calibration).
+    auroc_confidence: float
+    out_abstained_by_kind: dict[str, float]
+    rows: list[OODRow]
+    config: dict[str, Any] = {}
+
+
+def _support(d: RouteDecision) -> float:
+    vals = [v for v in d.scores.values() if np.isfinite(v)]
+    return float(max(vals)) if vals else float("-inf")
+
+
+def evaluate_ood(
+    router: Router,
+    items: Sequence[TaskItem],
+    ood: Sequence[Any],
+    tasks_name: str = "",
+    ood_name: str = "",
+    split: str = "all",
+    progress: bool = True,
+) -> OODResult:
+    """Route in-scope ``items`` and out-of-scope rows (``OutOfScopeItem``) and score abstention.
+
+    Args:
+        router: any registered router (its abstention as configured: calibrated by default).
+        items: in-scope rows with their true expert.
+        ood: out-of-scope rows (``moira.tasks.splits.load_out_of_scope``).
+    """
+    from sklearn.metrics import roc_auc_score
+
+    if not items or not ood:
+        raise InputError("--ood needs in-scope rows and out-of-scope rows, got "
+                         f"{len(items)} and {len(ood)}")
+    texts = [it.instruction for it in items] + [o.instruction for o in ood]
+    decisions: list[RouteDecision] = []
+    columns = (TextColumn("[bold]routing[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, disable=not progress, transient=True) as bar:
+        job = bar.add_task(router.name, total=len(texts))
+        for t in texts:
+            decisions.append(router.route(t))
+            bar.advance(job)
+    rows = [OODRow(instruction=it.instruction, expert=it.expert, kind="in-scope", support=_support(d),
+                   confidence=d.confidence, abstained=d.abstained, predicted=d.predicted_id)
+            for it, d in zip(items, decisions, strict=False)]
+    rows += [OODRow(instruction=o.instruction, expert=None, kind=o.kind, support=_support(d),
+                    confidence=d.confidence, abstained=d.abstained, predicted=d.predicted_id)
+             for o, d in zip(ood, decisions[len(items):], strict=True)]
+    y = [1] * len(items) + [0] * len(ood)
+    sup = np.nan_to_num(np.asarray([r.support for r in rows]), neginf=-1e9)
+    conf = np.asarray([r.confidence for r in rows])
+    out_rows = rows[len(items):]
+    kinds = sorted({r.kind for r in out_rows})
+    return OODResult(
+        router=router.name, pool=router.pool.name, tasks=tasks_name, ood=ood_name, split=split,
+        score_threshold=getattr(router, "score_threshold", None), n_in=len(items), n_out=len(ood),
+        out_abstained=float(np.mean([r.abstained for r in out_rows])),
+        in_abstained=float(np.mean([r.abstained for r in rows[: len(items)]])),
+        auroc=float(roc_auc_score(y, sup)), auroc_confidence=float(roc_auc_score(y, conf)),
+        out_abstained_by_kind={k: float(np.mean([r.abstained for r in out_rows if r.kind == k])) for k in kinds},
+        rows=rows,
+    )
+
+
+def plot_ood(result: OODResult, path: str | Path) -> Path:
+    """Histogram of the best score, in-scope against out-of-scope rows, with the threshold."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fin = [r.support for r in result.rows if np.isfinite(r.support)]
+    lo, hi = (min(fin), max(fin)) if fin else (0.0, 1.0)
+    bins = np.linspace(lo, hi, 30)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.hist([r.support for r in result.rows if r.expert is not None], bins=bins, alpha=0.6, label=f"in-scope (n={result.n_in})")
+    ax.hist([r.support for r in result.rows if r.expert is None], bins=bins, alpha=0.6, label=f"out-of-scope (n={result.n_out})")
+    if result.score_threshold is not None:
+        ax.axvline(result.score_threshold, color="black", linestyle="--", label=f"threshold {result.score_threshold:.3f}")
+    ax.set_xlabel("best expert's score")
+    ax.set_ylabel("instructions")
+    ax.set_title(f"{result.router} on {result.pool} ({result.split} half)\n"
+                 f"out-of-scope abstained {result.out_abstained:.0%}, in-scope abstained {result.in_abstained:.0%}, "
+                 f"AUROC {result.auroc:.3f}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

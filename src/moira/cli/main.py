@@ -135,17 +135,27 @@ def eval_routing(
     endpoint: EndpointOpt = None,
     threshold: ThresholdOpt = None,
     shortlist: ShortlistOpt = None,
-    plot: Annotated[Path | None, typer.Option(help="Write the confusion matrix to this PNG.")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Write the confusion matrix (with --ood: the score histogram) to this PNG.")] = None,
+    ood: Annotated[
+        str | None,
+        typer.Option(help="Out-of-scope rows (a .yaml/.jsonl/.txt file, or 'out-of-scope' for the built-in set): report abstention and AUROC instead of macro-F1."),
+    ] = None,
+    split: Annotated[str, typer.Option(help="Which half of the rephrasings and out-of-scope rows: dev | test | all.")] = "all",
     json: JsonOpt = False,
 ) -> None:
     """Route a task set and report macro-F1, accuracy, per-expert scores, confusion and latency."""
     from moira.benchmarks.routing_eval import evaluate_routing, plot_confusion
     from moira.tasks import default_task_set, load_task_set
+    from moira.tasks.splits import split_items
 
     p, r, cfg = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
     name = tasks or default_task_set(p)
-    items = load_task_set(name, p, perturbed=perturbed, language=language)
-    label = f"{name}{'/perturbed' if perturbed else ''}{'/bddl' if language == 'bddl' else ''}"
+    items = split_items(load_task_set(name, p, perturbed=perturbed, language=language), split)
+    label = f"{name}{'/perturbed' if perturbed else ''}{'/bddl' if language == 'bddl' else ''}" + (
+        f"/{split}" if split != "all" else "")
+    if ood is not None:
+        _eval_ood(p, r, cfg, items, label, ood, split, plot, json)
+        return
     res = evaluate_routing(r, items, leave_one_out=leave_one_out, tasks_name=label, progress=True)
     res.config = cfg | {
         "router": res.router, "pool": pool, "tasks": name, "perturbed": perturbed, "language": language,
@@ -175,6 +185,71 @@ def eval_routing(
         con.print(f"  ✗ {row.instruction!r}: {row.expert} → {row.predicted}", highlight=False)
     if len(wrong) > 10:
         con.print(f"  … and {len(wrong) - 10} more misrouted")
+
+
+def _eval_ood(p, r, cfg, items, label, ood, split, plot, json) -> None:
+    from moira.benchmarks.routing_eval import evaluate_ood, plot_ood
+    from moira.tasks.splits import load_out_of_scope
+
+    res = evaluate_ood(r, items, load_out_of_scope(ood, split), tasks_name=label, ood_name=ood, split=split)
+    res.config = cfg | {"router": res.router, "pool": p.name, "tasks": label, "ood": ood, "split": split}
+    if plot is not None:
+        plot_ood(res, plot)
+        err_console.print(f"score histogram → {plot}")
+    if json:
+        print_json(res.model_dump(mode="json"))
+        return
+    from rich.console import Console
+
+    con = Console()
+    thr = "none" if res.score_threshold is None else f"{res.score_threshold:.4f}"
+    con.print(f"{res.router} on {res.pool} / {label} against {ood} ({split}): score threshold {thr}")
+    con.print(f"out-of-scope abstained [bold]{res.out_abstained:.1%}[/] of {res.n_out}  "
+              f"in-scope abstained [bold]{res.in_abstained:.1%}[/] of {res.n_in}  "
+              f"AUROC {res.auroc:.3f} (softmax confidence {res.auroc_confidence:.3f})")
+    for k, v in res.out_abstained_by_kind.items():
+        con.print(f"  {k}: {v:.1%} abstained")
+    missed = [row for row in res.rows if row.expert is None and not row.abstained]
+    for row in missed[:10]:
+        con.print(f"  ✗ taken: {row.instruction!r} → {row.predicted} (score {row.support:.3f})", highlight=False)
+
+
+@app.command()
+@handle_errors
+def calibrate(
+    pool: PoolOpt = "libero-suites",
+    alpha: Annotated[float, typer.Option(help="At most this share of in-scope instructions may abstain.")] = 0.05,
+    router: Annotated[
+        list[str] | None,
+        typer.Option("--router", "-r", help="Router(s) to calibrate (repeatable; default: the pool's recommended router)."),
+    ] = None,
+    lm: Annotated[bool, typer.Option(help="Also calibrate the prompt router (SmolLM2, channel mode; slow on CPU).")] = False,
+    rephrasings: Annotated[bool, typer.Option(help="Add the dev half of the pool's catalogue rephrasings to the in-scope texts.")] = True,
+    dry_run: Annotated[bool, typer.Option(help="Print the records, do not write the manifest.")] = False,
+    json: JsonOpt = False,
+) -> None:
+    """Compute calibrated abstention thresholds from the pool's in-scope texts and write them into its manifest."""
+    from moira.experts import load_pool
+    from moira.routers import make_router
+    from moira.routers.calibration import calibrate_router, write_calibration
+
+    quiet_libraries()
+    p = load_pool(pool)
+    names = list(router or [p.manifest.routing.router]) + (["prompt"] if lm and "prompt" not in (router or []) else [])
+    records = []
+    for name in names:
+        r = make_router(name, p, calibrated=False)
+        err_console.print(f"calibrating {r.name} on {p.name} (alpha {alpha})")
+        records.append(calibrate_router(r, alpha=alpha, rephrasings=rephrasings))
+    if not dry_run:
+        path = write_calibration(p.source, records)
+        err_console.print(f"{len(records)} calibration record(s) → {path}")
+    if json:
+        print_json({"pool": p.name, "calibration": records, "written": not dry_run})
+        return
+    for rec in records:
+        typer.echo(f"{rec['router']} ({rec['model']}): score_threshold {rec['score_threshold']} "
+                   f"alpha {rec['alpha']} n {rec['n']}")
 
 
 @pools_app.command("list")

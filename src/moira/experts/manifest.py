@@ -169,6 +169,28 @@ class RoutingDefaults(_Strict):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+class Calibration(_Strict):
+    """Calibrated abstention for one router configuration (written by ``moira calibrate``).
+
+    A decision abstains when the router's best score (``max`` over experts of the decision's
+    ``scores``: a cosine for the embedding router, a per-token log-likelihood ratio for the channel
+    LM) is below ``score_threshold``. The threshold is the split-conformal quantile of the scores of
+    ``n`` in-scope texts of the pool (its examples with their own task hidden, and the dev half of its
+    rephrasings), so that at most a fraction ``alpha`` of in-scope instructions abstain.
+    """
+
+    # The router's name (``RouteDecision.router``: "embedding/all", "prompt/channel/simple", ...).
+    router: str
+    # The encoder or LM the scores came from; another model's scores are not comparable.
+    model: str
+    score_threshold: float
+    alpha: float = Field(gt=0.0, lt=1.0)
+    # How many in-scope texts the quantile was taken over (at least 1/alpha - 1 for a finite threshold).
+    n: int = Field(ge=1)
+    # What the in-scope texts were ("examples leave-one-task-out", "libero perturbed dev half", ...).
+    sources: list[str] = Field(default_factory=list)
+
+
 class PoolManifest(_Strict):
     """A pool: its experts, the shared backbone, the fallback and the abstention threshold."""
 
@@ -181,6 +203,8 @@ class PoolManifest(_Strict):
     confidence_threshold: float = Field(default=0.0, ge=0.0, le=1.0)
     # The router configuration measured best for this pool (see README's routing table).
     routing: RoutingDefaults = Field(default_factory=RoutingDefaults)
+    # Calibrated abstention thresholds, one per router configuration (``moira calibrate``).
+    calibration: list[Calibration] = Field(default_factory=list)
     experts: list[ExpertSpec] = Field(min_length=1)
     meta: dict[str, Any] = Field(default_factory=dict)
 

@@ -57,6 +57,11 @@ class ThresholdOptions(RouterOptions):
     threshold: float | None = Field(default=None, ge=0.0, le=1.0)
     # Keep only the ``top`` best experts in each decision record (large synthetic pools).
     top: int | None = Field(default=None, ge=1)
+    # Abstain when the best expert's score is below this (default: the pool's calibration for
+    # this router, see ``moira calibrate``).
+    score_threshold: float | None = None
+    # Use the pool's calibrated score threshold for this router (false: softmax threshold only).
+    calibrated: bool = True
 
 
 def register_router(name: str, options: type[RouterOptions] | None = None) -> Callable[[type], type]:
@@ -109,6 +114,14 @@ def check_instruction(instruction: object) -> str:
     return text
 
 
+def find_calibration(pool: ExpertPool, router: str, model: str) -> Any:
+    """The pool's calibration record for a router name and model, or None."""
+    for rec in pool.manifest.calibration:
+        if rec.router == router and rec.model == model:
+            return rec
+    return None
+
+
 def softmax(x: np.ndarray, temperature: float = 1.0) -> np.ndarray:
     """Row-wise softmax of ``x / temperature`` (stable; ``-inf`` entries get probability 0)."""
     z = np.asarray(x, dtype=np.float64) / temperature
@@ -128,6 +141,7 @@ def make_decision(
     raw_output: str | None = None,
     flags: Sequence[str] = (),
     top: int | None = None,
+    score_threshold: float | None = None,
 ) -> RouteDecision:
     """Turn one row of scores into a ``RouteDecision`` with ranking, confidence and abstention.
 
@@ -135,6 +149,8 @@ def make_decision(
         scores: (K,) router-native scores, in ``pool.ids`` order.
         probabilities: (K,) a distribution over the same experts.
         threshold: decisions with top probability below it abstain (to the pool's fallback, if any).
+        score_threshold: decisions whose best native score (``max(scores)``) is below it abstain
+            too, flagged ``"out-of-scope"``: no expert fits (calibrated abstention).
         top: keep only the ``top`` best experts in the record (large synthetic pools); None keeps all.
     """
     ids = pool.ids
@@ -148,8 +164,13 @@ def make_decision(
     ranked = np.asarray(ids, dtype=object)[order].tolist()
     best = ranked[0]
     confidence = float(probabilities[order[0]])
-    abstained = confidence < threshold
     flags = list(flags)
+    abstained = confidence < threshold
+    if abstained:
+        flags.append("low-confidence")
+    if score_threshold is not None and not float(np.max(scores)) >= score_threshold:
+        abstained = True
+        flags.append("out-of-scope")
     chosen = best
     if abstained:
         flags.append("abstained")
@@ -181,12 +202,31 @@ class ScoringRouter:
     name: str = "router"
     registry_name: str = "router"
 
-    def __init__(self, pool: ExpertPool, threshold: float | None = None, top: int | None = None):
+    def __init__(
+        self, pool: ExpertPool, threshold: float | None = None, top: int | None = None,
+        score_threshold: float | None = None, calibrated: bool = True,
+    ):
         if threshold is not None and not 0.0 <= threshold <= 1.0:
             raise InputError(f"threshold must be in [0, 1], got {threshold}")
         self.pool = pool
         self.threshold = pool.manifest.confidence_threshold if threshold is None else threshold
         self.top = top
+        self._score_threshold = score_threshold
+        self.calibrated = calibrated
+
+    #: What the scores came from (an encoder or LM name): a calibration of another model is ignored.
+    @property
+    def model_name(self) -> str:
+        return ""
+
+    @property
+    def score_threshold(self) -> float | None:
+        """The abstention threshold on the best score: the explicit one, else the pool's calibration
+        for this router's name and model, else None (no calibrated abstention)."""
+        if self._score_threshold is not None or not self.calibrated:
+            return self._score_threshold
+        rec = find_calibration(self.pool, self.name, self.model_name)
+        return None if rec is None else rec.score_threshold
 
     def score_batch(
         self, instructions: list[str], exclude_tasks: list[str | None]
@@ -209,10 +249,11 @@ class ScoringRouter:
         t0 = time.perf_counter()
         scores, probs, raw, flags = self.score_batch(texts, excl)
         per_item_ms = (time.perf_counter() - t0) * 1000.0 / len(texts)
+        thr = self.score_threshold
         return [
             make_decision(
                 self.pool, texts[i], scores[i], probs[i], per_item_ms, self.name, self.threshold,
-                raw_output=raw[i], flags=flags[i], top=self.top,
+                raw_output=raw[i], flags=flags[i], top=self.top, score_threshold=thr,
             )
             for i in range(len(texts))
         ]

@@ -35,6 +35,9 @@ class CascadeOptions(PromptOptions):
     every sub-router) plus the shortlist stage's."""
 
     shortlist: int = Field(default=4, ge=1)
+    # The LM decides only when the embedding stage's best two scores are closer than this
+    # (cosine units); 0: never (the embedding router), a large value: always (the old cascade).
+    gate: float = Field(default=0.02, ge=0.0)
     embedding_descriptions: Literal["simple", "abstract", "examples", "all"] | None = None
     embedding_model: str | None = None
     max_subrouters: int = Field(default=256, ge=1)
@@ -77,9 +80,15 @@ class CascadeRouter(ScoringRouter):
         max_subrouters: int = 256,
         threshold: float | None = None,
         top: int | None = None,
+        gate: float = 0.02,
+        score_threshold: float | None = None,
+        calibrated: bool = True,
         **prompt_options: Any,
     ):
-        super().__init__(pool, threshold=threshold, top=top)
+        super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
+        if gate < 0:
+            raise InputError(f"gate must be >= 0, got {gate}")
+        self.gate = gate
         if shortlist < 1:
             raise InputError(f"shortlist must be >= 1, got {shortlist}")
         if descriptions not in PROMPT_DESCRIPTIONS:
@@ -87,17 +96,37 @@ class CascadeRouter(ScoringRouter):
                              f"got {descriptions!r} (embedding_descriptions= sets the shortlist stage's kind)")
         self.shortlist = min(shortlist, len(pool))
         self.descriptions = descriptions
+        # The shortlist stage defaults to the pool's recommended embedding router (its texts and
+        # options), so the cascade starts from the better of its parts.
+        rec = pool.manifest.routing
+        emb_kw: dict[str, Any] = {}
+        if embedding_descriptions is None and rec.router == "embedding":
+            embedding_descriptions = rec.descriptions
+            emb_kw = {k: v for k, v in rec.options.items() if k in ("temperature", "description_weight", "template_weight")}
         self.embedding = EmbeddingRouter(pool, descriptions=embedding_descriptions or descriptions,
-                                         encoder=encoder, model=embedding_model)
+                                         encoder=encoder, model=embedding_model, **emb_kw)
         self.lm = make_backend(backend, model=model, endpoint=endpoint, api_model=api_model, api_key=api_key,
                                timeout=timeout)
         self.prompt_options = {"descriptions": descriptions, **prompt_options}
         self.max_subrouters = max_subrouters
         self._subs: OrderedDict[tuple[int, ...], PromptRouter] = OrderedDict()
         mode = prompt_options.get("mode", "channel")
-        self.name = f"cascade/{mode}/{descriptions}/m{self.shortlist}"
+        self.name = f"cascade/{mode}/{descriptions}/m{self.shortlist}" + (f"/g{gate:g}" if gate != 0.02 else "")
         # Build one sub-router now, so bad prompt options fail at construction, not at first query.
         self._sub(tuple(range(self.shortlist)))
+
+    @property
+    def model_name(self) -> str:
+        return self.embedding.model_name
+
+    @property
+    def score_threshold(self) -> float | None:
+        """The cascade's scores are its embedding stage's, so without a calibration of its own the
+        cascade abstains exactly where its embedding stage does."""
+        own = super().score_threshold
+        if own is not None or self._score_threshold is not None or not self.calibrated:
+            return own
+        return self.embedding.score_threshold
 
     def _sub(self, members: tuple[int, ...]) -> PromptRouter:
         """The prompt router over the experts at ``members`` (indices into pool.ids, pool order)."""
@@ -114,7 +143,7 @@ class CascadeRouter(ScoringRouter):
         return router
 
     def score_batch(self, instructions, exclude_tasks):
-        emb, _, _, _ = self.embedding.score_batch(instructions, exclude_tasks)  # (N, K) cosines
+        emb, emb_probs, _, _ = self.embedding.score_batch(instructions, exclude_tasks)  # (N, K) cosines
         N, K = emb.shape
         m = self.shortlist
         probs = np.zeros((N, K))
@@ -124,6 +153,12 @@ class CascadeRouter(ScoringRouter):
         groups: dict[tuple[tuple[int, ...], str | None], list[int]] = {}
         for i in range(N):
             best = np.argsort(-emb[i], kind="stable")[:m]
+            if m < 2 or emb[i, best[0]] - emb[i, best[1]] >= self.gate:
+                # A clear embedding decision: the LM is not asked (the cascade is never worse than
+                # its embedding stage where that stage is sure).
+                probs[i] = emb_probs[i]
+                flags[i] = ["embedding-decided"]
+                continue
             groups.setdefault((tuple(sorted(int(k) for k in best)), exclude_tasks[i]), []).append(i)
         for (members, ex), rows in groups.items():
             sub = self._sub(members)

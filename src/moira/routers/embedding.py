@@ -6,6 +6,7 @@ The paper's router, with all-MiniLM-L6-v2 by default. With several texts per exp
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Literal
 
@@ -28,6 +29,13 @@ class EmbeddingOptions(ThresholdOptions):
     temperature: float = Field(default=0.05, gt=0.0)
     # Cache description embeddings on disk, keyed by model and text.
     cache: bool = True
+    # Weight of the expert's best description similarity added to its best text similarity
+    # (``examples`` / ``all``): keeps an unseen task near its expert's description.
+    description_weight: float = Field(default=0.0, ge=0.0)
+    # Weight of the template similarity (``examples`` / ``all``): the instruction and the examples
+    # compared with their rare words (objects) masked, so "pick up the X and place it in the basket"
+    # matches its suite's shape whatever the object.
+    template_weight: float = Field(default=0.0, ge=0.0)
 
 
 @register_router("embedding", options=EmbeddingOptions)
@@ -57,8 +65,14 @@ class EmbeddingRouter(ScoringRouter):
         threshold: float | None = None,
         cache: bool = True,
         top: int | None = None,
+        description_weight: float = 0.0,
+        template_weight: float = 0.0,
+        score_threshold: float | None = None,
+        calibrated: bool = True,
     ):
-        super().__init__(pool, threshold=threshold, top=top)
+        super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
+        if description_weight < 0 or template_weight < 0:
+            raise InputError(f"description_weight and template_weight must be >= 0, got {description_weight}, {template_weight}")
         if descriptions not in DESCRIPTION_KINDS:
             raise InputError(f"descriptions must be one of {list(DESCRIPTION_KINDS)}, got {descriptions!r}")
         if temperature <= 0:
@@ -68,7 +82,11 @@ class EmbeddingRouter(ScoringRouter):
         self.encoder: TextEncoder = encoder if encoder is not None else default_encoder(
             None if model is None else str(model)
         )
-        self.name = f"embedding/{descriptions}"
+        uses_examples = descriptions in ("examples", "all") and any(e.examples for e in pool)
+        self.description_weight = description_weight if uses_examples else 0.0
+        self.template_weight = template_weight if uses_examples else 0.0
+        extra = "".join(f"+{tag}{v:g}" for tag, v in (("d", self.description_weight), ("t", self.template_weight)) if v)
+        self.name = f"embedding/{descriptions}{extra}"
         # One row per text; each row knows its expert (column in pool.ids) and its task (for LOO).
         rows, owner, task, backup = [], [], [], []
         for k, e in enumerate(pool):
@@ -84,6 +102,8 @@ class EmbeddingRouter(ScoringRouter):
                 text = e.descriptions.abstract if descriptions == "abstract" else e.descriptions.simple
                 rows.append(text), owner.append(k), task.append(None), backup.append(False)
         enc = CachedEncoder(self.encoder) if cache else self.encoder
+        self._enc = enc
+        self._rows = rows
         self._emb = enc.encode(rows)  # (R, D)
         self._owner = np.asarray(owner)
         self._task = np.asarray(task, dtype=object)
@@ -91,10 +111,52 @@ class EmbeddingRouter(ScoringRouter):
         self._has_tasks = any(t is not None for t in task)
         # One text per expert, in pool order: the similarity row is already the score row.
         self._one_per_expert = len(rows) == len(pool) and not self._backup.any()
+        # Description rows of each expert (the simple one is the backup row in examples mode).
+        self._is_desc = np.asarray([t is None for t in task])
+        self._templates: dict[str | None, tuple[frozenset[str], np.ndarray]] = {}
+
+    @property
+    def model_name(self) -> str:
+        return self.encoder.name
+
+    # -- template similarity ----------------------------------------------------------------------
+    def _template_state(self, exclude: str | None) -> tuple[frozenset[str], np.ndarray]:
+        """(template vocabulary, (R, D) template embeddings of the example rows) with ``exclude``'s
+        examples hidden: the vocabulary is the words of at least ``TEMPLATE_MIN_DF`` live examples,
+        so a hidden task leaves no trace in it."""
+        hit = self._templates.get(exclude)
+        if hit is not None:
+            return hit
+        live = [i for i, t in enumerate(self._task) if t is not None and t != exclude]
+        df: dict[str, int] = {}
+        for i in live:
+            for w in set(_words(self._rows[i])):
+                df[w] = df.get(w, 0) + 1
+        vocab = frozenset(w for w, c in df.items() if c >= TEMPLATE_MIN_DF)
+        emb = np.zeros_like(self._emb)
+        ex_rows = [i for i, t in enumerate(self._task) if t is not None]
+        if ex_rows:
+            emb[ex_rows] = self._enc.encode([mask_rare_words(self._rows[i], vocab) for i in ex_rows])
+        self._templates[exclude] = (vocab, emb)
+        return vocab, emb
+
+    def _template_sims(self, instructions: list[str], exclude_tasks: list[str | None]) -> np.ndarray:
+        """(N, R) cosine between each masked instruction and each masked example (0 for other rows)."""
+        out = np.zeros((len(instructions), len(self._rows)), dtype=np.float32)
+        groups: dict[str | None, list[int]] = {}
+        for i, ex in enumerate(exclude_tasks):
+            groups.setdefault(ex if self._has_tasks else None, []).append(i)
+        for ex, idx in groups.items():
+            vocab, emb = self._template_state(ex)
+            q = self.encoder.encode([mask_rare_words(instructions[i], vocab) for i in idx])
+            out[idx] = q @ emb.T
+        return out
 
     def score_batch(self, instructions, exclude_tasks):
         q = self.encoder.encode(instructions)  # (N, D)
         sim = q @ self._emb.T  # (N, R)
+        if self.description_weight or self.template_weight:
+            return self._fused(instructions, exclude_tasks, sim)
         if self._one_per_expert:
             return sim, softmax(sim, self.temperature), [None] * len(instructions), [[] for _ in instructions]
         K = len(self.pool)
@@ -112,3 +174,47 @@ class EmbeddingRouter(ScoringRouter):
                 b = np.where(self._backup & empty[self._owner], sim[i], neg)
                 np.maximum.at(out[i], self._owner, b)
         return out, softmax(out, self.temperature), [None] * len(instructions), [[] for _ in instructions]
+
+    def _fused(self, instructions, exclude_tasks, sim):
+        """score_k = best text similarity + description_weight × best description similarity
+        + template_weight × best template similarity over the expert's live examples."""
+        K = len(self.pool)
+        neg = np.float32(-np.inf)
+        tsim = self._template_sims(list(instructions), list(exclude_tasks)) if self.template_weight else None
+        out = np.zeros((len(instructions), K), dtype=np.float32)
+        desc = self._is_desc
+        for i, ex in enumerate(exclude_tasks):
+            live = ~self._backup
+            if ex is not None and self._has_tasks:
+                live &= self._task != ex
+            best = np.full(K, neg, dtype=np.float32)
+            np.maximum.at(best, self._owner, np.where(live, sim[i], neg))
+            d = np.full(K, neg, dtype=np.float32)
+            np.maximum.at(d, self._owner, np.where(desc, sim[i], neg))
+            best = np.where(np.isneginf(best), d, best)
+            score = best + self.description_weight * d
+            if tsim is not None:
+                t = np.full(K, neg, dtype=np.float32)
+                np.maximum.at(t, self._owner, np.where(live & ~desc, tsim[i], neg))
+                score = score + self.template_weight * np.where(np.isneginf(t), 0.0, t)
+            out[i] = score
+        return out, softmax(out, self.temperature), [None] * len(instructions), [[] for _ in instructions]
+
+
+#: A word belongs to the template vocabulary when at least this many of the pool's examples use it.
+TEMPLATE_MIN_DF = 3
+
+
+def _words(text: str) -> list[str]:
+    return re.findall(r"[a-z0-9']+", text.lower())
+
+
+def mask_rare_words(text: str, vocab: frozenset[str] | set[str]) -> str:
+    """``text`` with every word outside ``vocab`` replaced by "x" (runs of them by one "x"):
+    "pick up the alphabet soup and place it in the basket" → "pick up the x and place it in the basket"."""
+    out: list[str] = []
+    for w in _words(text):
+        tok = w if w in vocab else "x"
+        if not (tok == "x" and out and out[-1] == "x"):
+            out.append(tok)
+    return " ".join(out) or "x"

@@ -59,10 +59,13 @@ def load_causal_lm(path: str | Path, gguf_file: str | None = None, device: str =
             require_package("gguf", purpose="loading GGUF language models")
         kw: dict[str, Any] = {"gguf_file": gguf_file} if gguf_file else {}
         try:
-            tok = AutoTokenizer.from_pretrained(str(p), local_files_only=True, **kw)
-            model = AutoModelForCausalLM.from_pretrained(
-                str(p), local_files_only=True, dtype=torch.float32, **kw
-            )
+            if gguf_file:
+                model, tok = load_gguf_cached(target)
+            else:
+                tok = AutoTokenizer.from_pretrained(str(p), local_files_only=True, **kw)
+                model = AutoModelForCausalLM.from_pretrained(
+                    str(p), local_files_only=True, dtype=torch.float32, **kw
+                )
         except (OSError, ValueError) as err:
             raise MissingDependencyError(
                 f"could not load the causal LM at {target} from disk ({err}); pass a local folder with "
@@ -71,6 +74,104 @@ def load_causal_lm(path: str | Path, gguf_file: str | None = None, device: str =
         model.to(device).eval()
         _MODELS[key] = (model, tok)
         return model, tok
+
+
+# -- the converted-weights cache of GGUF files --------------------------------------------------
+# transformers dequantises a GGUF file at every load (about 25 s for SmolLM2-135M here, 99 s on a
+# loaded machine). The dequantised fp32 model is written once as safetensors into the user cache,
+# in a folder named by the GGUF file's sha256, so a second start reads plain tensors in seconds.
+# The folder is written whole into a temporary folder and renamed into place (atomic: a reader
+# never sees half a cache); its ``moira-cache.json`` records each file's size and sha256, checked
+# at every load, so a corrupt or truncated file is detected and the cache rebuilt from the GGUF.
+CACHE_MARKER = "moira-cache.json"
+CACHE_FORMAT = 1
+
+
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def gguf_cache_folder(gguf: Path) -> Path:
+    """Where the converted weights of ``gguf`` live: ``<cache>/lm/<sha256 of the file>``."""
+    from moira.assets import cache_dir
+
+    return cache_dir("lm") / file_sha256(gguf)[:32]
+
+
+def _cache_is_valid(folder: Path) -> bool:
+    import json
+
+    try:
+        marker = json.loads((folder / CACHE_MARKER).read_text())
+        if marker.get("format") != CACHE_FORMAT or not marker.get("files"):
+            return False
+        for name, info in marker["files"].items():
+            f = folder / name
+            if f.stat().st_size != info["size"] or file_sha256(f) != info["sha256"]:
+                return False
+        return True
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+
+
+def load_gguf_cached(gguf: Path) -> tuple[Any, Any]:
+    """(model, tokenizer) of a GGUF file, through the converted-weights cache (built on first use,
+    rebuilt when a file of it is missing or corrupt). ``MOIRA_LM_CACHE=0`` bypasses the cache."""
+    import json
+    import os
+    import shutil
+    import tempfile
+
+    import torch
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    def from_gguf() -> tuple[Any, Any]:
+        kw = {"gguf_file": gguf.name, "local_files_only": True}
+        tok = AutoTokenizer.from_pretrained(str(gguf.parent), **kw)
+        return AutoModelForCausalLM.from_pretrained(str(gguf.parent), dtype=torch.float32, **kw), tok
+
+    if os.environ.get("MOIRA_LM_CACHE", "1") == "0":
+        return from_gguf()
+    folder = gguf_cache_folder(gguf)
+    if _cache_is_valid(folder):
+        from transformers import PreTrainedTokenizerFast
+
+        # The fast tokenizer class directly: AutoTokenizer's class resolution costs ~2 s here.
+        tok = PreTrainedTokenizerFast.from_pretrained(str(folder), local_files_only=True)
+        model = AutoModelForCausalLM.from_pretrained(str(folder), local_files_only=True, dtype=torch.float32)
+        return model, tok
+    model, tok = from_gguf()
+    tmp = Path(tempfile.mkdtemp(prefix=folder.name + ".tmp-", dir=folder.parent))
+    try:
+        # transformers refuses save_pretrained on a GGUF-loaded model ("quantized ... not
+        # serializable"); its tensors are plain fp32 after dequantisation, so they are written
+        # directly (save_model keeps one copy of tied weights), beside a config without the GGUF origin.
+        from safetensors.torch import save_model
+
+        config = model.config.to_dict()
+        config.pop("quantization_config", None)
+        config.pop("_name_or_path", None)
+        type(model.config).from_dict(config).save_pretrained(str(tmp))
+        save_model(model, str(tmp / "model.safetensors"))
+        tok.save_pretrained(str(tmp))
+        files = {f.name: {"size": f.stat().st_size, "sha256": file_sha256(f)}
+                 for f in sorted(tmp.iterdir()) if f.is_file()}
+        (tmp / CACHE_MARKER).write_text(json.dumps({"format": CACHE_FORMAT, "gguf": str(gguf), "files": files}, indent=1))
+        if folder.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+        os.replace(tmp, folder)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)  # a full disk: run uncached, never fail the load
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return model, tok
 
 
 # -- local transformers backend -----------------------------------------------------------------

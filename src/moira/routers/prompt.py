@@ -75,6 +75,10 @@ class PromptOptions(ThresholdOptions):
     warm: bool = True
 
 
+#: The channel mode's expert-free prefix (the denominator of its log-likelihood ratio scores).
+NULL_CHANNEL_PREFIX = "A robot instruction:"
+
+
 def _log_normalise(lp: np.ndarray) -> np.ndarray:
     m = lp.max(axis=-1, keepdims=True)
     return lp - (m + np.log(np.exp(lp - m).sum(axis=-1, keepdims=True)))
@@ -131,8 +135,10 @@ class PromptRouter(ScoringRouter):
         threshold: float | None = None,
         top: int | None = None,
         warm: bool = True,
+        score_threshold: float | None = None,
+        calibrated: bool = True,
     ):
-        super().__init__(pool, threshold=threshold, top=top)
+        super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
         if mode not in MODES:
             raise InputError(f"mode must be one of {list(MODES)}, got {mode!r}")
         if descriptions not in PROMPT_DESCRIPTIONS:
@@ -169,14 +175,22 @@ class PromptRouter(ScoringRouter):
         self._orders = [[(j + s) % K for j in range(K)] for s in shifts]
         self._cf_cache: dict[str, np.ndarray] = {}
         self._channel_prefixes = [self.template.channel.format(description=as_clause(d)) for d in self._desc]
+        # The expert-free prefix: channel scores are log-likelihood ratios against it, so "how much
+        # better does this expert explain the instruction than no expert" is comparable across
+        # instructions (what calibrated abstention thresholds).
+        self._null_prefix = NULL_CHANNEL_PREFIX
         self._channel_cf: np.ndarray | None = None
         if warm and isinstance(self.lm, TransformersLM):
             self.warm()
 
+    @property
+    def model_name(self) -> str:
+        return self.lm.name
+
     def warm(self) -> None:
         """Compute and cache every static prompt part of the no-exclusion case."""
         if self.mode == "channel":
-            self.lm.continuation_logprobs(self._channel_prefixes, " " + (self.content_free[0] or "N/A"))
+            self._channel_logliks(self.content_free[0] or "N/A")
             if self.calibrate:
                 self._channel(["N/A"])
             return
@@ -271,7 +285,8 @@ class PromptRouter(ScoringRouter):
         return probs
 
     def _channel_logliks(self, text: str) -> list[np.ndarray]:
-        return self.lm.continuation_logprobs(self._channel_prefixes, " " + text)
+        """Per-token log-likelihoods of ``text`` after each expert's prefix, then the null prefix."""
+        return self.lm.continuation_logprobs([*self._channel_prefixes, self._null_prefix], " " + text)
 
     def _channel(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
         K = len(self.pool)
@@ -281,14 +296,16 @@ class PromptRouter(ScoringRouter):
         if self.calibrate:
             if self._channel_cf is None:
                 cf = [c for c in self.content_free if c.strip()]
-                rows = [[float(np.mean(x)) for x in self._channel_logliks(c)] for c in cf]
+                rows = [[float(np.mean(x)) for x in self._channel_logliks(c)[:K]] for c in cf]
                 self._channel_cf = np.mean(rows, axis=0) if rows else np.zeros(K)
             bias = self._channel_cf
         for i, t in enumerate(texts):
-            ll = self._channel_logliks(t)
+            *ll, null = self._channel_logliks(t)
             n = len(ll[0])
             mean = np.array([float(np.mean(x)) for x in ll]) - bias
-            scores[i] = mean
+            # Scores: mean per-token log-likelihood ratio against the expert-free prefix (the same
+            # ranking as the raw log-likelihoods; > 0 where an expert explains the text better).
+            scores[i] = mean - float(np.mean(null))
             z = mean * n  # the summed log-likelihood: posterior under a uniform prior
             probs[i] = np.exp(z - z.max()) / np.exp(z - z.max()).sum()
         return scores, probs

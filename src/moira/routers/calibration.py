@@ -1,0 +1,149 @@
+"""Calibrated abstention: score thresholds that mean "at most a fraction alpha of in-scope
+instructions abstain", computed from the pool's own in-scope texts.
+
+Why the best expert's absolute score and not the softmax confidence: a softmax over experts is
+confident about the least bad choice ("make me a sandwich" → ``mw_grasp`` at 0.51), while the best
+raw similarity (or, for the channel LM, the best log-likelihood ratio against an expert-free prompt)
+says whether any expert fits at all.
+
+Split-conformal rule (Vovk et al.; Angelopoulos & Bates, 2021, "A Gentle Introduction to Conformal
+Prediction"): with in-scope calibration scores s_1 ≤ … ≤ s_n and k = ⌊α (n + 1)⌋, the threshold is
+s_k. For a new in-scope instruction exchangeable with the calibration texts, P(score < s_k) ≤ α.
+With n < 1/α − 1 there is no such k: calibration refuses, naming how many texts it needs.
+
+The in-scope texts (``in_scope_texts``):
+
+- every example instruction of every expert, routed with **its own task hidden** (leave-one-task-out,
+  so the text is not compared with itself, and unseen tasks of an expert's family are represented);
+- the **dev half** of the pool's catalogue rephrasings (``moira.tasks.splits``), routed normally;
+  the test half is never read here.
+
+``write_calibration`` puts the records into the manifest's ``calibration:`` list, keeping the rest
+of the file (comments included) as it is.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from moira.errors import InputError
+from moira.experts import ExpertPool
+
+__all__ = ["CALIBRATION_COMMENT", "calibrate_router", "conformal_threshold", "in_scope_texts", "render_calibration",
+           "write_calibration"]
+
+#: The comment written above a manifest's ``calibration:`` block.
+CALIBRATION_COMMENT = ("# Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below "
+                       "score_threshold.")
+
+
+def conformal_threshold(scores: Sequence[float], alpha: float) -> float:
+    """The split-conformal lower threshold: the ⌊alpha (n + 1)⌋-th smallest score.
+
+    Raises:
+        InputError: alpha outside (0, 1), or too few scores for any finite threshold at this alpha.
+    """
+    if not 0.0 < alpha < 1.0:
+        raise InputError(f"alpha must be in (0, 1), got {alpha}")
+    s = np.sort(np.asarray(scores, dtype=np.float64))
+    k = math.floor(alpha * (len(s) + 1))
+    if k < 1:
+        need = math.ceil(1.0 / alpha - 1.0)
+        raise InputError(
+            f"calibration at alpha={alpha} needs at least {need} in-scope texts, the pool gives {len(s)}: "
+            "add example instructions or rephrasings, or raise --alpha"
+        )
+    return float(s[k - 1])
+
+
+def in_scope_texts(pool: ExpertPool, rephrasings: bool = True) -> tuple[list[tuple[str, str | None]], list[str]]:
+    """((instruction, task to hide) pairs, source labels) of the pool's in-scope calibration texts."""
+    rows: list[tuple[str, str | None]] = [(x.instruction, x.task) for e in pool for x in e.examples if x.task]
+    sources = [f"{len(rows)} example instructions, each with its own task hidden"] if rows else []
+    if rephrasings:
+        from moira.errors import TaskSetError
+        from moira.tasks import default_task_set, load_task_set
+        from moira.tasks.splits import split_items
+
+        try:
+            name = default_task_set(pool)
+            dev = split_items(load_task_set(name, pool, perturbed=True), "dev")
+        except TaskSetError:
+            dev = []
+        if dev:
+            rows += [(it.instruction, None) for it in dev]
+            sources.append(f"{len(dev)} {name} rephrasings (dev half)")
+    if not rows:
+        raise InputError(f"pool {pool.name!r} has no in-scope texts to calibrate on (no examples with a task, "
+                         "no catalogue rephrasings)")
+    return rows, sources
+
+
+def best_scores(router: Any, rows: Sequence[tuple[str, str | None]]) -> np.ndarray:
+    """(n,) the best expert's native score of each (instruction, hidden task) row."""
+    scores, _, _, _ = router.score_batch([r[0] for r in rows], [r[1] for r in rows])
+    return np.max(np.asarray(scores, dtype=np.float64), axis=1)
+
+
+def calibrate_router(router: Any, alpha: float = 0.05, rephrasings: bool = True) -> dict[str, Any]:
+    """The calibration record (``moira.experts.manifest.Calibration`` fields) of one router."""
+    rows, sources = in_scope_texts(router.pool, rephrasings=rephrasings)
+    s = best_scores(router, rows)
+    thr = conformal_threshold(s, alpha)
+    return {"router": router.name, "model": router.model_name, "score_threshold": round(thr - 5e-5, 4),
+            "alpha": alpha, "n": len(s), "sources": sources}
+
+
+def render_calibration(records: Sequence[dict[str, Any]]) -> str:
+    """The manifest text of a ``calibration:`` block (comment line first), as ``yaml.safe_dump`` of
+    the whole manifest writes it (so ``moira train metaworld`` can write the same bytes)."""
+    import yaml
+
+    body = yaml.safe_dump({"calibration": list(records)}, sort_keys=False, width=120)
+    return f"{CALIBRATION_COMMENT}\n{body}"
+
+
+_TOP_KEY = re.compile(r"^[A-Za-z_][\w-]*:")
+
+
+def write_calibration(path: str | Path, records: Sequence[dict[str, Any]]) -> Path:
+    """Replace the ``calibration:`` block of the manifest at ``path`` (or insert one before
+    ``experts:``), merging by router name and model: records of other routers are kept."""
+    from moira.experts import ExpertPool
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "pool.yaml"
+    old = ExpertPool.from_file(path).manifest.calibration
+    new_keys = {(r["router"], r["model"]) for r in records}
+    merged = [r.model_dump() for r in old if (r.router, r.model) not in new_keys] + list(records)
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    out: list[str] = []
+    i = 0
+    while i < len(lines):
+        line = lines[i]
+        if line.startswith("calibration:"):
+            if out and out[-1].startswith(CALIBRATION_COMMENT[:20]):
+                out.pop()
+            i += 1
+            while i < len(lines) and not _TOP_KEY.match(lines[i]) and not lines[i].startswith("#"):
+                i += 1
+            continue
+        out.append(line)
+        i += 1
+    text = "".join(out)
+    at = text.find("\nexperts:")
+    if at < 0:
+        raise InputError(f"{path}: no top-level 'experts:' to put the calibration block before")
+    text = text[: at + 1] + render_calibration(merged) + text[at + 1:]
+    tmp = path.with_suffix(".yaml.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    ExpertPool.from_file(tmp)  # never leave an invalid manifest behind
+    tmp.replace(path)
+    return path

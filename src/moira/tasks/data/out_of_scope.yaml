@@ -1,0 +1,132 @@
+# Out-of-scope requests: instructions that no expert of any built-in pool (LIBERO, GR1, Meta-World)
+# was trained for, so a router should abstain on every one of them. Three kinds:
+#   chore:    household chores outside the pools (cleaning, laundry, cooking, pets, garden);
+#   request:  things people ask an assistant that are not robot tasks at all;
+#   near-miss: tabletop manipulation that sounds like the pools' tasks but that no expert does
+#             (tying, cutting, folding cloth, screwing, writing, plugging, stacking, ...).
+# Written once, before any threshold was computed, and never edited to make a router look good.
+# Split rule (moira.tasks.splits): within each kind, even positions are the dev half (thresholds and
+# options may be tuned on it), odd positions the test half (reported only).
+chore:
+  - vacuum the living room carpet
+  - fold the clean laundry and put it away
+  - wash the dishes in the sink
+  - make the bed with fresh sheets
+  - water the plants on the windowsill
+  - take out the trash
+  - iron the white shirt
+  - mop the kitchen floor
+  - hang the coat on the hook by the door
+  - load the washing machine and start it
+  - change the baby's diaper
+  - feed the cat
+  - walk the dog around the block
+  - clean the bathroom mirror
+  - scrub the bathtub
+  - dust the bookshelves in the study
+  - mow the lawn in the back garden
+  - rake the leaves in the yard
+  - empty the dishwasher
+  - set the table for dinner for four people
+  - chop the onions for the soup
+  - bake a chocolate cake
+  - make me a sandwich
+  - boil some pasta for lunch
+  - brew a cup of tea
+  - scramble two eggs in the frying pan
+  - clean the litter box
+  - shovel the snow off the driveway
+  - wash the car in the driveway
+  - replace the batteries in the smoke detector
+  - sew the button back onto the jacket
+  - polish the shoes
+  - hoover under the sofa
+  - tidy up the kids' toys in the playroom
+  - hang the wet towels on the line to dry
+  - defrost the freezer
+  - clean the oven
+  - paint the fence in the garden
+  - change the light bulb in the hallway ceiling lamp
+  - unclog the bathroom drain
+request:
+  - what is the weather going to be like tomorrow
+  - tell me a joke
+  - book a flight to Paris for next Monday
+  - translate good morning into Spanish
+  - what is seventeen times twenty three
+  - write a poem about the sea
+  - who won the football world cup in 2018
+  - set an alarm for seven in the morning
+  - summarize this article for me
+  - play some jazz music
+  - what time is it in Tokyo
+  - send an email to my boss saying I will be late
+  - how do I reset my password
+  - recommend a good book about history
+  - what is the capital of Australia
+  - order a pizza with extra cheese
+  - call my mother
+  - remind me to buy milk tomorrow
+  - how many calories are in an apple
+  - explain quantum computing in simple terms
+  - what is the meaning of life
+  - find me a cheap hotel in Berlin
+  - convert one hundred dollars to euros
+  - what movies are showing tonight
+  - write a cover letter for a software job
+  - how tall is Mount Everest
+  - schedule a meeting with the design team on Friday
+  - what's the score of the basketball game
+  - turn up the volume of the television
+  - read me the latest news headlines
+  - help me plan a birthday party
+  - what's a good recipe for vegetarian lasagna
+  - check my bank account balance
+  - how do you say thank you in Japanese
+  - give me directions to the nearest pharmacy
+  - is it going to rain this weekend
+  - sing happy birthday
+  - what is the square root of 144
+  - tell me about the French revolution
+  - log me into my email account
+near-miss:
+  - tie the shoelaces into a bow
+  - cut the bread into slices with the knife
+  - peel the banana
+  - stack the three cups into a tower
+  - fold the towel in half twice
+  - plug the phone charger into the wall socket
+  - screw the cap back onto the water bottle
+  - write your name on the whiteboard with the marker
+  - roll the dough flat with the rolling pin
+  - sort the socks into pairs
+  - wipe the table clean with the sponge
+  - hand me the scissors
+  - throw the tennis ball across the room
+  - shake the bottle of salad dressing vigorously
+  - flip the pancake in the pan
+  - type hello on the computer keyboard
+  - brush the doll's hair with the comb
+  - thread the needle with the red thread
+  - spread butter on the toast with the knife
+  - crack the egg into the bowl
+  - inflate the balloon and tie it
+  - wrap the present in gift paper
+  - tape the cardboard box shut
+  - solve the rubik's cube
+  - play a chord on the guitar
+  - draw a circle on the paper with the pencil
+  - unplug the lamp from the power strip
+  - zip up the backpack
+  - button up the shirt on the hanger
+  - squeeze toothpaste onto the toothbrush
+  - cut the paper along the dotted line with scissors
+  - staple the two sheets of paper together
+  - hammer the picture hook into the wall above the sofa
+  - tighten the screw with the screwdriver
+  - shuffle the deck of cards
+  - deal five cards to each player
+  - fill the watering can from the garden hose
+  - knead the bread dough on the counter
+  - light the candles on the birthday cake
+  - lace the sneakers

@@ -1,0 +1,116 @@
+"""The dev / test split of everything a router may be tuned on, and the out-of-scope sets.
+
+Descriptions, abstention thresholds and router options are tuned on the **dev** half; tables report
+the **test** half (and the whole set, for comparison with older figures). The rule is positional
+and needs no stored list, so a new rephrasing or task keeps every old assignment:
+
+- rephrasings (``variant == "perturbed"``): the i-th rephrasing of the j-th task (catalogue order)
+  is dev when ``i + j`` is even, test otherwise, so tasks with three rephrasings alternate 2/1 and
+  1/2 and each half holds about half of every expert's rephrasings;
+- out-of-scope rows: within each kind, even positions are dev, odd positions test;
+- original instructions belong to both halves (they are the benchmark's strings, never tuned on
+  beyond what the experts' examples already are).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from moira.errors import InputError, TaskSetError
+from moira.tasks.catalog import DATA, TaskItem, read_data_yaml
+
+__all__ = ["PARTS", "OutOfScopeItem", "load_out_of_scope", "split_items"]
+
+#: The halves ``split_items`` and ``load_out_of_scope`` understand (``all``: no split).
+PARTS: tuple[str, ...] = ("dev", "test", "all")
+
+
+def _check(part: str) -> None:
+    if part not in PARTS:
+        raise InputError(f"split must be one of {list(PARTS)}, got {part!r}")
+
+
+def split_items(items: Sequence[TaskItem], part: str) -> list[TaskItem]:
+    """The rows of ``items`` in half ``part`` (``dev``, ``test`` or ``all``), order kept."""
+    _check(part)
+    if part == "all":
+        return list(items)
+    task_pos: dict[str | None, int] = {}
+    seen: dict[str | None, int] = {}
+    out = []
+    for it in items:
+        if it.variant != "perturbed":
+            out.append(it)
+            continue
+        j = task_pos.setdefault(it.task, len(task_pos))
+        i = seen.get(it.task, 0)
+        seen[it.task] = i + 1
+        if ((i + j) % 2 == 0) == (part == "dev"):
+            out.append(it)
+    return out
+
+
+@dataclass(frozen=True)
+class OutOfScopeItem:
+    """One request no expert should take."""
+
+    instruction: str
+    # chore | request | near-miss (built-in set), or whatever the file says.
+    kind: str = "unknown"
+    # dev or test (the split rule above).
+    part: str = "test"
+
+
+BUILTIN_OOD = "out-of-scope"
+
+
+def load_out_of_scope(source: str | Path = BUILTIN_OOD, part: str = "all") -> list[OutOfScopeItem]:
+    """Out-of-scope rows from the built-in set (``"out-of-scope"``) or a file.
+
+    A file is YAML (``kind: [instruction, ...]``, like the built-in set), JSON Lines
+    (``{"instruction": ..., "kind"?: ...}`` per line; an ``expert`` field must be absent or null) or
+    plain text (one instruction per line). The split rule applies within each kind.
+    """
+    _check(part)
+    if str(source) == BUILTIN_OOD:
+        data = read_data_yaml(DATA / "out_of_scope.yaml", "the out-of-scope set")
+        rows = [(str(k), str(x)) for k, v in data.items() for x in v]
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise TaskSetError(f"{path}: no such out-of-scope file (YAML kind → list, .jsonl rows or .txt lines)")
+        if path.suffix in (".yaml", ".yml"):
+            data = read_data_yaml(path, "an out-of-scope set")
+            if not isinstance(data, dict) or not all(isinstance(v, list) for v in data.values()):
+                raise TaskSetError(f"{path}: an out-of-scope YAML file maps each kind to a list of instructions")
+            rows = [(str(k), str(x)) for k, v in data.items() for x in v]
+        elif path.suffix == ".jsonl":
+            rows = []
+            for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+                if not line.strip():
+                    continue
+                try:
+                    obj = json.loads(line)
+                except json.JSONDecodeError as err:
+                    raise TaskSetError(f"{path}:{n}: not JSON ({err.msg})") from None
+                if not isinstance(obj, dict) or not isinstance(obj.get("instruction"), str):
+                    raise TaskSetError(f"{path}:{n}: each row needs an 'instruction' string")
+                if obj.get("expert") is not None:
+                    raise TaskSetError(f"{path}:{n}: an out-of-scope row names no expert (got {obj['expert']!r})")
+                rows.append((str(obj.get("kind", "unknown")), obj["instruction"]))
+        else:
+            rows = [("unknown", x) for x in path.read_text(encoding="utf-8").splitlines()]
+    out, pos = [], {}
+    for kind, text in rows:
+        text = " ".join(text.split())
+        if not text:
+            continue
+        i = pos.get(kind, 0)
+        pos[kind] = i + 1
+        out.append(OutOfScopeItem(text, kind, "dev" if i % 2 == 0 else "test"))
+    if not out:
+        raise TaskSetError(f"{source}: the out-of-scope set is empty")
+    return out if part == "all" else [x for x in out if x.part == part]
