@@ -14,7 +14,7 @@ pytestmark = pytest.mark.integration
 
 def test_sixteen_concurrent_episodes_on_different_experts_get_their_own_actions_in_mixed_batches():
     cmd = [sys.executable, "-m", "moira.cli.main", "bench", "server", "--clients", "16", "--steps", "8",
-           "--episodes", "2", "--batch-window-ms", "20", "--json"]
+           "--episodes", "2", "--rounds", "1", "--batch-window-ms", "20", "--json"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
                                                                               "MOIRA_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stderr[-3000:]

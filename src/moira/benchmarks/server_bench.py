@@ -4,8 +4,9 @@ For each number of clients N, N websocket clients (asyncio, one process) run ``e
 of ``steps`` steps each, every client with its own instructions (so a batch mixes experts and every
 new episode re-routes). Measured per N:
 
-* server: p50 / p99 step latency (send → reply, at the client), steps per second over the phase,
-  and the server's mean batch size (from its ``/metrics``: engine batches over requests);
+* server: p50 / p99 step latency (send → reply, at the client), steps per second over the phase
+  (median over ``rounds`` rounds that alternate over the client counts), and the server's mean batch
+  size (from its ``/metrics``: requests over engine batches);
 * direct: the same observations through the same kind of engine in this process, N episodes per
   ``engine.infer`` call (what a caller gets without the network), in the same run;
 * cross-talk: every reply is checked against the action its own expert computes directly for its own
@@ -55,6 +56,8 @@ class BenchConfig:
     regime: str = "multi-lora"
     # The server's batch window (ms).
     batch_window_ms: float = 5.0
+    # Rounds over all client counts (alternating); steps per second is the median over rounds.
+    rounds: int = 3
     # Untimed steps before the phases (both paths), so lazy initialisation is not measured.
     warmup_steps: int = 30
     seed: int = 0
@@ -62,8 +65,9 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if not self.clients or min(self.clients) < 1:
             raise InputError(f"clients must be positive whole numbers, got {self.clients}")
-        if self.steps < 1 or self.episodes < 1:
-            raise InputError(f"steps and episodes must be at least 1, got {self.steps} and {self.episodes}")
+        if self.steps < 1 or self.episodes < 1 or self.rounds < 1:
+            raise InputError(f"steps, episodes and rounds must be at least 1, got {self.steps}, {self.episodes} "
+                             f"and {self.rounds}")
 
 
 # -- the server process ------------------------------------------------------------------------------
@@ -304,39 +308,57 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
         wp = [[texts[0][0]]]
         _direct_phase(engine, w, wp)
         _run(_server_phase(server.port, w, wp))
+        acc: dict[int, dict[str, Any]] = {n: {"s_lat": [], "s_rate": [], "d_lat": [], "d_rate": [], "b_sum": 0.0,
+                                              "b_n": 0.0, "xt": 0, "worst": 0.0, "errors": 0, "replies": 0}
+                                          for n in cfg.clients}
+        # Rounds alternate over the client counts, so load from elsewhere on the machine hits them alike;
+        # steps per second is the median over rounds.
+        for rnd in range(cfg.rounds):
+            for n in cfg.clients:
+                a = acc[n]
+                states, prompts = _states(cfg, n, dim), _prompts(cfg, n, texts)
+                say(f"round {rnd + 1}/{cfg.rounds}, {n} client(s): {cfg.episodes} episode(s) x {cfg.steps} steps each")
+                d_lat, d_wall = _direct_phase(engine, states, prompts)
+                b0 = _scrape(server.port)
+                s_rows, s_wall, errors = _run(_server_phase(server.port, states, prompts))
+                b1 = _scrape(server.port)
+                total = n * cfg.episodes * cfg.steps
+                xt, worst = _cross_talk(engine, s_rows, states, prompts)
+                a["s_lat"] += [r["ms"] for r in s_rows]
+                a["s_rate"].append(len(s_rows) / s_wall if s_wall > 0 else 0.0)
+                a["d_lat"] += d_lat
+                a["d_rate"].append(total / d_wall)
+                a["b_sum"] += b1[0] - b0[0]
+                a["b_n"] += b1[1] - b0[1]
+                a["xt"] += xt
+                a["worst"] = max(a["worst"], worst)
+                a["errors"] += errors + (total - len(s_rows) if not errors else 0)
+                a["replies"] += len(s_rows)
+                say(f"  server p50 {_pct(a['s_lat'][-len(s_rows):], 50) if s_rows else float('nan'):.2f} ms, "
+                    f"{a['s_rate'][-1]:.0f} steps/s; direct p50 {_pct(d_lat, 50):.2f} ms, {a['d_rate'][-1]:.0f} steps/s; "
+                    f"cross-talk {xt}")
         rows = []
         for n in cfg.clients:
-            states, prompts = _states(cfg, n, dim), _prompts(cfg, n, texts)
-            say(f"{n} client(s): {cfg.episodes} episode(s) x {cfg.steps} steps each, in-process")
-            d_lat, d_wall = _direct_phase(engine, states, prompts)
-            say(f"{n} client(s): over the server")
-            b0 = _scrape(server.port)
-            s_rows, s_wall, errors = _run(_server_phase(server.port, states, prompts))
-            b1 = _scrape(server.port)
-            batches = b1[1] - b0[1]
-            total = n * cfg.episodes * cfg.steps
-            lat = [r["ms"] for r in s_rows]
-            xt, worst = _cross_talk(engine, s_rows, states, prompts)
+            a = acc[n]
             rows.append({
                 "clients": n,
-                "steps": total,
+                "steps": n * cfg.episodes * cfg.steps * cfg.rounds,
                 "server": {
-                    "p50_ms": _pct(lat, 50) if lat else None, "p99_ms": _pct(lat, 99) if lat else None,
-                    "steps_per_s": len(s_rows) / s_wall if s_wall > 0 else None,
-                    "mean_batch_size": (b1[0] - b0[0]) / batches if batches else None,
-                    "replies": len(s_rows),
+                    "p50_ms": _pct(a["s_lat"], 50) if a["s_lat"] else None,
+                    "p99_ms": _pct(a["s_lat"], 99) if a["s_lat"] else None,
+                    "steps_per_s": float(np.median(a["s_rate"])),
+                    "steps_per_s_rounds": a["s_rate"],
+                    "mean_batch_size": a["b_sum"] / a["b_n"] if a["b_n"] else None,
+                    "replies": a["replies"],
                 },
                 "direct": {
-                    "p50_ms": _pct(d_lat, 50), "p99_ms": _pct(d_lat, 99),
-                    "steps_per_s": total / d_wall,
+                    "p50_ms": _pct(a["d_lat"], 50), "p99_ms": _pct(a["d_lat"], 99),
+                    "steps_per_s": float(np.median(a["d_rate"])), "steps_per_s_rounds": a["d_rate"],
                 },
-                "cross_talk": xt,
-                "max_abs_diff_from_direct": worst,
-                "errors": errors + (total - len(s_rows) if not errors else 0),
+                "cross_talk": a["xt"],
+                "max_abs_diff_from_direct": a["worst"],
+                "errors": a["errors"],
             })
-            say(f"{n} client(s): server p50 {rows[-1]['server']['p50_ms']:.2f} ms, {rows[-1]['server']['steps_per_s']:.0f} steps/s, "
-                f"mean batch {rows[-1]['server']['mean_batch_size'] or 0:.1f}; direct p50 {rows[-1]['direct']['p50_ms']:.2f} ms; "
-                f"cross-talk {xt}")
         alive = server.alive
         banner = server.banner
     summary = summarise(rows, alive)

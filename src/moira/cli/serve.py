@@ -88,6 +88,7 @@ def bench_server(
     clients: Annotated[str, typer.Option(help="Comma-separated numbers of concurrent clients.")] = "1,8,32",
     steps: Annotated[int, typer.Option(help="Steps (chunk requests) per episode; 125 = one 500-step Meta-World episode of 4-action chunks.")] = 125,
     episodes: Annotated[int, typer.Option(help="Episodes per client (each a new instruction: a re-route).")] = 2,
+    rounds: Annotated[int, typer.Option(help="Rounds over all client counts; steps/s is the median.")] = 3,
     pool: Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")] = "metaworld",
     regime: Annotated[str, typer.Option(help="resident | disk-swap | multi-lora.")] = "multi-lora",
     batch_window_ms: Annotated[float, typer.Option(help="The server's batch window (ms).")] = 5.0,
@@ -102,7 +103,7 @@ def bench_server(
         counts = tuple(int(x) for x in clients.split(",") if x.strip())
     except ValueError:
         raise InputError(f"--clients takes comma-separated whole numbers, got {clients!r}") from None
-    cfg = BenchConfig(clients=counts, steps=steps, episodes=episodes, pool=pool, regime=regime,
+    cfg = BenchConfig(clients=counts, steps=steps, episodes=episodes, rounds=rounds, pool=pool, regime=regime,
                       batch_window_ms=batch_window_ms)
     quiet_libraries()
     result = run_server_bench(cfg, progress=lambda msg: err_console.print(msg, markup=False, highlight=False))

@@ -537,6 +537,7 @@ async def _serve_websocket(state: _State, ws: WebSocket) -> None:
     await ws.accept()
     m.connections.inc()
     state.connections += 1
+    state.batcher.poke()
     eid = f"ws-{uuid.uuid4().hex[:16]}"
     started = False
     ws_requests = m.requests.labels("websocket", "infer")
@@ -591,6 +592,7 @@ async def _serve_websocket(state: _State, ws: WebSocket) -> None:
             await _refuse(ws, f"internal error: {type(err).__name__}: {_one_line(err)}", _CLOSE_INTERNAL)
     finally:
         state.connections -= 1
+        state.batcher.poke()  # a batch waiting for this robot's observation need not wait any more
         state.batcher.call(lambda: state.engine.end(eid) if eid in state.engine.live else None)
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
-import queue
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -126,8 +125,11 @@ class Batcher:
         self.expected = expected
         self.on_batch = on_batch
         self.stats = stats if stats is not None else BatchStats()
-        self._q: queue.SimpleQueue[_Infer | _Call | None] = queue.SimpleQueue()
-        self._held: collections.deque[_Infer | _Call] = collections.deque()
+        # Submitters append under the condition's lock and wake the worker only when it has something
+        # to do: the first request of a batch, a full batch, a call, or shutdown. Waking it for every
+        # request would hand the GIL back and forth once per robot.
+        self._cv = threading.Condition()
+        self._pending: collections.deque[_Infer | _Call] = collections.deque()
         # Results for asyncio callers, per event loop, sent after each batch (worker thread only).
         self._outbox: dict[asyncio.AbstractEventLoop, list] = {}
         self._stop = threading.Event()
@@ -135,41 +137,48 @@ class Batcher:
         self._thread.start()
 
     # -- submitting (any thread) -----------------------------------------------------------------------
+    def _put(self, item: _Infer | _Call) -> bool:
+        with self._cv:
+            if self._stop.is_set():
+                return False
+            self._pending.append(item)
+            n = len(self._pending)
+            if n == 1 or isinstance(item, _Call) or n >= self._target():
+                self._cv.notify()
+        return True
+
     def infer(self, episode_id: str, obs: Mapping[str, Any]) -> concurrent.futures.Future:
         """Queue one observation; the future resolves to the episode's ``StepResult`` (or its error)."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
-        if self._stop.is_set():
+        if not self._put(_Infer(episode_id, obs, fut)):
             fut.set_exception(BackendError("the server is shutting down"))
-            return fut
-        self._q.put(_Infer(episode_id, obs, fut))
         return fut
 
     def call(self, fn: Callable[[], Any]) -> concurrent.futures.Future:
         """Run ``fn()`` in the worker (between batches); the future resolves to its result."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
-        if self._stop.is_set():
+        if not self._put(_Call(fn, fut)):
             fut.set_exception(BackendError("the server is shutting down"))
-            return fut
-        self._q.put(_Call(fn, fut))
         return fut
 
     def infer_async(self, episode_id: str, obs: Mapping[str, Any]) -> asyncio.Future:
         """``infer`` for a coroutine: an asyncio future of the running loop."""
         slot = _LoopSlot(asyncio.get_running_loop(), self._outbox)
-        if self._stop.is_set():
+        if not self._put(_Infer(episode_id, obs, slot)):
             slot.future.set_exception(BackendError("the server is shutting down"))
-        else:
-            self._q.put(_Infer(episode_id, obs, slot))
         return slot.future
 
     def call_async(self, fn: Callable[[], Any]) -> asyncio.Future:
         """``call`` for a coroutine: an asyncio future of the running loop."""
         slot = _LoopSlot(asyncio.get_running_loop(), self._outbox)
-        if self._stop.is_set():
+        if not self._put(_Call(fn, slot)):
             slot.future.set_exception(BackendError("the server is shutting down"))
-        else:
-            self._q.put(_Call(fn, slot))
         return slot.future
+
+    def poke(self) -> None:
+        """``expected()`` changed (a client came or went): let a waiting batch re-check its target."""
+        with self._cv:
+            self._cv.notify()
 
     @property
     def closed(self) -> bool:
@@ -177,37 +186,52 @@ class Batcher:
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop the worker after the work already queued."""
-        self._stop.set()
-        self._q.put(None)
+        with self._cv:
+            self._stop.set()
+            self._cv.notify_all()
         self._thread.join(timeout)
 
     # -- the worker --------------------------------------------------------------------------------
-    def _next(self, timeout: float | None) -> _Infer | _Call | None:
-        if self._held:
-            return self._held.popleft()
-        if timeout is not None and timeout <= 0:
-            return self._q.get_nowait()
-        return self._q.get(timeout=timeout)
-
     def _target(self) -> int:
         if self.expected is None:
             return self.max_batch
         return max(1, min(self.max_batch, int(self.expected())))
 
+    def _take(self) -> tuple[dict[str, _Infer] | None, _Call | None]:
+        """The next call, or the next batch once it is full or its window is over (lock held)."""
+        first = self._pending[0]
+        if isinstance(first, _Call):
+            return None, self._pending.popleft()
+        deadline = first.t_submit + self.window_s
+        # Stop waiting once every client that can send has sent (one robot: at once).
+        while len(self._pending) < self._target() and not self._stop.is_set():
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                break
+            self._cv.wait(left)
+        batch: dict[str, _Infer] = {}
+        later: list[_Infer | _Call] = []
+        while self._pending and len(batch) < self.max_batch:
+            item = self._pending.popleft()
+            if isinstance(item, _Call) or item.episode_id in batch:
+                later.append(item)  # a call runs after this batch; an episode's second request, in the next
+            else:
+                batch[item.episode_id] = item
+        self._pending.extendleft(reversed(later))
+        return batch, None
+
     def _run(self) -> None:
         while True:
-            try:
-                item = self._next(None)
-            except queue.Empty:  # pragma: no cover - a blocking get does not time out
-                continue
-            if item is None:
-                if self._q.empty() and not self._held:
-                    return
-                continue
-            if isinstance(item, _Call):
-                self._run_call(item)
-            else:
-                self._gather_and_serve(item)
+            with self._cv:
+                while not self._pending and not self._stop.is_set():
+                    self._cv.wait()
+                if not self._pending:
+                    return  # stopped, and nothing is left
+                batch, call = self._take()
+            if call is not None:
+                self._run_call(call)
+            elif batch:
+                self._serve(batch)
             self._flush()
 
     def _flush(self) -> None:
@@ -217,30 +241,6 @@ class Batcher:
                 loop.call_soon_threadsafe(_settle, items)
             except RuntimeError:  # that loop is closed: nobody is waiting any more
                 pass
-
-    def _gather_and_serve(self, first: _Infer) -> None:
-        batch: dict[str, _Infer] = {first.episode_id: first}
-        later: list[_Infer | _Call] = []
-        deadline = first.t_submit + self.window_s
-        stopping = False
-        while len(batch) < self.max_batch:
-            # Stop waiting once every client that can send has sent (one robot: at once).
-            wait = 0.0 if len(batch) >= self._target() else deadline - time.perf_counter()
-            try:
-                nxt = self._next(wait)
-            except queue.Empty:
-                break
-            if nxt is None:
-                stopping = True
-                break
-            if isinstance(nxt, _Call) or nxt.episode_id in batch:
-                later.append(nxt)
-                continue
-            batch[nxt.episode_id] = nxt
-        self._serve(batch)
-        self._held.extend(later)
-        if stopping:
-            self._q.put(None)
 
     @staticmethod
     def _run_call(item: _Call) -> None:
