@@ -36,8 +36,15 @@ def plot_memory_vs_switch(result: dict[str, Any], path: str | Path) -> Path:
             if pts:
                 xs, ys, _ = zip(*pts, strict=True)
                 ax.plot(xs, ys, "o-", color=COLORS[reg], label=f"{reg}: activate()")
+                # One label per memory value: disk-swap holds the same bytes at every K.
+                labels: dict[float, list[int]] = {}
+                for x, _, k in pts:
+                    labels.setdefault(round(x, 1), []).append(k)
                 for x, y, k in pts:
-                    ax.annotate(f"K={k}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+                    ks = labels.pop(round(x, 1), None)
+                    if ks:
+                        text = f"K={ks[0]}" if len(ks) == 1 else f"K={','.join(map(str, sorted(ks)))}"
+                        ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
             first = sorted((r["resident_bytes"] / 1e6, r["first_action_p50_ms"]) for r in mine if r.get("first_action_p50_ms"))
             if first:
                 fx, fy = zip(*first, strict=True)
