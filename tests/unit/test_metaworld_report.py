@@ -1,58 +1,108 @@
-"""Bench bookkeeping without the simulator: the episode grid, summaries, targets and the report."""
+"""Bench bookkeeping without the simulator: the episode grid, leave-one-out routing, paired analysis and the report."""
 
 import dataclasses
 
-from moira.benchmarks.metaworld_bench import PROFILES, _summaries, build_items, check_targets, specialists_pool
+import numpy as np
+import pytest
+
+from moira.benchmarks.metaworld_analysis import analyse
+from moira.benchmarks.metaworld_bench import (EPISODE_COLUMNS, PROFILES, build_items, eval_tasks, fixed_methods,
+                                              instruction_tasks, make_routers, specialists_pool)
 from moira.benchmarks.metaworld_report import render_markdown
 from moira.experts import load_pool
+from moira.testing import hashing_encoder
 
 
 def test_grid_covers_conditions_and_pairs_rephrasings():
     pool = load_pool("metaworld")
     prof = dataclasses.replace(PROFILES["smoke"], episodes=3)
     items = build_items(pool, prof)
-    conds = {i.condition for i in items}
-    assert conds == {"original", "perturbed", "held_out"}
+    assert {i.condition for i in items} == {"original", "perturbed", "held_out", "held_out_perturbed"}
     held = {i.task for i in items if i.condition == "held_out"}
     assert held == {t for e in pool for t in e.held_out_tasks}
     per = [i for i in items if i.condition == "perturbed" and i.task == "door-open-v3"]
     assert len(per) == 3 and len({i.instruction for i in per}) == 2  # both rephrasings, cycled
+    # a rephrased episode k has the start state of original episode k (the drop is paired)
+    assert sorted(i.episode for i in per) == [0, 1, 2]
     assert "mw_generalist" not in specialists_pool(pool).ids
+    assert list(fixed_methods(pool)) == ["backbone", "joint", "oracle"]
 
 
-def _row(cond, method, fam, s, n):
-    return {"condition": cond, "method": method, "family": fam, "task": f"{fam}-v3", "successes": s, "trials": n}
+def test_eval_tasks_are_spread_and_trained_everywhere():
+    pool = load_pool("metaworld")
+    tasks = eval_tasks([pool], dataclasses.replace(PROFILES["smoke"], tasks_per_family=2))
+    assert all(len(ts) == 2 for ts in tasks.values())
+    held = {t for e in pool for t in e.held_out_tasks}
+    assert not held & {t for ts in tasks.values() for t in ts}
+    assert tasks["articulate"][0] == "door-open-v3"
 
 
-def test_summaries_and_targets():
-    rows = [_row("original", "joint", "a", 5, 20), _row("original", "moira/x", "a", 18, 20),
-            _row("original", "oracle", "a", 18, 20), _row("perturbed", "moira/x", "a", 17, 20),
-            _row("perturbed", "joint", "a", 5, 20), _row("original", "joint", "b", 10, 20),
-            _row("original", "moira/x", "b", 9, 20), _row("original", "oracle", "b", 10, 20)]
-    fam = _summaries(rows, ("condition", "method", "family"))
-    by = {(r["condition"], r["method"], r["family"]): r for r in fam}
-    assert by[("original", "joint", "a")]["p_vs_joint"] is None
-    assert by[("original", "moira/x", "a")]["p_vs_joint"] < 0.05
-    results = {"families": fam, "overall": _summaries(rows, ("condition", "method")),
-               "config": {"methods": ["joint", "oracle", "moira/x"]}}
-    t = check_targets(results)["moira/x"]
-    assert t["significantly_better_somewhere"] and t["significant_families"] == ["a"]
-    assert not t[">=joint_every_family"]  # family b: 9 < 10
-    assert abs(t["gap_to_oracle_points"] - 2.5) < 1e-9
+def test_leave_one_out_router_hides_the_tasks_own_examples():
+    pool = load_pool("metaworld")
+    enc = hashing_encoder(384)
+    routers = make_routers(pool, [("embedding", {"descriptions": "examples"}),
+                                  ("embedding", {"descriptions": "examples", "leave_one_out": True})], encoder=enc)
+    plain, loo = routers["embedding/examples"], routers["embedding/examples-loo"]
+    s = "open the door by pulling its handle"
+    assert instruction_tasks()[s] == "door-open-v3"
+    # the plain router finds the same string (cosine 1); the wrapper routes as route(exclude_task=...) does
+    assert max(plain.route(s).scores.values()) == pytest.approx(1.0, abs=1e-5)
+    want = plain.router.route(s, exclude_task="door-open-v3") if hasattr(plain, "router") else plain.route(s, exclude_task="door-open-v3")
+    got = loo.route_batch([s])[0]
+    assert got.predicted_id == want.predicted_id and got.scores == pytest.approx(want.scores)
+    assert max(got.scores.values()) < 0.999
+
+
+def _results(outcomes: dict[tuple[str, str], list[int]]) -> dict:
+    """Synthetic episodes: (condition, method) → successes over 2 seeds x 2 tasks x 5 episodes."""
+    rows = []
+    for (cond, m), succ in outcomes.items():
+        k = 0
+        for seed in ("s1", "s2"):
+            for task, fam in (("door-open-v3", "articulate"), ("reach-v3", "push")):
+                for ep in range(5):
+                    rows.append([seed, cond, m, task, fam, ep, "x", False, bool(succ[k]), 100 if succ[k] else 500, False])
+                    k += 1
+    methods = list(dict.fromkeys(m for _, m in outcomes))
+    return {"episodes": {"columns": list(EPISODE_COLUMNS), "rows": rows},
+            "config": {"methods": methods, "profile": {"bootstrap": 300, "success_within": 150}}, "offline": {}}
+
+
+def test_paired_analysis_counts_discordant_pairs_and_tests_the_drop():
+    a = [1] * 20
+    b = [1] * 10 + [0] * 10
+    res = analyse(_results({("original", "joint-compute"): b, ("original", "oracle"): a, ("perturbed", "oracle"): b}))
+    comp = {(r["comparator"], r["method"], r["family"]): r for r in res["comparisons"]}
+    r = comp[("joint-compute", "oracle", "all")]
+    assert (r["a_only"], r["b_only"], r["pairs"]) == (10, 0, 20)
+    assert r["p_mcnemar"] == pytest.approx(2 * 0.5**10)
+    assert r["diff"] == pytest.approx(0.5)
+    # Holm over the two families present
+    fam = [comp[("joint-compute", "oracle", f)] for f in ("articulate", "push")]
+    ps = sorted(x["p_mcnemar"] for x in fam)
+    assert sorted(x["p_holm"] for x in fam) == pytest.approx([min(1, 2 * ps[0]), max(min(1, 2 * ps[0]), ps[1])])
+    drop = next(d for d in res["drops"] if d["method"] == "oracle")
+    assert (drop["a_only"], drop["b_only"]) == (10, 0) and drop["diff"] == pytest.approx(0.5)
+    succ = {(x["condition"], x["method"], x["family"]): x for x in res["success"]}
+    assert succ[("original", "joint-compute", "all")]["mean"] == pytest.approx(0.5)
+    assert succ[("original", "oracle", "all")]["within"]["mean"] == pytest.approx(1.0)
+    assert "oracle" in res["findings"] and res["findings"]["oracle"]["comparator"] == "joint-compute"
 
 
 def test_report_renders_every_table():
-    rows = [dict(_row(c, m, "push", 1, 2), success_rate=0.5, ci95=[0.1, 0.9], mean_steps=10.0, experts={})
-            for c in ("original", "perturbed", "held_out") for m in ("backbone", "joint", "oracle", "moira/e")]
-    results = {
-        "config": {"profile": dataclasses.asdict(PROFILES["smoke"]), "methods": ["backbone", "joint", "oracle", "moira/e"],
-                   "pool": "metaworld", "pool_fingerprint": "x", "regime": "multi-lora"},
-        "git_revision": "abc", "episodes_simulated": 3, "timing": {"rollouts_s": 1.0, "total_s": 2.0},
-        "routing": {"embedding/examples": {c: {"macro_f1": 1.0} for c in ("original", "perturbed", "held_out")}},
-        "rows": rows, "families": _summaries(rows, ("condition", "method", "family")),
-        "overall": _summaries(rows, ("condition", "method")), "offline": {},
-    }
-    results["targets"] = check_targets(results)
+    rng = np.random.default_rng(0)
+    out = {(c, m): list(rng.integers(0, 2, 20)) for c in ("original", "perturbed", "held_out", "held_out_perturbed")
+           for m in ("backbone", "joint", "joint-compute", "oracle", "moira/embedding/simple")}
+    results = _results(out)
+    results["offline"] = {"horizon": 4, "rows": [[s, sp, m, t, k, float(rng.uniform())] for s in ("s1", "s2")
+                                                 for sp in ("trained", "held_out") for m in ("joint", "joint-compute", "oracle")
+                                                 for t in ("a", "b") for k in range(3)]}
+    results.update(analyse(results))
+    results.update({"git_revision": "abc", "episodes_simulated": 3, "timing": {"rollouts_s": 1.0, "total_s": 2.0},
+                    "machine": {"cpus": 2}, "budget": {}, "routing": {"embedding/simple": {"s1": {"original": {"macro_f1": 1.0}}}}})
+    results["config"].update({"profile": dataclasses.asdict(PROFILES["standard"]), "seeds": ["s1", "s2"], "pools": ["a", "b"],
+                              "regime": "multi-lora", "workers": 2, "trained_tasks": {"push": ["reach-v3"]},
+                              "held_out": {"s1": ["x"], "s2": ["y"]}})
     md = render_markdown(results)
-    for title in ("Table 2", "Table 4", "Table 5", "Table 7", "Targets"):
-        assert title in md
+    for title in ("Table 2", "Table 4", "Table 5", "Table 7", "McNemar", "Holm", "Open-loop", "Findings", "joint-compute"):
+        assert title in md, title

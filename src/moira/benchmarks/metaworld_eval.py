@@ -144,6 +144,33 @@ class ClosedLoop:
             self._done[key] = (s, n)
 
 
+class LeaveTaskOut:
+    """A router that routes each instruction with its own task's examples hidden (leave-one-out).
+
+    Routing the original instructions over the experts' example instructions is an exact lookup
+    (the same strings); this wrapper passes ``exclude_task`` for every instruction, so the router
+    must generalise from *other* tasks' examples, as it would for a task no expert lists. The
+    engine calls ``route_batch`` as for any router.
+
+    Args:
+        router: any router taking ``exclude_tasks``.
+        task_of: instruction → the task whose examples are hidden (unknown instructions hide nothing).
+    """
+
+    def __init__(self, router: Any, task_of: dict[str, str]):
+        self.router, self.task_of = router, dict(task_of)
+        self.pool = router.pool
+        self.name = f"{router.name}-loo"
+
+    def route(self, instruction: str, exclude_task: str | None = None) -> Any:
+        return self.route_batch([instruction], [exclude_task])[0]
+
+    def route_batch(self, instructions: Sequence[str], exclude_tasks: Sequence[str | None] | None = None) -> list[Any]:
+        given = list(exclude_tasks) if exclude_tasks is not None else [None] * len(instructions)
+        excl = [e if e is not None else self.task_of.get(s) for s, e in zip(instructions, given, strict=True)]
+        return self.router.route_batch(list(instructions), excl)
+
+
 def predict_chunks(engine: Engine, states: np.ndarray, prompts: Sequence[str], experts: Sequence[str]) -> np.ndarray:
     """(B, S) states → (B, H, A) chunks, sample ``i`` from ``experts[i]``: one engine call, one batch.
 

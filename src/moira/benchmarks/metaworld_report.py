@@ -1,25 +1,30 @@
-"""results.json → report.md (tables shaped like the paper's Tables 2, 4, 5 and 7) and PNG charts."""
+"""results.json → report.md (tables shaped like the paper's Tables 2, 4, 5 and 7, with paired tests) and PNG charts."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-FAMILY_ORDER = ("articulate", "press", "grasp", "push")
+from moira.benchmarks.metaworld_analysis import FAMILY_ORDER
+
+COND_NAMES = {"original": "original", "perturbed": "perturbed", "held_out": "held-out",
+              "held_out_perturbed": "held-out, rephrased"}
 
 
-def _pct(r: dict | None) -> str:
-    if not r:
+def _pct(r: dict | None, ci: bool = False) -> str:
+    if not r or r.get("mean") is None:
         return "–"
-    lo, hi = r["ci95"]
-    return f"{100 * r['success_rate']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+    s = f"{100 * r['mean']:.1f} ± {100 * r['sd']:.1f}"
+    if ci:
+        lo, hi = r["ci95"]
+        s += f" [{100 * lo:.0f}, {100 * hi:.0f}]"
+    return s
 
 
-def _p(r: dict | None) -> str:
-    if not r or r.get("p_vs_joint") is None:
-        return ""
-    p = r["p_vs_joint"]
-    return f" (p={p:.3f}{'*' if p < 0.05 else ''})"
+def _p(p: float | None) -> str:
+    if p is None:
+        return "–"
+    return (f"{p:.3f}" if p >= 0.001 else f"{p:.1e}") + ("*" if p < 0.05 else "")
 
 
 def _methods(results: dict) -> list[str]:
@@ -28,80 +33,147 @@ def _methods(results: dict) -> list[str]:
 
 def render_markdown(results: dict) -> str:
     """The report as Markdown."""
-    prof = results["config"]["profile"]
+    cfg, prof, t = results["config"], results["config"]["profile"], results["timing"]
     methods = _methods(results)
-    fam = {(r["condition"], r["method"], r["family"]): r for r in results["families"]}
-    overall = {(r["condition"], r["method"]): r for r in results["overall"]}
-    fams = [f for f in FAMILY_ORDER if any(k[2] == f for k in fam)] + sorted({k[2] for k in fam} - set(FAMILY_ORDER))
+    succ = {(r["condition"], r["method"], r["family"]): r for r in results["success"]}
+    comp = {(r["comparator"], r["condition"], r["method"], r["family"]): r for r in results["comparisons"]}
+    fams = [f for f in FAMILY_ORDER if any(k[2] == f for k in succ)]
+    seeds = cfg["seeds"]
+    la, lb = results["machine"].get("loadavg_start", [0])[0], results["machine"].get("loadavg_end", [0])[0]
     lines = [
         f"# MoIRA on Meta-World — profile `{prof['name']}`", "",
-        f"git `{results['git_revision'][:12]}` · pool `{results['config']['pool']}` ({results['config']['pool_fingerprint']}) · "
-        f"regime `{results['config']['regime']}` · {prof['episodes']} episodes per task, method and condition · "
-        f"step cap {prof['max_steps']} · re-plan every {prof['replan_every']} step(s) · eval seed {prof['seed']} · "
-        f"{results['episodes_simulated']} episodes simulated in {results['timing']['rollouts_s']:.0f} s "
-        f"(total {results['timing']['total_s']:.0f} s).", "",
-        "Success rates in %, Wilson 95% interval in brackets; p: Fisher's exact test against the joint generalist "
-        "(* p < 0.05).", "",
-        "## Routing (shape of Table 2): macro-F1 over the specialists", "",
-        "| router | original | perturbed | held-out | p50 latency (ms) |", "|---|---|---|---|---|",
+        f"git `{results['git_revision'][:12]}` · training seeds {', '.join(seeds)} (pools {', '.join(f'`{p}`' for p in cfg['pools'])}) · "
+        f"regime `{cfg['regime']}` · {prof['episodes']} start states per task, method and condition (evaluation seed "
+        f"{prof['seed']}) · step cap {prof['max_steps']} (success within {prof['success_within']} also given) · "
+        f"{results['episodes_simulated']} episodes simulated in {t['rollouts_s']:.0f} s wall over {cfg['workers']} worker "
+        f"process(es) ({t.get('rollouts_cpu_s', 0):.0f} s CPU); total {t['total_s']:.0f} s; 1-min load average "
+        f"{la:.1f} at the start, {lb:.1f} at the end, on {results['machine'].get('cpus')} cores.", "",
+        f"Trained tasks evaluated (the same in every seed): "
+        + "; ".join(f"{f}: {', '.join(ts)}" for f, ts in cfg["trained_tasks"].items()) + ".",
+        "Held-out tasks (one fold per seed, retrained): "
+        + "; ".join(f"{s}: {', '.join(ts)}" for s, ts in cfg["held_out"].items()) + ".", "",
+        "Every figure is the mean ± sd over training seeds of the per-seed success rate (%); brackets: 95% "
+        "percentile bootstrap over training seeds and tasks. Tests are paired (every method runs the same "
+        "(seed, task, start state) episodes): exact McNemar on discordant pairs pooled over seeds, CMH "
+        "stratified by (seed, task), Holm's correction across the four families (* p < 0.05).", "",
+        "## Methods and their training budget", "",
+        "| method | adapter steps | LoRA parameters | adapter samples per task | backbone samples per task | note |",
+        "|---|---|---|---|---|---|",
     ]
-    for label, r in results["routing"].items():
-        cells = [f"{r[c]['macro_f1']:.2f}" if c in r else "–" for c in ("original", "perturbed", "held_out")]
-        lines.append(f"| {label} | {' | '.join(cells)} | {r.get('latency_ms_p50', float('nan')):.1f} |")
-    lines += ["", "## Closed-loop success per family, trained tasks (shape of Table 4)", "",
-              "| family | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
-    for f in fams:
-        lines.append(f"| {f} | " + " | ".join(_pct(fam.get(("original", m, f))) + _p(fam.get(("original", m, f))) for m in methods) + " |")
-    lines.append("| **all** | " + " | ".join(_pct(overall.get(("original", m))) + _p(overall.get(("original", m))) for m in methods) + " |")
-    lines += ["", "## Held-out tasks (shape of Table 5): success, and open-loop MSE", "",
-              "| task | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
-    rows = {(r["condition"], r["method"], r["task"]): r for r in results["rows"]}
-    held = sorted({r["task"] for r in results["rows"] if r["condition"] == "held_out"})
-    for t in held:
-        lines.append(f"| {t} | " + " | ".join(_pct(rows.get(("held_out", m, t))) for m in methods) + " |")
-    lines.append("| **all held-out** | " + " | ".join(_pct(overall.get(("held_out", m))) + _p(overall.get(("held_out", m))) for m in methods) + " |")
-    off = results.get("offline") or {}
-    if off:
-        om = list(off["episode_mse"])
-        orow = {(r["task"], r["method"]): r for r in off["rows"]}
-        lines += ["", f"Open-loop action MSE on held-out tasks (GR1 protocol, H={off['horizon']}; lower is better; p: Welch vs joint):", "",
-                  "| task | " + " | ".join(om) + " |", "|---|" + "---|" * len(om)]
-        for t in held:
-            if any((t, m) in orow for m in om):
-                lines.append(f"| {t} | " + " | ".join(
-                    f"{orow[(t, m)]['mse']:.4f}" + (f" (p={orow[(t, m)]['p_vs_baseline']:.3f})" if orow[(t, m)]['p_vs_baseline'] is not None else "")
-                    if (t, m) in orow else "–" for m in om) + " |")
-    lines += ["", "## Original vs perturbed instructions (shape of Table 7)", "",
-              "| method | original | perturbed | drop (points) |", "|---|---|---|---|"]
     for m in methods:
-        o, p = overall.get(("original", m)), overall.get(("perturbed", m))
-        drop = f"{100 * (o['success_rate'] - p['success_rate']):+.1f}" if o and p else "–"
-        lines.append(f"| {m} | {_pct(o)} | {_pct(p)}{_p(p)} | {drop} |")
-    if off:
-        fam_mse: dict[tuple[str, str], list[float]] = {}
-        for r in off["rows"]:
-            if not r["held_out"]:
-                fam_mse.setdefault((r["family"], r["method"]), []).append(r["mse"])
-        om = list(off["episode_mse"])
-        lines += ["", f"## Open-loop action MSE per family, trained tasks (GR1 protocol, H={off['horizon']}; "
-                  "mean over tasks; overall p: Welch vs joint over episodes)", "",
-                  "| family | " + " | ".join(om) + " |", "|---|" + "---|" * len(om)]
-        for f in fams:
-            lines.append(f"| {f} | " + " | ".join(f"{sum(v) / len(v):.4f}" if (v := fam_mse.get((f, m))) else "–" for m in om) + " |")
-        if off["overall"]:  # trained tasks only: held-out tasks are summarised apart
-            lines.append("| **all trained (episodes)** | " + " | ".join(
-                f"{off['overall'][m]['mse']:.4f}" + (f" (p={off['overall'][m]['p_vs_baseline']:.3g})" if off['overall'][m]['p_vs_baseline'] is not None else "")
-                for m in om) + " |")
-    lines += ["", "## Targets (issue 3)", ""]
-    def num(x: float | None) -> str:
-        return "–" if x is None else f"{x:.1f}"
+        b = results["budget"].get(m, {})
+        lines.append(f"| {m} | {b.get('adapter_steps', 0):.0f} | {b.get('lora_params', 0):,.0f} | "
+                     f"{b.get('adapter_samples_per_task', 0):,.0f} | {b.get('backbone_samples_per_task', 0):,.0f} | {b.get('note', '')} |")
+    lines += ["", "Samples per task: expected training draws from a task's demonstrations (steps × batch × the task's "
+              "share of the adapter's frames), averaged over the evaluated trained tasks.", "",
+              "## Routing (shape of Table 2): macro-F1 over the specialists, mean ± sd over seeds", "",
+              "| router | closed loop | original | perturbed | held-out | held-out, rephrased | p50 latency (ms) |",
+              "|---|---|---|---|---|---|---|"]
+    import numpy as np
 
-    for m, t in results.get("targets", {}).items():
-        lines.append(f"- `{m}`: ≥ joint on every family: **{t['>=joint_every_family']}** {t['families_ge_joint']}; "
-                     f"significantly better (p<0.05) somewhere: **{t['significantly_better_somewhere']}** {t['significant_families']}; "
-                     f"gap to oracle: {num(t['gap_to_oracle_points'])} points (≤ 2: **{t['within_2_points_of_oracle']}**); "
-                     f"perturbed drop: {num(t['perturbed_drop_points'])} points (≤ 3: **{t['perturbed_within_3_points']}**).")
-    lines += ["", "Charts: `figure7_success.png` (success per family and condition), `offline_mse.png`.", ""]
+    for label, per in results["routing"].items():
+        cells = []
+        for c in COND_NAMES:
+            v = [r[c]["macro_f1"] for r in per.values() if c in r]
+            cells.append(f"{np.mean(v):.2f} ± {np.std(v, ddof=1) if len(v) > 1 else 0:.2f}" if v else "–")
+        lat = np.median([r.get("latency_ms_p50", np.nan) for r in per.values()])
+        lines.append(f"| {label} | {'yes' if f'moira/{label}' in methods else 'F1 only'} | {' | '.join(cells)} | {lat:.1f} |")
+    lines += ["", "`-loo`: each instruction routed with its own task's example instructions hidden. Without that, "
+              "`embedding/examples` and `embedding/all` route an original instruction by finding the same string among "
+              "the examples (a lookup, F1 1.00), which is why they are not closed-loop rows here.", ""]
+
+    def success_table(cond: str, title: str) -> None:
+        nonlocal lines
+        lines += [f"## {title}", "", "| family | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+        for f in fams:
+            lines.append(f"| {f} | " + " | ".join(_pct(succ.get((cond, m, f))) for m in methods) + " |")
+        lines.append("| **all** | " + " | ".join(_pct(succ.get((cond, m, "all")), ci=True) for m in methods) + " |")
+        lines.append("")
+
+    success_table("original", "Closed-loop success per family, trained tasks, original instructions (shape of Table 4)")
+    comparators = list(dict.fromkeys(r["comparator"] for r in results["comparisons"]))
+    for ref in comparators:
+        lines += [f"### Paired tests against `{ref}` (trained tasks, original instructions)", "",
+                  "| method | family | difference (points) | only A / only B | McNemar p | Holm p | CMH p | CMH Holm p |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for m in methods:
+            for f in ["all", *fams]:
+                r = comp.get((ref, "original", m, f))
+                if not r:
+                    continue
+                lo, hi = r["ci95"]
+                lines.append(f"| {m} | {f} | {100 * r['diff']:+.1f} ± {100 * r['diff_sd']:.1f} [{100 * lo:+.0f}, {100 * hi:+.0f}] | "
+                             f"{r['a_only']} / {r['b_only']} | {_p(r['p_mcnemar'])} | {_p(r.get('p_holm'))} | "
+                             f"{_p(r['p_cmh'])} | {_p(r.get('p_cmh_holm'))} |")
+        lines.append("")
+    success_table("perturbed", "Closed-loop success per family, trained tasks, rephrased instructions")
+    lines += ["## Held-out tasks (shape of Table 5)", "",
+              "| condition | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for c in ("held_out", "held_out_perturbed"):
+        lines.append(f"| {COND_NAMES[c]} | " + " | ".join(_pct(succ.get((c, m, "all")), ci=True) for m in methods) + " |")
+    if comparators:
+        ref = comparators[0]
+        lines += ["", f"Paired against `{ref}` on held-out tasks (all held-out tasks of all seeds):", "",
+                  "| method | condition | difference (points) | only A / only B | McNemar p | CMH p |", "|---|---|---|---|---|---|"]
+        for m in methods:
+            for c in ("held_out", "held_out_perturbed"):
+                r = comp.get((ref, c, m, "all"))
+                if r:
+                    lo, hi = r["ci95"]
+                    lines.append(f"| {m} | {COND_NAMES[c]} | {100 * r['diff']:+.1f} ± {100 * r['diff_sd']:.1f} [{100 * lo:+.0f}, {100 * hi:+.0f}] | "
+                                 f"{r['a_only']} / {r['b_only']} | {_p(r['p_mcnemar'])} | {_p(r['p_cmh'])} |")
+    lines += ["", "## Original vs rephrased instructions (shape of Table 7): the paired drop", "",
+              "| method | tasks | original | rephrased | drop (points) | only original / only rephrased | McNemar p |",
+              "|---|---|---|---|---|---|---|"]
+    for r in results["drops"]:
+        pc = "held_out_perturbed" if r["condition"] == "held_out" else "perturbed"
+        lo, hi = r["ci95"]
+        lines.append(f"| {r['method']} | {'held-out' if r['condition'] == 'held_out' else 'trained'} | "
+                     f"{_pct(succ.get((r['condition'], r['method'], 'all')))} | {_pct(succ.get((pc, r['method'], 'all')))} | "
+                     f"{100 * r['diff']:+.1f} [{100 * lo:+.0f}, {100 * hi:+.0f}] | {r['a_only']} / {r['b_only']} | {_p(r['p_mcnemar'])} |")
+    lines += ["", f"## Success within {prof['success_within']} steps vs within {prof['max_steps']} (all tasks of each condition)", "",
+              "| method | " + " | ".join(f"{COND_NAMES[c]} ≤{prof['success_within']} / ≤{prof['max_steps']}" for c in COND_NAMES) + " |",
+              "|---|" + "---|" * len(COND_NAMES)]
+    for m in methods:
+        cells = []
+        for c in COND_NAMES:
+            r = succ.get((c, m, "all"))
+            cells.append(f"{100 * r['within']['mean']:.1f} / {100 * r['mean']:.1f}" if r else "–")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    mse = results.get("mse") or {}
+    if mse:
+        off = results.get("offline") or {}
+        summ = {(r["split"], r["method"]): r for r in mse["summary"]}
+        mm = list(dict.fromkeys(r["method"] for r in mse["summary"]))
+        lines += ["", f"## Open-loop action MSE (GR1 protocol, H={off.get('horizon')}; lower is better; mean ± sd over seeds)", "",
+                  "| split | " + " | ".join(mm) + " |", "|---|" + "---|" * len(mm)]
+        for split in ("trained", "held_out"):
+            if any(k[0] == split for k in summ):
+                cells = []
+                for m in mm:
+                    r = summ.get((split, m))
+                    cells.append(f"{r['mean']:.4f} ± {r['sd']:.4f}" if r else "–")
+                n = next((summ[(split, m)] for m in mm if (split, m) in summ), {})
+                lines.append(f"| {split.replace('_', '-')} ({n.get('tasks', 0)} tasks, {n.get('episodes', 0)} episodes) | " + " | ".join(cells) + " |")
+        if mse["paired"]:
+            ref = mse["paired"][0]["comparator"]
+            lines += ["", f"Paired against `{ref}` (per-episode MSE difference, Wilcoxon signed-rank; bootstrap over seeds and tasks):", "",
+                      "| split | method | difference | Wilcoxon p |", "|---|---|---|---|"]
+            for r in mse["paired"]:
+                if r["comparator"] == ref:
+                    lo, hi = r["ci95"]
+                    lines.append(f"| {r['split'].replace('_', '-')} | {r['method']} | {r['diff']:+.4f} [{lo:+.4f}, {hi:+.4f}] | {_p(r['p_wilcoxon'])} |")
+    un = results.get("uninformative_tasks") or {}
+    lines += ["", "## Tasks every method solves, or none does (listed apart)", ""]
+    for c, rows in un.items():
+        zero = [r["task"] for r in rows if r["rate"] == 0.0]
+        full = [r["task"] for r in rows if r["rate"] == 1.0]
+        lines.append(f"- {COND_NAMES[c]}: 0% for every method and seed: {', '.join(zero) or 'none'}; "
+                     f"100% for every method and seed: {', '.join(full) or 'none'}.")
+    lines += ["", "## Findings", ""]
+    for m, f in (results.get("findings") or {}).items():
+        lines.append(f"- {f['text']}")
+    lines += ["", "Charts: `figure7_success.png` (success per family and condition, mean ± sd over seeds), `offline_mse.png`.", ""]
     return "\n".join(lines)
 
 
@@ -114,53 +186,53 @@ def plot_success(results: dict, path: Path) -> None:
     import numpy as np
 
     methods = _methods(results)
-    fam = {(r["condition"], r["method"], r["family"]): r for r in results["families"]}
-    conds = [c for c in ("original", "perturbed", "held_out") if any(k[0] == c for k in fam)]
-    fig, axes = plt.subplots(1, len(conds), figsize=(5.2 * len(conds), 3.8), squeeze=False)
+    succ = {(r["condition"], r["method"], r["family"]): r for r in results["success"]}
+    conds = [c for c in COND_NAMES if any(k[0] == c for k in succ)]
+    fig, axes = plt.subplots(1, len(conds), figsize=(4.6 * len(conds), 3.8), squeeze=False)
     for ax, c in zip(axes[0], conds, strict=True):
-        fams = [f for f in FAMILY_ORDER if any(k[0] == c and k[2] == f for k in fam)]
-        x = np.arange(len(fams))
+        cats = [f for f in (*FAMILY_ORDER, "all") if any(k[0] == c and k[2] == f for k in succ)]
+        if c.startswith("held_out"):
+            cats = ["all"]
+        x = np.arange(len(cats))
         w = 0.8 / len(methods)
         for j, m in enumerate(methods):
-            rs = [fam.get((c, m, f)) for f in fams]
-            y = [100 * r["success_rate"] if r else 0 for r in rs]
-            err = np.clip(np.array([[100 * (r["success_rate"] - r["ci95"][0]), 100 * (r["ci95"][1] - r["success_rate"])] if r else [0, 0] for r in rs]).T, 0, None)
-            ax.bar(x + (j - (len(methods) - 1) / 2) * w, y, w, yerr=err, capsize=2, label=m)
-        ax.set_xticks(x, fams)
+            rs = [succ.get((c, m, f)) for f in cats]
+            ax.bar(x + (j - (len(methods) - 1) / 2) * w, [100 * r["mean"] if r else 0 for r in rs], w,
+                   yerr=[100 * r["sd"] if r else 0 for r in rs], capsize=2, label=m)
+        ax.set_xticks(x, cats)
         ax.set_ylim(0, 105)
-        ax.set_title(c.replace("_", "-"))
+        ax.set_title(COND_NAMES[c])
         ax.set_ylabel("success (%)")
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=len(methods), fontsize=8, frameon=False)
-    fig.suptitle(f"MoIRA on Meta-World ({results['config']['profile']['name']}): success rate, Wilson 95% CI")
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(methods), 5), fontsize=8, frameon=False)
+    fig.suptitle(f"MoIRA on Meta-World ({results['config']['profile']['name']}): success, mean ± sd over training seeds")
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def plot_offline(results: dict, path: Path) -> None:
-    """Bars of open-loop MSE per family and method."""
+    """Bars of open-loop MSE per split and method (mean ± sd over seeds)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    off = results.get("offline")
-    if not off:
+    mse = results.get("mse") or {}
+    if not mse:
         return
-    om = list(off["episode_mse"])
-    groups: dict[tuple[str, str], list[float]] = {}
-    for r in off["rows"]:
-        g = "held-out" if r["held_out"] else r["family"]
-        groups.setdefault((g, r["method"]), []).append(r["mse"])
-    cats = [f for f in (*FAMILY_ORDER, "held-out") if any(k[0] == f for k in groups)]
+    summ = {(r["split"], r["method"]): r for r in mse["summary"]}
+    mm = list(dict.fromkeys(r["method"] for r in mse["summary"]))
+    cats = [s for s in ("trained", "held_out") if any(k[0] == s for k in summ)]
     fig, ax = plt.subplots(figsize=(7, 3.6))
     x = np.arange(len(cats))
-    w = 0.8 / len(om)
-    for j, m in enumerate(om):
-        ax.bar(x + (j - (len(om) - 1) / 2) * w, [np.mean(groups.get((c, m), [0])) for c in cats], w, label=m)
-    ax.set_xticks(x, cats)
+    w = 0.8 / len(mm)
+    for j, m in enumerate(mm):
+        rs = [summ.get((c, m)) for c in cats]
+        ax.bar(x + (j - (len(mm) - 1) / 2) * w, [r["mean"] if r else 0 for r in rs], w,
+               yerr=[r["sd"] if r else 0 for r in rs], capsize=2, label=m)
+    ax.set_xticks(x, [c.replace("_", "-") for c in cats])
     ax.set_ylabel("open-loop action MSE")
     ax.legend(fontsize=7)
     ax.set_title("Open-loop MSE (GR1 protocol), lower is better")
@@ -172,7 +244,7 @@ def plot_offline(results: dict, path: Path) -> None:
 def write_report(results: dict, out: Path) -> None:
     """Write results.json, report.md and the PNG charts into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    (out / "results.json").write_text(json.dumps(results, default=float, separators=(",", ":")))
     (out / "report.md").write_text(render_markdown(results))
     plot_success(results, out / "figure7_success.png")
     plot_offline(results, out / "offline_mse.png")
