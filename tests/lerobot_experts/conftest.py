@@ -6,8 +6,13 @@ Everything is built here on the CPU (nothing is downloaded), once per session.
 from __future__ import annotations
 
 import pytest
+import torch
 
 from moira.testing.lerobot import METAWORLD_INPUTS
+
+# These policies are tiny: one thread runs them fastest, and several threads on a shared 2-core
+# machine spin against each other (a diffusion step took 100x longer with 2 threads under load).
+torch.set_num_threads(1)
 
 TASKS = ("push-v3", "reach-v3")
 
@@ -32,3 +37,16 @@ def lerobot_experts(tmp_path_factory):
 @pytest.fixture(scope="session")
 def inputs():
     return dict(METAWORLD_INPUTS)
+
+
+@pytest.fixture(scope="session")
+def diffusion_experts(lerobot_experts, tmp_path_factory):
+    """(base diffusion policy folder, {task: adapter folder}) on the same dataset."""
+    from moira.testing.lerobot import tiny_diffusion_policy, train_lora_adapter
+
+    ds, _, _, by_task = lerobot_experts
+    root = tmp_path_factory.mktemp("diffusion")
+    base = tiny_diffusion_policy(ds, root / "base")
+    adapters = {t: train_lora_adapter(base, ds, root / f"dp-{t}", tasks=[by_task[t]], steps=3, seed=k)
+                for k, t in enumerate(TASKS)}
+    return base, adapters

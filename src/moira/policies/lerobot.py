@@ -42,7 +42,7 @@ from torch import nn
 from moira.errors import ConfigError, InputError, MissingDependencyError
 from moira.types import OBS_PROMPT
 
-__all__ = ["ChunkModule", "LeRobotCodec", "LeRobotPolicy", "import_lerobot", "lerobot_backend", "load_lerobot"]
+__all__ = ["NOISE", "ChunkModule", "LeRobotCodec", "LeRobotPolicy", "import_lerobot", "lerobot_backend", "load_lerobot"]
 
 #: What to install when LeRobot is missing.
 INSTALL_HINT = (
@@ -54,6 +54,13 @@ _TASK = "task"
 # each row's adapter on dim 0, which is not the batch there, so their mixed batches run one
 # forward pass per expert group (a switch is still a pointer change).
 _SEQUENCE_FIRST = frozenset({"act"})
+# Policies whose predict_action_chunk returns n_action_steps actions rather than chunk_size.
+_N_ACTION_STEPS_CHUNK = frozenset({"diffusion", "tdmpc", "vqbet"})
+# Policies whose predict_action_chunk reads the observation queue select_action fills (``_queues``).
+_QUEUED_OBSERVATIONS = frozenset({"diffusion", "tdmpc", "vqbet"})
+#: Batch key of an optional initial noise tensor (B, horizon, A) for policies that sample one
+#: (diffusion): set ``LeRobotCodec.noise`` to make inference a function of the observations.
+NOISE = "noise"
 
 
 def _torchvision_without_ops() -> None:
@@ -146,7 +153,19 @@ class ChunkModule(nn.Module):
         self._buffers = policy._buffers
 
     def forward(self, **batch: Any) -> torch.Tensor:
-        return self.policy.predict_action_chunk(batch)
+        noise = batch.pop(NOISE, None)
+        policy = self.policy
+        if policy.config.type in _QUEUED_OBSERVATIONS:
+            # One observation step (checked at load): the queue holds just this batch, as select_action
+            # would leave it, so the chunk depends on this call's observations only.
+            from lerobot.policies.utils import populate_queues
+
+            queued = dict(batch)
+            images = list(getattr(policy.config, "image_features", None) or [])
+            if images:
+                queued["observation.images"] = torch.stack([batch[k] for k in images], dim=-4)
+            policy._queues = populate_queues(policy._queues, queued)
+        return policy.predict_action_chunk(batch, **({"noise": noise} if noise is not None else {}))
 
     def train(self, mode: bool = True) -> ChunkModule:
         super().train(mode)
@@ -167,6 +186,8 @@ class LeRobotCodec:
     def __init__(self, policy: nn.Module, pre: Any, post: Any, inputs: Mapping[str, str] | None = None):
         cfg = policy.config
         self.pre, self.post = pre, post
+        # observations → (B, horizon, A) initial noise of a sampling policy (None: the policy draws it).
+        self.noise: Any = None
         self.features = {k: tuple(int(d) for d in f.shape) for k, f in cfg.input_features.items()}
         self.visual = {k for k, f in cfg.input_features.items() if getattr(f.type, "name", str(f.type)) == "VISUAL"}
         unknown = sorted(set(inputs or {}) - set(self.features))
@@ -179,7 +200,12 @@ class LeRobotCodec:
         if action is None:
             raise ConfigError(f"this {cfg.type} policy has no 'action' output feature")
         self.action_dim = int(action.shape[0])
-        self.horizon = int(getattr(cfg, "chunk_size", None) or getattr(cfg, "horizon", None) or cfg.n_action_steps)
+        # What predict_action_chunk returns: diffusion-style policies cut their horizon to n_action_steps,
+        # the others return their whole chunk.
+        if cfg.type in _N_ACTION_STEPS_CHUNK or getattr(cfg, "chunk_size", None) is None:
+            self.horizon = int(cfg.n_action_steps)
+        else:
+            self.horizon = int(cfg.chunk_size)
 
     def _value(self, obs: Mapping[str, Any], key: str) -> Any:
         for src in self.sources[key]:
@@ -224,7 +250,10 @@ class LeRobotCodec:
         batch[_TASK] = [str(o.get(OBS_PROMPT, "")) for o in observations]
         out = self.pre(batch)
         # A regime splits a mixed batch by rows: only batched tensors survive (tokenised tasks do).
-        return {k: v for k, v in out.items() if isinstance(v, torch.Tensor) and v.dim() > 0 and v.shape[0] == len(observations)}
+        kept = {k: v for k, v in out.items() if isinstance(v, torch.Tensor) and v.dim() > 0 and v.shape[0] == len(observations)}
+        if self.noise is not None:
+            kept[NOISE] = self.noise(observations)
+        return kept
 
     def decode(self, chunks: torch.Tensor) -> np.ndarray:
         """(B, H, A) normalised chunks → unnormalised float32 numpy."""
@@ -260,6 +289,11 @@ def lerobot_backend(
     from moira.serving import make_regime
 
     policy, pre, post = load_lerobot(path, device)
+    steps = int(getattr(policy.config, "n_obs_steps", 1) or 1)
+    if steps > 1:
+        raise ConfigError(f"{path}: this {policy.config.type} policy conditions on {steps} past observations, a "
+                          f"history the policy object keeps for one robot; the engine serves many episodes with "
+                          f"one policy, so it serves only policies with n_obs_steps=1 (use LeRobotPolicy for one robot)")
     codec = LeRobotCodec(policy, pre, post, inputs)
     module = ChunkModule(policy)
     reg = make_regime(regime, module, dict(adapters), device=device, checksums=checksums, **regime_opts)
@@ -292,10 +326,12 @@ def _grouped_backend_class() -> type:
             if len(g) == 1:
                 return super().infer_batch(observations, expert_ids)
             inputs = self.encode(observations)
-            out = np.empty((len(observations), self.horizon, self.action_dim), dtype=np.float32)
+            out: np.ndarray | None = None
             for e, rows in g.items():
-                idx = torch.tensor(rows, dtype=torch.long)
-                out[rows] = self.decode(self.regime.infer(take(inputs, idx), e))
+                part = self.decode(self.regime.infer(take(inputs, torch.tensor(rows, dtype=torch.long)), e))
+                if out is None:
+                    out = np.empty((len(observations), *part.shape[1:]), dtype=np.float32)
+                out[rows] = part
             return out
 
     return GroupedBackend
