@@ -224,6 +224,10 @@ class MultiLoraRegime(RegimeBase):
         super().__init__(backbone, adapters, device=device, checksums=checksums)
         self.backbone = backbone.to(self.device).eval()
         self.selector = Selector()
+        # The last mixed batch's grouping, keyed by its slot of every row: a fleet's batch keeps its
+        # composition from step to step (it changes when an episode starts or ends), and building
+        # the grouping costs a tenth of a ~1 ms MLP step once caches are cold.
+        self._last_groups: tuple[tuple[int, ...], Groups] | None = None
         self.slots: dict[str, int] = {}
         self.layers: dict[str, MultiLoraLinear] = {}
         self._originals: dict[str, nn.Linear] = {}
@@ -286,7 +290,13 @@ class MultiLoraRegime(RegimeBase):
             return self.infer(inputs, expert_ids[0])
         slots = self.slots
         with self._lock, torch.inference_mode():
-            g = Groups([slots[e] for e in expert_ids], self.device)
+            rows = tuple(slots[e] for e in expert_ids)
+            last = self._last_groups
+            if last is not None and last[0] == rows:
+                g = last[1]
+            else:
+                g = Groups(rows, self.device)
+                self._last_groups = (rows, g)
             inputs = to_device(inputs, self.device)
             if not g.in_order:
                 inputs = take(inputs, g.order)
