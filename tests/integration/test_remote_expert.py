@@ -92,8 +92,10 @@ def test_remote_expert_beside_local_then_the_remote_goes_away(remote):
     assert time.monotonic() - t0 < 15  # bounded by timeout_s, no hang
     for _ in range(3):  # the local expert's episode goes on
         assert engine.step({"local": _obs()})["local"].expert == local
-    with pytest.raises(RemoteExpertError, match="unreachable"):  # reconnecting fails fast, clearly
+    t0 = time.monotonic()
+    with pytest.raises(RemoteExpertError, match="not retried for another"):  # then it fails at once
         engine.infer({"remote": _obs()})
+    assert time.monotonic() - t0 < 1
 
 
 def test_front_server_isolates_a_dead_remote_to_its_own_episodes(tmp_path):

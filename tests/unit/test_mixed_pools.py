@@ -146,10 +146,15 @@ def test_remote_that_is_slow_times_out_then_recovers():
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
         port = server.socket.getsockname()[1]
-        p = RemotePolicy(f"ws://127.0.0.1:{port}", token="s3cret", timeout_s=0.5, expert_id="slow")
+        p = RemotePolicy(f"ws://127.0.0.1:{port}", token="s3cret", timeout_s=0.5, expert_id="slow", retry_after_s=1.0)
         with pytest.raises(RemoteExpertError, match="remote expert 'slow' .*no reply within 0.5 s"):
             p.infer(fake_observation(prompt="first"))
-        out = p.infer(fake_observation(prompt="second"))  # a new connection, a prompt reply
+        t0 = time.monotonic()
+        with pytest.raises(RemoteExpertError, match="no reply within 0.5 s; not retried for another"):
+            p.infer(fake_observation(prompt="at once"))  # fails fast: no second wait on a slow server
+        assert time.monotonic() - t0 < 0.3 and calls == ["first"]
+        time.sleep(1.1)
+        out = p.infer(fake_observation(prompt="second"))  # then a new connection, a prompt reply
         np.testing.assert_array_equal(out["actions"], np.ones((4, 2), np.float32))
         assert p.metadata == {"action_horizon": 4}
     finally:

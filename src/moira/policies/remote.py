@@ -5,7 +5,9 @@ frames): connect with ``Authorization: Api-Key <token>`` when a token is set, re
 frame, then per request send msgpack(observation) and read msgpack({"actions": (H, A), ...}); a
 text frame is the server's error. Every wait is bounded by ``timeout_s``: a server that is down,
 slow or gone fails the requests of *its* expert with :class:`RemoteExpertError` naming the expert
-and the URL, and the next request tries to connect again (a restarted server is picked up).
+and the URL. For ``retry_after_s`` after a failure its requests fail at once (a slow server would
+otherwise hold every batch it is part of for ``timeout_s`` again); then one request tries to connect
+again (a restarted server is picked up).
 
 Usage::
 
@@ -51,9 +53,11 @@ class RemotePolicy:
         token: API key (``$NAME``: from the environment).
         timeout_s: bound on connecting, on the metadata frame and on each reply.
         expert_id: the pool's id for this expert, for messages.
+        retry_after_s: after a failure, requests fail at once for this long (default: ``timeout_s``, at most 5 s).
     """
 
-    def __init__(self, url: str, token: str | None = None, timeout_s: float = 10.0, expert_id: str = "remote"):
+    def __init__(self, url: str, token: str | None = None, timeout_s: float = 10.0, expert_id: str = "remote",
+                 retry_after_s: float | None = None):
         require_package("websockets", "moira[server]", "remote experts")
         require_package("msgpack", "moira[server]", "remote experts")
         self.url, self.timeout_s, self.expert_id = url, float(timeout_s), expert_id
@@ -61,10 +65,19 @@ class RemotePolicy:
         self._ws: Any = None
         self._lock = threading.Lock()
         self.metadata: dict[str, Any] = {}
+        self.retry_after_s = float(min(self.timeout_s, 5.0) if retry_after_s is None else retry_after_s)
+        # After a failure: (monotonic time before which requests fail at once, the failure's reason).
+        self._down: tuple[float, str] | None = None
 
     def _fail(self, reason: str) -> RemoteExpertError:
         self._drop()
+        self._down = (time.monotonic() + self.retry_after_s, reason)
         return RemoteExpertError(self.expert_id, self.url, reason)
+
+    def _check_down(self) -> None:
+        if self._down is not None and time.monotonic() < self._down[0]:
+            left = self._down[0] - time.monotonic()
+            raise RemoteExpertError(self.expert_id, self.url, f"{self._down[1]}; not retried for another {left:.1f} s")
 
     def _drop(self) -> None:
         if self._ws is not None:
@@ -112,7 +125,9 @@ class RemotePolicy:
         """Connect now (else at the first request); returns the server's metadata."""
         with self._lock:
             if self._ws is None:
+                self._check_down()
                 self._connect()
+                self._down = None
             return self.metadata
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
@@ -123,7 +138,9 @@ class RemotePolicy:
         with self._lock:
             t0 = time.perf_counter()
             if self._ws is None:
+                self._check_down()
                 self._connect()
+                self._down = None
             try:
                 self._ws.send(wire.packb(obs))
             except (ConnectionClosed, OSError) as err:
