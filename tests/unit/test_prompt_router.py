@@ -244,3 +244,20 @@ def test_ablation_cli_refuses_an_unknown_config_and_renders_a_table():
     rows = [{"config": "channel", "descriptions": "simple", "variant": v, "macro_f1": f}
             for v, f in (("original", 1.0), ("perturbed", 0.95))]
     assert markdown(rows).splitlines()[-1] == "| channel | simple | 1.00 | 0.95 |"
+
+
+def test_channel_examples_put_the_experts_examples_in_its_prefix_and_leave_one_out_hides_them(pool):
+    lm = KeywordLM()
+    r = PromptRouter(pool, mode="channel", backend=lm, channel_examples=2)
+    assert r.name == "prompt/channel/simple+x2"
+    drawer = pool.ids.index("drawer")
+    ex = [x for x in pool.experts[drawer].examples][:2]
+    full = r.channel_prefixes(None)[drawer]
+    assert all(x.instruction in full for x in ex) and full.endswith("Another example instruction:")
+    hidden = r.channel_prefixes(ex[0].task)[drawer]
+    assert ex[0].instruction not in hidden
+    seen = []
+    real = lm.continuation_logprobs
+    lm.continuation_logprobs = lambda prefixes, text: seen.append(list(prefixes)) or real(prefixes, text)
+    r.score_batch(["open the drawer"], [ex[0].task])
+    assert seen[-1][drawer] == hidden

@@ -72,8 +72,54 @@ def _time_router(router, queries: list[str], n: int) -> np.ndarray:
     return np.asarray(out)
 
 
+# One fresh process loads the bundled LM and builds a channel-mode prompt router on a built-in pool,
+# printing the seconds of each step as JSON: what a `moira route --router prompt` start pays.
+_LOAD_SCRIPT = """
+import json, time
+t0 = time.perf_counter()
+import torch, transformers  # noqa: F401
+t1 = time.perf_counter()
+from moira.routers.lm import default_lm
+lm = default_lm()
+t2 = time.perf_counter()
+from moira.experts import load_pool
+from moira.routers import make_router
+router = make_router("prompt", load_pool("libero-spatial-goal"), backend=lm)
+router.route("put the black bowl on the plate")
+t3 = time.perf_counter()
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "router_ready_s": t3 - t1, "total_s": t3 - t0}))
+"""
+
+
+def lm_start_times(cache_dir: str | None = None) -> dict[str, Any]:
+    """Cold and warm start of the bundled SmolLM2 prompt router, each in a fresh process.
+
+    Cold: an empty converted-weights cache (the GGUF file is dequantised and the cache written).
+    Warm: the same cache again (safetensors read). ``load_s`` is the model + tokenizer load,
+    ``router_ready_s`` adds building the router and its first decision; imports are apart.
+    """
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    folder = cache_dir or tempfile.mkdtemp(prefix="moira-lm-cache-")
+    env = {**os.environ, "MOIRA_CACHE_DIR": folder}
+    out = {}
+    for which in ("cold", "warm"):
+        res = subprocess.run([sys.executable, "-c", _LOAD_SCRIPT], env=env, capture_output=True, text=True, check=True)
+        out[which] = json.loads(res.stdout.strip().splitlines()[-1])
+    if cache_dir is None:
+        import shutil
+
+        shutil.rmtree(folder, ignore_errors=True)
+    return out
+
+
 def bench_routing(
-    routers: list[str], embedding_sizes: list[int], lm_sizes: list[int], queries: int = 20
+    routers: list[str], embedding_sizes: list[int], lm_sizes: list[int], queries: int = 20,
+    lm_start: bool = True,
 ) -> dict[str, Any]:
     """Measure per-query latency of each router at each pool size; return rows and a summary."""
     from moira.routers import make_router
@@ -101,6 +147,8 @@ def bench_routing(
             summary[f"{name}_p50_ms_K{lo['K']}"] = lo["p50_ms"]
             summary[f"{name}_p50_ms_K{hi['K']}"] = hi["p50_ms"]
             summary[f"{name}_p50_ratio_K{hi['K']}_over_K{lo['K']}"] = hi["p50_ms"] / lo["p50_ms"]
+    if lm_start and any(r in ("prompt", "cascade") for r in routers):
+        summary["lm_start"] = lm_start_times()
     return {
         "git_revision": git_revision(),
         "threads": torch.get_num_threads(),

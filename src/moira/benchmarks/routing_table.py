@@ -43,44 +43,76 @@ class TableRow:
         return "/".join(parts) + (f" ({', '.join(extra)})" if extra else "") + (" LOO" if self.leave_one_out else "")
 
 
-POOLS = ("libero-spatial-goal", "libero-suites", "gr1-embodiments")
+POOLS = ("libero-spatial-goal", "libero-suites", "gr1-embodiments", "metaworld")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One column kind: which instructions, which half, and whether each task's examples are hidden."""
+
+    key: str
+    perturbed: bool
+    split: str
+    leave_one_out: bool
+
+
+#: The columns of the Markdown table, per pool. Rephrasings: the test half only (descriptions,
+#: thresholds and options were tuned on the dev half, which the JSON records as well).
+VARIANTS = (
+    Variant("orig", False, "all", False),
+    Variant("orig LOO", False, "all", True),
+    Variant("pert test", True, "test", False),
+    Variant("pert test LOO", True, "test", True),
+)
+DEV_VARIANTS = (Variant("pert dev", True, "dev", False), Variant("pert dev LOO", True, "dev", True))
 
 EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "simple"}),
     TableRow("embedding", {"descriptions": "abstract"}),
     TableRow("embedding", {"descriptions": "examples"}),
     TableRow("embedding", {"descriptions": "all"}),
-    TableRow("embedding", {"descriptions": "examples"}, leave_one_out=True),
+    TableRow("embedding", {"descriptions": "all", "description_weight": 0.3, "template_weight": 0.5}),
 ]
 
 
-def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | None = None) -> dict[str, Any]:
-    """Evaluate every row on every pool × {original, perturbed}; write results.json and table.md."""
+def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | None = None,
+              variants: tuple[Variant, ...] = VARIANTS + DEV_VARIANTS, default_rows: bool = True) -> dict[str, Any]:
+    """Evaluate every row on every pool × variant; write results.json and table.md.
+
+    ``default_rows`` adds one row per pool: its recommended router (``make_router(None, pool)``),
+    labelled "default".
+    """
     from moira.routers import make_router
+    from moira.tasks.splits import split_items
 
     cells = []
-    plan = [(row, p, pert) for row in rows for p in pools for pert in (False, True) if row.pools is None or p in row.pools]
+    plan = [(row, p, v) for row in rows for p in pools for v in variants if row.pools is None or p in row.pools]
+    if default_rows:
+        plan = [(None, p, v) for p in pools for v in variants] + plan
     console = Console(stderr=True)
     cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     routers: dict[tuple, Any] = {}
     with Progress(*cols, console=console) as bar:
         job = bar.add_task("routing table", total=len(plan))
-        for row, pool_name, pert in plan:
-            bar.update(job, description=f"{row.label} · {pool_name} · {'perturbed' if pert else 'original'}")
+        for row, pool_name, v in plan:
+            label = "default" if row is None else row.label
+            bar.update(job, description=f"{label} · {pool_name} · {v.key}")
             pool = load_pool(pool_name)
-            key = (row.router, json.dumps(row.config, sort_keys=True), pool_name)
+            key = (label, json.dumps(None if row is None else row.config, sort_keys=True), pool_name)
             if key not in routers:
-                routers[key] = make_router(row.router, pool, **row.config)
+                routers[key] = make_router(None, pool) if row is None else make_router(row.router, pool, **row.config)
             name = default_task_set(pool)
-            items = load_task_set(name, pool, perturbed=pert)
+            items = split_items(load_task_set(name, pool, perturbed=v.perturbed), v.split)
             t0 = time.perf_counter()
-            res = evaluate_routing(routers[key], items, leave_one_out=row.leave_one_out, tasks_name=name, progress=False)
-            cells.append({"row": row.label, "router": res.router, "config": row.config,
-                          "leave_one_out": row.leave_one_out, "pool": pool_name, "perturbed": pert, "n": res.n,
-                          "macro_f1": res.macro_f1, "accuracy": res.accuracy,
+            res = evaluate_routing(routers[key], items, leave_one_out=v.leave_one_out, tasks_name=name, progress=False)
+            cells.append({"row": label, "router": res.router, "config": None if row is None else row.config,
+                          "variant": v.key, "leave_one_out": v.leave_one_out, "pool": pool_name,
+                          "perturbed": v.perturbed, "split": v.split, "n": res.n,
+                          "macro_f1": res.macro_f1, "accuracy": res.accuracy, "abstained": res.abstained,
                           "latency_p50_ms": res.latency_ms.p50, "seconds": time.perf_counter() - t0})
             bar.advance(job)
-    result = {"git_revision": git_revision(), "machine": platform.platform(), "pools": list(pools), "cells": cells}
+    result = {"git_revision": git_revision(), "machine": platform.platform(), "pools": list(pools),
+              "variants": [v.key for v in variants], "cells": cells}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(result, indent=2))
@@ -88,19 +120,20 @@ def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | 
     return result
 
 
-def markdown_table(result: dict[str, Any]) -> str:
-    """Rows = router configuration, columns = pool × {orig, pert}; cells = macro-F1."""
+def markdown_table(result: dict[str, Any], variants: tuple[str, ...] | None = None) -> str:
+    """Rows = router configuration, columns = pool × variant (``VARIANTS``); cells = macro-F1."""
     pools = result["pools"]
-    head = "| router / mode / descriptions | " + " | ".join(f"{p} orig | {p} pert" for p in pools) + " |"
-    sep = "|---|" + "---:|" * (2 * len(pools))
-    by = {(c["row"], c["pool"], c["perturbed"]): c for c in result["cells"]}
+    keys = [k for k in (variants or [v.key for v in VARIANTS]) if k in result.get("variants", [k])]
+    head = "| router / mode / descriptions | " + " | ".join(f"{p} {k}" for p in pools for k in keys) + " |"
+    sep = "|---|" + "---:|" * (len(keys) * len(pools))
+    by = {(c["row"], c["pool"], c.get("variant")): c for c in result["cells"]}
     labels = list(dict.fromkeys(c["row"] for c in result["cells"]))
     lines = [head, sep]
     for lab in labels:
         vals = []
         for p in pools:
-            for pert in (False, True):
-                c = by.get((lab, p, pert))
+            for k in keys:
+                c = by.get((lab, p, k))
                 vals.append(f"{c['macro_f1']:.2f}" if c else "–")
         lines.append(f"| {lab} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
@@ -113,5 +146,7 @@ LM_ROWS = [
     TableRow("prompt", {"mode": "score", "descriptions": "simple"}),
     TableRow("prompt", {"mode": "score", "descriptions": "abstract"}),
     TableRow("prompt", {"mode": "generate", "descriptions": "simple"}, pools=("libero-spatial-goal",)),
-    TableRow("cascade", {"mode": "channel", "descriptions": "simple", "shortlist": 2}, pools=("libero-suites",)),
+    # The cascade: the pool's recommended embedding router shortlists two, the LM decides only
+    # where the embedding stage's best two scores are within the gate.
+    TableRow("cascade", {"mode": "channel", "descriptions": "simple", "shortlist": 2}),
 ]

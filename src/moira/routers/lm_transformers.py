@@ -120,6 +120,16 @@ def _cache_is_valid(folder: Path) -> bool:
         return False
 
 
+def convert_gguf(gguf: Path) -> tuple[Any, Any]:
+    """(model, tokenizer) dequantised from a GGUF file by transformers (the slow path)."""
+    import torch
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    kw = {"gguf_file": gguf.name, "local_files_only": True}
+    tok = AutoTokenizer.from_pretrained(str(gguf.parent), **kw)
+    return AutoModelForCausalLM.from_pretrained(str(gguf.parent), dtype=torch.float32, **kw), tok
+
+
 def load_gguf_cached(gguf: Path) -> tuple[Any, Any]:
     """(model, tokenizer) of a GGUF file, through the converted-weights cache (built on first use,
     rebuilt when a file of it is missing or corrupt). ``MOIRA_LM_CACHE=0`` bypasses the cache."""
@@ -129,12 +139,10 @@ def load_gguf_cached(gguf: Path) -> tuple[Any, Any]:
     import tempfile
 
     import torch
-    from transformers import AutoModelForCausalLM, AutoTokenizer
+    from transformers import AutoModelForCausalLM
 
     def from_gguf() -> tuple[Any, Any]:
-        kw = {"gguf_file": gguf.name, "local_files_only": True}
-        tok = AutoTokenizer.from_pretrained(str(gguf.parent), **kw)
-        return AutoModelForCausalLM.from_pretrained(str(gguf.parent), dtype=torch.float32, **kw), tok
+        return convert_gguf(gguf)
 
     if os.environ.get("MOIRA_LM_CACHE", "1") == "0":
         return from_gguf()

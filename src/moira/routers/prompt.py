@@ -73,6 +73,8 @@ class PromptOptions(ThresholdOptions):
     template: str = "default"
     max_new_tokens: int = Field(default=48, ge=1)
     warm: bool = True
+    # Channel mode: this many of the expert's example instructions in its prefix (0: description only).
+    channel_examples: int = Field(default=0, ge=0)
 
 
 #: The channel mode's expert-free prefix (the denominator of its log-likelihood ratio scores).
@@ -137,8 +139,12 @@ class PromptRouter(ScoringRouter):
         warm: bool = True,
         score_threshold: float | None = None,
         calibrated: bool = True,
+        channel_examples: int = 0,
     ):
         super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
+        if channel_examples < 0:
+            raise InputError(f"channel_examples must be >= 0, got {channel_examples}")
+        self.channel_examples = channel_examples if mode == "channel" else 0
         if mode not in MODES:
             raise InputError(f"mode must be one of {list(MODES)}, got {mode!r}")
         if descriptions not in PROMPT_DESCRIPTIONS:
@@ -165,7 +171,7 @@ class PromptRouter(ScoringRouter):
         self.max_new_tokens = max_new_tokens
         self.lm = make_backend(backend, model=model, endpoint=endpoint, api_model=api_model,
                                api_key=api_key, timeout=timeout)
-        self.name = f"prompt/{mode}/{descriptions}"
+        self.name = f"prompt/{mode}/{descriptions}" + (f"+x{self.channel_examples}" if self.channel_examples else "")
         K = len(pool)
         self.labels = self._pick_labels(K)
         self._desc = [self._description(e) for e in pool]
@@ -174,7 +180,8 @@ class PromptRouter(ScoringRouter):
         shifts = sorted({int(round(r * K / self.permutations)) % K for r in range(self.permutations)})
         self._orders = [[(j + s) % K for j in range(K)] for s in shifts]
         self._cf_cache: dict[str, np.ndarray] = {}
-        self._channel_prefixes = [self.template.channel.format(description=as_clause(d)) for d in self._desc]
+        self._channel_prefixes = self.channel_prefixes(None)
+        self._prefix_cache: dict[str | None, list[str]] = {None: self._channel_prefixes}
         # The expert-free prefix: channel scores are log-likelihood ratios against it, so "how much
         # better does this expert explain the instruction than no expert" is comparable across
         # instructions (what calibrated abstention thresholds).
@@ -284,11 +291,28 @@ class PromptRouter(ScoringRouter):
             probs[:, order] += np.exp(lp) / len(self._orders)
         return probs
 
-    def _channel_logliks(self, text: str) -> list[np.ndarray]:
-        """Per-token log-likelihoods of ``text`` after each expert's prefix, then the null prefix."""
-        return self.lm.continuation_logprobs([*self._channel_prefixes, self._null_prefix], " " + text)
+    def channel_prefixes(self, exclude: str | None) -> list[str]:
+        """Each expert's channel prefix: its description, then (``channel_examples``) up to that many
+        of its example instructions, ``exclude``'s hidden, so the LM sees the expert's instruction shape."""
+        out = []
+        for k, d in enumerate(self._desc):
+            text = self.template.channel.format(description=as_clause(d))
+            if self.channel_examples:
+                ex = [x.instruction for x in self.pool.experts[k].examples if exclude is None or x.task != exclude]
+                ex = ex[: self.channel_examples]
+                if ex:
+                    head = text.removesuffix(" An example instruction:").removesuffix("An example instruction:")
+                    text = f"{head} Example instructions: {'; '.join(ex)}. Another example instruction:"
+            out.append(text)
+        return out
 
-    def _channel(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    def _channel_logliks(self, text: str, exclude: str | None = None) -> list[np.ndarray]:
+        """Per-token log-likelihoods of ``text`` after each expert's prefix, then the null prefix."""
+        if exclude not in self._prefix_cache:
+            self._prefix_cache[exclude] = self.channel_prefixes(exclude)
+        return self.lm.continuation_logprobs([*self._prefix_cache[exclude], self._null_prefix], " " + text)
+
+    def _channel(self, texts: list[str], excludes: Sequence[str | None] | None = None) -> tuple[np.ndarray, np.ndarray]:
         K = len(self.pool)
         scores = np.zeros((len(texts), K))
         probs = np.zeros((len(texts), K))
@@ -299,8 +323,9 @@ class PromptRouter(ScoringRouter):
                 rows = [[float(np.mean(x)) for x in self._channel_logliks(c)[:K]] for c in cf]
                 self._channel_cf = np.mean(rows, axis=0) if rows else np.zeros(K)
             bias = self._channel_cf
+        excludes = list(excludes) if excludes is not None and self.channel_examples else [None] * len(texts)
         for i, t in enumerate(texts):
-            *ll, null = self._channel_logliks(t)
+            *ll, null = self._channel_logliks(t, excludes[i])
             n = len(ll[0])
             mean = np.array([float(np.mean(x)) for x in ll]) - bias
             # Scores: mean per-token log-likelihood ratio against the expert-free prefix (the same
@@ -349,7 +374,7 @@ class PromptRouter(ScoringRouter):
         raw: list[str | None] = [None] * N
         flags: list[list[str]] = [[] for _ in range(N)]
         if self.mode == "channel":
-            scores, probs = self._channel(list(instructions))
+            scores, probs = self._channel(list(instructions), exclude_tasks)
             return scores, probs, raw, flags
         # The static prompt depends on the excluded task (leave-one-out): group rows by it.
         groups: dict[str | None, list[int]] = {}

@@ -1,0 +1,180 @@
+"""Calibrated abstention: the split-conformal rule, the records in a manifest, routers that read
+them, and what an abstained decision does (fallback, or the engine's refusal)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from moira.engine import Engine
+from moira.errors import AbstentionError, InputError
+from moira.experts import ExpertPool, load_pool
+from moira.routers import make_router
+from moira.routers.base import make_decision
+from moira.routers.calibration import (
+    CALIBRATION_COMMENT,
+    calibrate_router,
+    conformal_threshold,
+    in_scope_texts,
+    render_calibration,
+    write_calibration,
+)
+from moira.testing import TINY_POOL, EchoBackend, hashing_encoder, tiny_pool
+
+OUT_OF_SCOPE = ["what is the weather tomorrow", "tell me a joke", "book a flight to paris"]
+
+# A pool with many tasks per expert, generated from one template per expert with its own slot
+# words: in-scope texts of unseen tasks are exchangeable with the examples routed leave-one-out.
+TEMPLATES = {
+    "drawer": ("open the {} drawer of the cabinet", ["top", "middle", "bottom", "left", "right", "small", "large",
+                                                      "wooden", "metal", "front", "back", "upper", "lower", "side"]),
+    "bowl": ("put the {} bowl on the plate", ["black", "white", "red", "blue", "green", "big", "small", "round",
+                                               "deep", "plastic", "ceramic", "glass", "steel", "striped"]),
+    "stove": ("turn the {} knob of the stove", ["left", "right", "front", "back", "first", "second", "third",
+                                                 "fourth", "red", "black", "big", "small", "middle", "outer"]),
+}
+
+
+def _template_pool(words_per_expert: int = 10) -> dict:
+    experts = []
+    for eid, (tpl, words) in TEMPLATES.items():
+        used = words[:words_per_expert]
+        experts.append({
+            "id": eid, "name": eid, "descriptions": {"simple": tpl.format("any"), "abstract": eid},
+            "examples": [{"instruction": tpl.format(w), "task": f"{eid}-{w}"} for w in used],
+            "tasks": [f"{eid}-{w}" for w in used],
+        })
+    return {"name": "templates", "experts": experts}
+
+
+def _router(pool, **kw):
+    return make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False, **kw)
+
+
+# -- the conformal rule ---------------------------------------------------------------------------
+def test_conformal_threshold_is_the_floor_alpha_n_plus_1_th_smallest_score():
+    s = np.arange(1.0, 100.0)  # 99 scores
+    assert conformal_threshold(s, 0.05) == 5.0  # floor(0.05 * 100) = 5
+    assert conformal_threshold(s[::-1], 0.10) == 10.0  # order does not matter
+
+
+@pytest.mark.parametrize(("n", "alpha"), [(10, 0.05), (48, 0.02)])
+def test_too_few_texts_for_alpha_are_refused_with_the_count_needed(n, alpha):
+    with pytest.raises(InputError, match=r"needs at least \d+ in-scope texts"):
+        conformal_threshold(np.ones(n), alpha)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 1.0, -0.1])
+def test_alpha_outside_the_open_unit_interval_is_refused(alpha):
+    with pytest.raises(InputError, match="alpha"):
+        conformal_threshold(np.ones(100), alpha)
+
+
+@pytest.mark.parametrize("alpha", [0.02, 0.05, 0.1])
+def test_held_back_in_scope_abstention_rate_stays_near_alpha(alpha):
+    # Exchangeable in-scope scores: calibrate on 300, abstain on 20,000 held back; over repetitions
+    # the rate is at most alpha (conformal guarantee) and not far below it (the rule is tight).
+    rng = np.random.default_rng(0)
+    rates = []
+    for _ in range(40):
+        cal, held = rng.normal(0.7, 0.1, 300), rng.normal(0.7, 0.1, 20_000)
+        rates.append(np.mean(held < conformal_threshold(cal, alpha)))
+    assert np.mean(rates) <= alpha + 0.005
+    assert np.mean(rates) >= alpha - 1.5 / 301 - 0.005
+
+
+def test_router_calibration_holds_on_unseen_in_scope_tasks():
+    # Calibrate on 10 tasks per expert (leave-one-task-out), then route 4 unseen tasks per expert:
+    # in-scope abstention stays near alpha while the out-of-scope requests are all abstained on.
+    pool = ExpertPool.from_dict(_template_pool(10))
+    rec = calibrate_router(_router(pool, calibrated=False), alpha=0.1, rephrasings=False)
+    assert rec["n"] == 30 and rec["alpha"] == 0.1 and rec["model"] == "hashing-512"
+    r = _router(pool, score_threshold=rec["score_threshold"])
+    held = [tpl.format(w) for tpl, words in TEMPLATES.values() for w in words[10:]]
+    in_rate = np.mean([r.route(t).abstained for t in held])
+    assert in_rate <= 0.25
+    assert all(r.route(t).abstained for t in OUT_OF_SCOPE)
+
+
+# -- decisions ------------------------------------------------------------------------------------
+def test_a_best_score_below_the_threshold_abstains_flagged_out_of_scope():
+    pool = tiny_pool()
+    scores = np.array([0.31, 0.30, 0.10])
+    probs = np.array([0.9, 0.05, 0.05])  # a confident softmax over poor matches
+    d = make_decision(pool, "x", scores, probs, 1.0, "r", threshold=0.0, score_threshold=0.4)
+    assert d.abstained and "out-of-scope" in d.flags and d.expert_id == "generalist" and d.predicted_id == "drawer"
+    d = make_decision(pool, "x", scores, probs, 1.0, "r", threshold=0.0, score_threshold=0.3)
+    assert not d.abstained and d.expert_id == "drawer"
+
+
+def test_without_a_fallback_the_abstained_decision_says_so():
+    pool = tiny_pool(fallback=None)
+    r = _router(pool, score_threshold=0.99)
+    d = r.route("tell me a joke")
+    assert d.abstained and "out-of-scope" in d.flags and "fallback" not in d.flags
+    assert d.expert_id == d.predicted_id  # nobody to hand it to: the caller must refuse
+
+
+def test_the_engine_sends_a_calibrated_abstention_to_the_fallback_or_refuses():
+    data = {**TINY_POOL, "calibration": [{"router": "embedding/examples", "model": "hashing-512",
+                                          "score_threshold": 0.5, "alpha": 0.05, "n": 40}]}
+    pool = ExpertPool.from_dict(data)
+    eng = Engine(_router(pool), EchoBackend(pool.ids))
+    assert eng.start("open the top drawer", episode_id="in").expert_id == "drawer"
+    d = eng.start("tell me a joke", episode_id="out")
+    assert d.abstained and d.expert_id == "generalist" and "fallback" in d.flags
+    lone = ExpertPool.from_dict({**data, "fallback": None})
+    eng = Engine(_router(lone), EchoBackend(lone.ids))
+    with pytest.raises(AbstentionError, match="no fallback"):
+        eng.start("tell me a joke", episode_id="out")
+    assert eng.live == []
+    assert eng.start("open the top drawer").expert_id == "drawer"
+
+
+# -- records in the manifest ----------------------------------------------------------------------
+def test_a_router_reads_its_own_record_only():
+    recs = [{"router": "embedding/examples", "model": "hashing-512", "score_threshold": 0.42, "alpha": 0.05, "n": 40},
+            {"router": "embedding/examples", "model": "other-encoder", "score_threshold": 0.9, "alpha": 0.05, "n": 40},
+            {"router": "embedding/simple", "model": "hashing-512", "score_threshold": 0.8, "alpha": 0.05, "n": 40}]
+    pool = ExpertPool.from_dict({**TINY_POOL, "calibration": recs})
+    assert _router(pool).score_threshold == 0.42
+    assert _router(pool, calibrated=False).score_threshold is None
+    assert _router(pool, score_threshold=0.1).score_threshold == 0.1
+    assert make_router("embedding", pool, encoder=hashing_encoder(256), descriptions="examples",
+                       cache=False).score_threshold is None  # another model's scale: ignored
+
+
+def test_write_calibration_keeps_comments_and_other_routers_records(tmp_path):
+    path = tmp_path / "pool.yaml"
+    old = {"router": "embedding/simple", "model": "m", "score_threshold": 0.5, "alpha": 0.05, "n": 30, "sources": []}
+    text = "# my pool\nname: tiny\n" + render_calibration([old]) + yaml.safe_dump(
+        {"experts": TINY_POOL["experts"]}, sort_keys=False)
+    path.write_text(text)
+    new = {"router": "embedding/examples", "model": "m", "score_threshold": 0.3, "alpha": 0.05, "n": 30, "sources": ["x"]}
+    write_calibration(path, [new])
+    write_calibration(path, [{**new, "score_threshold": 0.25}])  # again: replaced, not duplicated
+    out = path.read_text()
+    assert out.startswith("# my pool\n") and out.count(CALIBRATION_COMMENT) == 1 and out.count("calibration:") == 1
+    recs = load_pool(path).manifest.calibration
+    assert [(r.router, r.score_threshold) for r in recs] == [("embedding/simple", 0.5), ("embedding/examples", 0.25)]
+
+
+def test_in_scope_texts_hide_each_examples_own_task_and_add_the_dev_rephrasings():
+    rows, sources = in_scope_texts(tiny_pool(), rephrasings=False)
+    assert rows == [("open the top drawer", "open-drawer"), ("close the bottom drawer", "close-drawer"),
+                    ("put the black bowl on the plate", "bowl-plate")]
+    assert "own task hidden" in sources[0]
+    rows, sources = in_scope_texts(load_pool("libero-spatial-goal"))
+    assert any("dev half" in s for s in sources) and sum(t is None for _, t in rows) == 30
+
+
+@pytest.mark.parametrize("name", ["libero-spatial-goal", "libero-suites", "gr1-embodiments", "metaworld"])
+def test_every_builtin_pool_ships_calibrated_for_its_default_and_the_prompt_router(name):
+    pool = load_pool(name)
+    routers = {r.router for r in pool.manifest.calibration}
+    default = pool.manifest.routing
+    assert any(r.startswith(f"{default.router}/{default.descriptions}") for r in routers), routers
+    assert "prompt/channel/simple" in routers
+    for rec in pool.manifest.calibration:
+        assert rec.n >= 1 / rec.alpha - 1
