@@ -12,7 +12,9 @@ new episode re-routes). Measured per N:
 * cross-talk: every reply is checked against the action its own expert computes directly for its own
   observation (``backend.infer_batch`` on that expert alone) and against the expert routing picks;
   any mismatch counts;
-* crashes: connection errors, error replies, or a server process that died.
+* crashes: connection errors, error replies, or a server process that died;
+* CPU: what the server process and the clients spent per step (``/proc``), which the machine's other
+  load does not change the way it changes the wall-clock figures.
 
 Targets: at 1 client the server's p50 is within 2 ms of the direct p50; 32 clients get at least 6x
 the steps per second of 1 client; no cross-talk; no crash.
@@ -232,6 +234,22 @@ def _direct_phase(engine: Any, states: np.ndarray, prompts: list[list[str]]) -> 
     return lat, wall
 
 
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system) a process has used so far (Linux ``/proc``; None elsewhere)."""
+    try:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _scrape(port: int) -> tuple[float, float]:
     """The server's engine batches: (sum of batch sizes, number of batches)."""
     import httpx
@@ -293,6 +311,7 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
 
     say = progress or (lambda msg: None)
     t_start = time.perf_counter()
+    load_start = _loadavg()
     pool = load_pool(cfg.pool)
     texts = _instructions(pool)
     args = ["--pool", cfg.pool, "--regime", cfg.regime, "--batch-window-ms", str(cfg.batch_window_ms),
@@ -309,7 +328,8 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
         _direct_phase(engine, w, wp)
         _run(_server_phase(server.port, w, wp))
         acc: dict[int, dict[str, Any]] = {n: {"s_lat": [], "s_rate": [], "d_lat": [], "d_rate": [], "b_sum": 0.0,
-                                              "b_n": 0.0, "xt": 0, "worst": 0.0, "errors": 0, "replies": 0}
+                                              "b_n": 0.0, "xt": 0, "worst": 0.0, "errors": 0, "replies": 0,
+                                              "server_cpu_s": 0.0, "client_cpu_s": 0.0}
                                           for n in cfg.clients}
         # Rounds alternate over the client counts, so load from elsewhere on the machine hits them alike;
         # steps per second is the median over rounds.
@@ -320,8 +340,13 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
                 say(f"round {rnd + 1}/{cfg.rounds}, {n} client(s): {cfg.episodes} episode(s) x {cfg.steps} steps each")
                 d_lat, d_wall = _direct_phase(engine, states, prompts)
                 b0 = _scrape(server.port)
+                cpu0, mine0 = _cpu_s(server.proc.pid), time.process_time()
                 s_rows, s_wall, errors = _run(_server_phase(server.port, states, prompts))
+                cpu1, mine1 = _cpu_s(server.proc.pid), time.process_time()
                 b1 = _scrape(server.port)
+                if cpu0 is not None and cpu1 is not None:
+                    a["server_cpu_s"] += cpu1 - cpu0
+                a["client_cpu_s"] += mine1 - mine0
                 total = n * cfg.episodes * cfg.steps
                 xt, worst = _cross_talk(engine, s_rows, states, prompts)
                 a["s_lat"] += [r["ms"] for r in s_rows]
@@ -350,6 +375,10 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
                     "steps_per_s_rounds": a["s_rate"],
                     "mean_batch_size": a["b_sum"] / a["b_n"] if a["b_n"] else None,
                     "replies": a["replies"],
+                    # CPU the server process and the clients spent per step: what the machine's load
+                    # does not change (wall-clock figures above swing with it).
+                    "server_cpu_us_per_step": a["server_cpu_s"] / a["replies"] * 1e6 if a["replies"] else None,
+                    "client_cpu_us_per_step": a["client_cpu_s"] / a["replies"] * 1e6 if a["replies"] else None,
                 },
                 "direct": {
                     "p50_ms": _pct(a["d_lat"], 50), "p99_ms": _pct(a["d_lat"], 99),
@@ -370,6 +399,8 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
             "python": platform.python_version(), "platform": platform.platform(), "cpu_count": os.cpu_count(),
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
             "MOIRA_NUM_THREADS": os.environ.get("MOIRA_NUM_THREADS"),
+            # The machine's 1/5/15-minute load averages: other work on it moves the wall-clock figures.
+            "loadavg_start": load_start, "loadavg_end": _loadavg(),
             "transport": "websocket on 127.0.0.1; clients: asyncio in the benchmark's process; server: its own process",
         },
         "server_banner": banner,
@@ -392,10 +423,12 @@ def summarise(rows: list[dict[str, Any]], server_alive: bool) -> dict[str, Any]:
         out["one_client_server_p50_ms"] = one["server"]["p50_ms"]
         out["one_client_direct_p50_ms"] = one["direct"]["p50_ms"]
         out["one_client_overhead_ms"] = (one["server"]["p50_ms"] or 0) - one["direct"]["p50_ms"]
+        out["one_client_server_cpu_us_per_step"] = one["server"].get("server_cpu_us_per_step")
     if one and many and many is not one and one["server"]["steps_per_s"]:
         out["max_clients"] = many["clients"]
         out["throughput_ratio"] = many["server"]["steps_per_s"] / one["server"]["steps_per_s"]
         out["max_clients_mean_batch_size"] = many["server"]["mean_batch_size"]
+        out["max_clients_server_cpu_us_per_step"] = many["server"].get("server_cpu_us_per_step")
     return out
 
 
@@ -422,13 +455,14 @@ def markdown_table(result: dict[str, Any]) -> str:
     def f(v: Any, nd: int = 2) -> str:
         return "—" if v is None else f"{v:.{nd}f}"
 
-    lines = ["| clients | server p50 ms | server p99 ms | server steps/s | mean batch | direct p50 ms | direct p99 ms | "
-             "direct steps/s | cross-talk | errors |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| clients | server p50 ms | server p99 ms | server steps/s | mean batch | server CPU µs/step | "
+             "direct p50 ms | direct p99 ms | direct steps/s | cross-talk | errors |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in result["rows"]:
         s, d = r["server"], r["direct"]
         lines.append(f"| {r['clients']} | {f(s['p50_ms'])} | {f(s['p99_ms'])} | {f(s['steps_per_s'], 0)} | "
-                     f"{f(s['mean_batch_size'], 1)} | {f(d['p50_ms'])} | {f(d['p99_ms'])} | {f(d['steps_per_s'], 0)} | "
-                     f"{r['cross_talk']} | {r['errors']} |")
+                     f"{f(s['mean_batch_size'], 1)} | {f(s.get('server_cpu_us_per_step'), 0)} | {f(d['p50_ms'])} | "
+                     f"{f(d['p99_ms'])} | {f(d['steps_per_s'], 0)} | {r['cross_talk']} | {r['errors']} |")
     lines += ["", "| target | value | goal | met |", "|---|---:|---|---|"]
     for k, t in result["targets"].items():
         mark = {True: "met", False: "**missed**", None: "not measured"}[t["met"]]
