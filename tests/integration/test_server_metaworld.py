@@ -41,3 +41,29 @@ def test_a_bad_adapter_file_is_refused_at_start_up_with_one_error_line(tmp_path)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:"), r.stderr
     assert "listening" not in r.stdout
+
+
+def test_an_adapter_file_that_goes_bad_while_serving_fails_only_its_experts_robots(tmp_path):
+    import numpy as np
+
+    from moira.benchmarks.server_bench import ServerProcess
+    from moira.client import ServerError, WebsocketClient
+    from moira.experts import load_pool
+
+    dst = tmp_path / "pool"
+    shutil.copytree(load_pool("metaworld").root, dst)
+    state = np.zeros(39, np.float32)
+    # disk-swap reads an adapter's file when it is first activated (and again after LRU eviction)
+    with ServerProcess(["--pool", str(dst / "pool.yaml"), "--regime", "disk-swap"]) as srv:
+        push = WebsocketClient("127.0.0.1", srv.port)
+        assert push.infer({"observation/state": state, "prompt": "push the puck to the goal"})["expert"] == "mw_push"
+        (dst / "adapters" / "mw_press" / "adapter_model.safetensors").write_bytes(b"\0" * 64)
+        press = WebsocketClient("127.0.0.1", srv.port)
+        with pytest.raises(ServerError, match=r"^AdapterError: .*mw_press"):
+            press.infer({"observation/state": state, "prompt": "press the button on the front of the box"})
+        # every other robot keeps being served, and so does a new one on a good expert
+        for _ in range(3):
+            assert push.infer({"observation/state": state})["expert"] == "mw_push"
+        door = WebsocketClient("127.0.0.1", srv.port)
+        assert door.infer({"observation/state": state, "prompt": "open the door by pulling its handle"})["expert"] == "mw_articulate"
+        assert srv.alive
