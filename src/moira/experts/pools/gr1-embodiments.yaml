@@ -13,6 +13,16 @@ backbone:
 routing:
   router: embedding
   descriptions: simple
+# Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
+calibration:
+- router: embedding/simple
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 0.3292
+  alpha: 0.05
+  n: 33
+  sources:
+  - 3 example instructions, each with its own task hidden
+  - 30 gr1 rephrasings (dev half)
 experts:
 - id: gr1_arms_only
   name: GR1 arms-only specialist

@@ -7,10 +7,25 @@ description: 'The paper''s LIBERO setting: one specialist for LIBERO-Spatial, on
 backbone:
   kind: pi0-base
 # Measured best (README routing table): MiniLM over the descriptions and the trained tasks'
-# instructions, max similarity. Simple descriptions alone separate these suites less well.
+# instructions, max similarity, plus 0.3 x the best description similarity and 1.0 x the template
+# similarity (rare words masked), chosen on the dev half of the rephrasings with every task's own
+# examples hidden: an unseen task of a suite still matches its suite's instruction shape.
 routing:
   router: embedding
   descriptions: all
+  options:
+    description_weight: 0.3
+    template_weight: 1.0
+# Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
+calibration:
+- router: embedding/all+d0.3+t1
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.4947
+  alpha: 0.05
+  n: 50
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
 experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist
