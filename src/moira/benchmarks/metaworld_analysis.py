@@ -90,11 +90,13 @@ def paired(a: dict[tuple, float], b: dict[tuple, float], n_boot: int) -> dict:
     diff = {k: a[k] - b[k] for k in keys}
     bb = sum(1 for k in keys if a[k] > b[k])
     cc = sum(1 for k in keys if a[k] < b[k])
-    tables = []
-    for (seed, task), _v in _cells(diff).items():
-        ks = [k for k in keys if k[0] == seed and k[1] == task]
-        sa, sb = sum(a[k] for k in ks), sum(b[k] for k in ks)
-        tables.append([[sa, len(ks) - sa], [sb, len(ks) - sb]])
+    strata: dict[tuple, list[float]] = {}
+    for k in keys:
+        t = strata.setdefault((k[0], k[1]), [0.0, 0.0, 0.0])
+        t[0] += a[k]
+        t[1] += b[k]
+        t[2] += 1
+    tables = [[[sa, n - sa], [sb, n - sb]] for sa, sb, n in strata.values()]
     s = summarise(diff, n_boot)
     return {"diff": s["mean"], "diff_sd": s["sd"], "diff_per_seed": s["per_seed"], "ci95": s["ci95"], "pairs": len(keys),
             "a_only": bb, "b_only": cc, "p_mcnemar": mcnemar_exact_p(bb, cc), "p_cmh": cmh_p(tables)}
@@ -169,7 +171,6 @@ def analyse_mse(off: dict, comparators: list[str], n_boot: int) -> dict:
     if not off or not off.get("rows"):
         return {}
     vals: dict[tuple[str, str], dict[tuple, float]] = {}
-    fam: dict[tuple[str, str, str], dict[tuple, float]] = {}
     for seed, split, m, task, k, mse in off["rows"]:
         vals.setdefault((split, m), {})[(seed, task, k)] = float(mse)
     out: dict[str, Any] = {"summary": [], "paired": []}
@@ -188,7 +189,6 @@ def analyse_mse(off: dict, comparators: list[str], n_boot: int) -> dict:
                 out["paired"].append({"split": split, "method": m, "comparator": ref, "diff": s["mean"], "diff_sd": s["sd"],
                                       "ci95": s["ci95"], "pairs": len(keys),
                                       "p_wilcoxon": paired_signed_rank_p([a[k] for k in keys], [b[k] for k in keys])})
-    del fam
     return out
 
 

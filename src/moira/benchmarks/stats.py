@@ -154,10 +154,16 @@ def cluster_bootstrap_ci(
     seeds = sorted(by_seed, key=str)
     means = [np.asarray(by_seed[s]) for s in seeds]
     rng = np.random.default_rng(seed)
-    stats = np.empty(n_boot)
-    for k in range(n_boot):
-        picked = rng.integers(0, len(seeds), len(seeds))
-        vals = [means[i][rng.integers(0, len(means[i]), len(means[i]))] for i in picked]
-        stats[k] = float(np.mean(np.concatenate(vals)))
+    S = len(seeds)
+    picked = rng.integers(0, S, (n_boot, S))  # (B, S) seeds drawn per replicate
+    total = np.zeros(n_boot)
+    count = np.zeros(n_boot)
+    for i, m in enumerate(means):
+        # This seed's tasks resampled for every (replicate, slot); used where the slot drew seed i.
+        sums = m[rng.integers(0, len(m), (n_boot, S, len(m)))].sum(axis=-1)  # (B, S)
+        hit = picked == i
+        total += np.where(hit, sums, 0.0).sum(axis=1)
+        count += hit.sum(axis=1) * len(m)
+    stats = total / count
     alpha = (1 - confidence) / 2
     return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
