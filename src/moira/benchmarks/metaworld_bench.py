@@ -131,7 +131,9 @@ PROFILES: dict[str, BenchProfile] = {
     # The earlier README profile: every task of the shipped pool, a handful of episodes.
     "quick": BenchProfile("quick", tasks_per_family=None, episodes=3, max_steps=500, routers=(_EX_LOO, _SIMPLE) + _LM,
                           offline_episodes=2),
-    # Paper-sized: every trained task, 100 start states per task (past Meta-World's 50 per seed).
+    # Paper-sized: every task trained in all three seeds (38), 100 start states per task (past
+    # Meta-World's 50 per seed), the LM routers too. Estimated ~120k rollouts, ~32 M env steps:
+    # ~8-9 hours on 2 uncontended cores (not run here).
     "full": BenchProfile("full", tasks_per_family=None, episodes=100, max_steps=500,
                          routers=(_EX_LOO, _SIMPLE, _ALL_LOO) + _LM, offline_episodes=10, seed=2000, pools=SEED_POOLS),
 }
