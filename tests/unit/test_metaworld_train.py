@@ -84,13 +84,15 @@ def test_training_writes_every_field_of_the_shipped_manifest(pool_dir):
     missing = _field_paths(shipped) - _field_paths(written)
     assert not missing, f"the shipped manifest has fields training does not write: {sorted(missing)}"
     # The settings a rebuild must not change silently: the default router, abstention, fallback.
-    for key in ("name", "description", "fallback", "routing", "confidence_threshold"):
+    for key in ("name", "description", "fallback", "routing", "confidence_threshold", "calibration"):
         assert written[key] == shipped[key], key
-    assert written["routing"] == {"router": "embedding", "descriptions": "examples"}
+    assert written["routing"]["router"] == "embedding" and written["routing"]["descriptions"] == "all"
     # The note above the routing default is written too, so the rebuilt file reads like the shipped one.
     note = next(line for line in SHIPPED.read_text(encoding="utf-8").splitlines() if line.startswith("# Measured"))
     assert f"{note}\nrouting:\n" in text
-    assert load_pool(pool_dir).manifest.routing.descriptions == "examples"
+    assert load_pool(pool_dir).manifest.routing.descriptions == "all"
+    calib = next(line for line in SHIPPED.read_text(encoding="utf-8").splitlines() if line.startswith("# Calibrated"))
+    assert f"{calib}\ncalibration:\n" in text
 
 
 def test_adapter_configs_are_written_in_a_stable_order(pool_dir):
@@ -142,3 +144,32 @@ def test_open_loop_mse_protocol(tmp_path):
     res = open_loop_mse(ds, predict, {"zero": lambda s: "zero", "perfect": lambda s: "perfect"}, horizon=4)
     assert res["overall"]["perfect"]["mse"] == pytest.approx(0.0)
     assert res["overall"]["zero"]["mse"] == pytest.approx(float(np.mean(acts**2)))
+
+
+def test_defaults_write_no_new_options(pool_dir):
+    cfg = yaml.safe_load((pool_dir / "pool.yaml").read_text())["meta"]["train_config"]
+    assert "held_out" not in cfg and "baselines" not in cfg  # the shipped pool's manifest is unchanged
+    assert [e.id for e in load_pool(pool_dir)][-1] == "mw_generalist"
+
+
+def test_rotated_fold_and_matched_baselines(tmp_path):
+    from moira.train.metaworld import BASELINE_IDS, HELD_OUT_FOLDS
+
+    fold = HELD_OUT_FOLDS[1]
+    cfg = TrainConfig(dataset=_dataset(tmp_path, per_family=2), out=tmp_path / "pool", backbone_steps=3, adapter_steps=3,
+                      batch_size=8, lora_rank=2, lora_alpha=4, model=MetaWorldMLPConfig(hidden=16, text_proj=8),
+                      held_out=fold, baselines=("compute", "params"))
+    pool = load_pool(train_pool(cfg, encoder=ENC, progress=False))
+    assert sorted(t for e in pool for t in e.held_out_tasks) == sorted(fold)
+    assert not set(fold) & {t for e in pool for t in e.tasks}
+    comp, par = pool[BASELINE_IDS["compute"]], pool[BASELINE_IDS["params"]]
+    assert comp.meta["steps"] == 4 * 3 and comp.meta["lora_rank"] == 2
+    assert par.meta["steps"] == 3 and par.meta["lora_rank"] == 4 * 2
+    assert json.loads((pool.adapter_path(par.id) / "adapter_config.json").read_text())["r"] == 8
+    assert "baseline" in comp.tags and "generalist" in comp.tags
+    # per-task sample budget: steps x batch split over the adapter's tasks by their frames
+    spec = pool["mw_push"]
+    assert sum(spec.meta["samples_per_task"].values()) == pytest.approx(3 * 8, rel=1e-3)
+    assert sum(comp.meta["samples_per_task"].values()) == pytest.approx(12 * 8, rel=1e-3)
+    with pytest.raises(Exception, match="baselines"):
+        TrainConfig(dataset="x", out="y", baselines=("bogus",))
