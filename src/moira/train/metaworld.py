@@ -75,8 +75,18 @@ DESCRIPTIONS: dict[str, dict[str, str]] = {
 # The pool's routing default (``make_router(None, pool)``), measured best in the README's routing
 # table: MiniLM over the specialists' trained instructions, max similarity. Training writes it, so a
 # rebuild never silently changes the default router; the comment is written above it.
-ROUTING: dict[str, Any] = {"router": "embedding", "descriptions": "examples"}
-ROUTING_COMMENT = "# Measured best (README): MiniLM over the specialists' trained instructions, max similarity."
+ROUTING: dict[str, Any] = {"router": "embedding", "descriptions": "all",
+                           "options": {"description_weight": 0.6, "template_weight": 1.0}}
+ROUTING_COMMENT = ("# Measured best (README): MiniLM over descriptions and trained instructions, plus 0.6 x description "
+                   "and 1.0 x template similarity (dev half, leave-one-task-out).")
+# Calibrated abstention of the shipped pool, as `moira calibrate --pool metaworld [--router prompt]`
+# computed it. The thresholds depend only on the examples and descriptions training writes (from the
+# catalogue) and on the catalogue's dev rephrasings, so a rebuild keeps them; rerun `moira calibrate`
+# on the rebuilt pool after changing the catalogue, the descriptions or ROUTING, and copy its records here.
+CALIBRATION: list[dict[str, Any]] = [
+    {"router": "embedding/all+d0.6+t1", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.5841, "alpha": 0.05,
+     "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
+]
 # Decisions whose top probability is below this abstain to the generalist; 0: never by default.
 CONFIDENCE_THRESHOLD = 0.0
 GENERALIST_DESCRIPTIONS = {
@@ -382,6 +392,7 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
         "fallback": GENERALIST_ID,
         "routing": dict(ROUTING),
         "confidence_threshold": CONFIDENCE_THRESHOLD,
+        "calibration": [dict(c) for c in CALIBRATION],
         "experts": experts,
         "meta": {"train_config": cfg_dict, "backbone_loss": round(losses["backbone"], 6),
                  "backbone_tasks": bb_tasks, "missing_tasks": missing,
@@ -396,7 +407,10 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
                  "dataset_info": {k: v for k, v in read_lerobot(cfg.dataset).info.get("moira", {}).items() if k != "env_of_task"}},
     }
     text = yaml.safe_dump(manifest, sort_keys=False, width=120)
-    (out / "pool.yaml").write_text(text.replace("\nrouting:\n", f"\n{ROUTING_COMMENT}\nrouting:\n", 1))
+    from moira.routers.calibration import CALIBRATION_COMMENT
+
+    text = text.replace("\nrouting:\n", f"\n{ROUTING_COMMENT}\nrouting:\n", 1)
+    (out / "pool.yaml").write_text(text.replace("\ncalibration:\n", f"\n{CALIBRATION_COMMENT}\ncalibration:\n", 1))
     from moira.experts import load_pool
 
     load_pool(out)  # validate what we wrote

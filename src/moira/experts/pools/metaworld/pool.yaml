@@ -12,11 +12,24 @@ backbone:
     hidden: 256
     horizon: 4
 fallback: mw_generalist
-# Measured best (README): MiniLM over the specialists' trained instructions, max similarity.
+# Measured best (README): MiniLM over descriptions and trained instructions, plus 0.6 x description and 1.0 x template similarity (dev half, leave-one-task-out).
 routing:
   router: embedding
-  descriptions: examples
+  descriptions: all
+  options:
+    description_weight: 0.6
+    template_weight: 1.0
 confidence_threshold: 0.0
+# Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
+calibration:
+- router: embedding/all+d0.6+t1
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.5841
+  alpha: 0.05
+  n: 96
+  sources:
+  - 46 example instructions, each with its own task hidden
+  - 50 metaworld rephrasings (dev half)
 experts:
 - id: mw_articulate
   name: Articulated open/close specialist
