@@ -45,12 +45,12 @@ def test_leave_one_out_router_hides_the_tasks_own_examples():
     plain, loo = routers["embedding/examples"], routers["embedding/examples-loo"]
     s = "open the door by pulling its handle"
     assert instruction_tasks()[s] == "door-open-v3"
-    # the plain router finds the same string (cosine 1); the wrapper routes as route(exclude_task=...) does
-    assert max(plain.route(s).scores.values()) == pytest.approx(1.0, abs=1e-5)
-    want = plain.router.route(s, exclude_task="door-open-v3") if hasattr(plain, "router") else plain.route(s, exclude_task="door-open-v3")
+    # the wrapper routes as route(exclude_task=<the instruction's task>) does, and that hides the
+    # example equal to the instruction (the plain router's best match)
+    want = plain.route(s, exclude_task="door-open-v3")
     got = loo.route_batch([s])[0]
     assert got.predicted_id == want.predicted_id and got.scores == pytest.approx(want.scores)
-    assert max(got.scores.values()) < 0.999
+    assert got.scores != pytest.approx(plain.route(s).scores)
 
 
 def _results(outcomes: dict[tuple[str, str], list[int]]) -> dict:

@@ -193,29 +193,40 @@ def analyse_mse(off: dict, comparators: list[str], n_boot: int) -> dict:
 
 
 def findings(stats: dict, methods: list[str], comparators: list[str]) -> dict:
-    """Per routed method and the oracle: the headline comparison against the first comparator, in words."""
+    """Per routed method and the oracle: the comparison against the first comparator, in words (the
+    other comparators under ``others``)."""
     if not comparators:
         return {}
-    ref = comparators[0]
     comp = {(r["comparator"], r["condition"], r["method"], r["family"]): r for r in stats["comparisons"]}
-    out = {}
+    out: dict[str, dict] = {}
     for m in methods:
         if not (m == "oracle" or m.startswith("moira/")):
             continue
-        allr = comp.get((ref, "original", m, "all"))
-        if not allr:
-            continue
-        fam = [r for (c, cond, mm, f), r in comp.items() if c == ref and cond == "original" and mm == m and f != "all"]
-        better = [r["family"] for r in fam if r["diff"] > 0 and r.get("p_holm", 1) < 0.05]
-        worse = [r["family"] for r in fam if r["diff"] < 0 and r.get("p_holm", 1) < 0.05]
-        lo, hi = allr["ci95"]
-        sig = allr["p_mcnemar"] < 0.05
-        verdict = ("better than" if allr["diff"] > 0 else "worse than") if sig else "not distinguishable from"
-        out[m] = {"comparator": ref, "diff_points": 100 * allr["diff"], "ci95_points": [100 * lo, 100 * hi],
-                  "p_mcnemar": allr["p_mcnemar"], "p_cmh": allr["p_cmh"], "families_better_holm": better,
-                  "families_worse_holm": worse,
-                  "text": f"{m} vs {ref} on trained tasks: {100 * allr['diff']:+.1f} points "
-                          f"[{100 * lo:+.1f}, {100 * hi:+.1f}], exact McNemar p={allr['p_mcnemar']:.3g}: {verdict} {ref}; "
-                          f"better after Holm on {better or 'no family'}"
-                          + (f", worse on {worse}" if worse else "") + "."}
+        for ref in comparators:
+            f = _finding(comp, m, ref)
+            if f is None:
+                continue
+            if m not in out:
+                out[m] = {**f, "others": []}
+            else:
+                out[m]["others"].append(f)
     return out
+
+
+def _finding(comp: dict, m: str, ref: str) -> dict | None:
+    """Method ``m`` against ``ref`` on trained tasks (original instructions), in numbers and words."""
+    allr = comp.get((ref, "original", m, "all"))
+    if not allr:
+        return None
+    fam = [r for (c, cond, mm, f), r in comp.items() if c == ref and cond == "original" and mm == m and f != "all"]
+    better = [r["family"] for r in fam if r["diff"] > 0 and r.get("p_holm", 1) < 0.05]
+    worse = [r["family"] for r in fam if r["diff"] < 0 and r.get("p_holm", 1) < 0.05]
+    lo, hi = allr["ci95"]
+    sig = allr["p_mcnemar"] < 0.05
+    verdict = ("better than" if allr["diff"] > 0 else "worse than") if sig else "not distinguishable from"
+    return {"comparator": ref, "diff_points": 100 * allr["diff"], "ci95_points": [100 * lo, 100 * hi],
+            "p_mcnemar": allr["p_mcnemar"], "p_cmh": allr["p_cmh"], "families_better_holm": better,
+            "families_worse_holm": worse,
+            "text": f"{m} vs {ref} on trained tasks: {100 * allr['diff']:+.1f} points "
+                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}], exact McNemar p={allr['p_mcnemar']:.3g}: {verdict} {ref}; "
+                    f"better after Holm on {better or 'no family'}" + (f", worse on {worse}" if worse else "") + "."}

@@ -92,8 +92,10 @@ def render_markdown(results: dict) -> str:
 
     success_table("original", "Closed-loop success per family, trained tasks, original instructions (shape of Table 4)")
     comparators = list(dict.fromkeys(r["comparator"] for r in results["comparisons"]))
-    for ref in comparators:
+    for ref in comparators[:1]:
         lines += [f"### Paired tests against `{ref}` (trained tasks, original instructions)", "",
+                  "Difference = method − comparator in points (mean ± sd over seeds [bootstrap 95%]); only A / only B: "
+                  "discordant episode pairs; Holm: across the four families.", "",
                   "| method | family | difference (points) | only A / only B | McNemar p | Holm p | CMH p | CMH Holm p |",
                   "|---|---|---|---|---|---|---|---|"]
         for m in methods:
@@ -105,6 +107,27 @@ def render_markdown(results: dict) -> str:
                 lines.append(f"| {m} | {f} | {100 * r['diff']:+.1f} ± {100 * r['diff_sd']:.1f} [{100 * lo:+.0f}, {100 * hi:+.0f}] | "
                              f"{r['a_only']} / {r['b_only']} | {_p(r['p_mcnemar'])} | {_p(r.get('p_holm'))} | "
                              f"{_p(r['p_cmh'])} | {_p(r.get('p_cmh_holm'))} |")
+        lines.append("")
+    if len(comparators) > 1:
+        lines += ["### Against the other joint adapters (trained tasks, original instructions)", "",
+                  "| method | " + " | ".join(f"vs `{ref}`: difference [95%] · McNemar p · families better / worse after Holm"
+                                             for ref in comparators[1:]) + " |",
+                  "|---|" + "---|" * (len(comparators) - 1)]
+        for m in methods:
+            cells = []
+            for ref in comparators[1:]:
+                r = comp.get((ref, "original", m, "all"))
+                if not r:
+                    cells.append("–")
+                    continue
+                fr = [comp[(ref, "original", m, f)] for f in fams if (ref, "original", m, f) in comp]
+                up = [x["family"] for x in fr if x["diff"] > 0 and x.get("p_holm", 1) < 0.05]
+                down = [x["family"] for x in fr if x["diff"] < 0 and x.get("p_holm", 1) < 0.05]
+                lo, hi = r["ci95"]
+                cells.append(f"{100 * r['diff']:+.1f} [{100 * lo:+.0f}, {100 * hi:+.0f}] · {_p(r['p_mcnemar'])} · "
+                             f"{', '.join(up) or 'none'} / {', '.join(down) or 'none'}")
+            if any(c != "–" for c in cells):
+                lines.append(f"| {m} | " + " | ".join(cells) + " |")
         lines.append("")
     success_table("perturbed", "Closed-loop success per family, trained tasks, rephrased instructions")
     lines += ["## Held-out tasks (shape of Table 5)", "",
@@ -173,6 +196,8 @@ def render_markdown(results: dict) -> str:
     lines += ["", "## Findings", ""]
     for m, f in (results.get("findings") or {}).items():
         lines.append(f"- {f['text']}")
+        for g in f.get("others", []):
+            lines.append(f"  - {g['text']}")
     lines += ["", "Charts: `figure7_success.png` (success per family and condition, mean ± sd over seeds), `offline_mse.png`.", ""]
     return "\n".join(lines)
 
