@@ -59,3 +59,40 @@ def test_cached_smollm2_weights_give_the_gguf_numbers(tmp_path, monkeypatch):
     with torch.inference_mode():
         torch.testing.assert_close(model(input_ids=ids).logits, ref_model(input_ids=ids).logits, rtol=0, atol=0)
     assert tok.chat_template == ref_tok.chat_template
+
+
+def test_cli_eval_routing_ood_json_and_plot(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from moira.cli.main import app
+
+    png = tmp_path / "ood.png"
+    res = CliRunner().invoke(app, ["eval", "routing", "--pool", "libero-spatial-goal", "--perturbed", "--split", "test",
+                                   "--ood", "out-of-scope", "--plot", str(png), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["split"] == "test" and out["n_out"] == 60 and out["out_abstained"] >= 0.95
+    assert out["in_abstained"] <= 0.05 and 0.0 <= out["auroc"] <= 1.0 and png.stat().st_size > 1000
+
+
+def test_cli_calibrate_writes_the_pools_manifest(tmp_path):
+    import json
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from moira.cli.main import app
+    from moira.experts.pool import _BUILTIN
+
+    path = tmp_path / "pool.yaml"
+    with __import__("importlib.resources").resources.as_file(_BUILTIN / "libero-spatial-goal.yaml") as src:
+        shutil.copy(src, path)
+    res = CliRunner().invoke(app, ["calibrate", "--pool", str(path), "--alpha", "0.1", "--json"])
+    assert res.exit_code == 0, res.output
+    rec = json.loads(res.stdout)["calibration"][0]
+    pool = load_pool(path)
+    got = [c for c in pool.manifest.calibration if c.router == rec["router"]]
+    assert got and got[0].alpha == 0.1 and got[0].score_threshold == rec["score_threshold"]
+    assert make_router(None, pool).score_threshold == rec["score_threshold"]
