@@ -104,11 +104,12 @@ def test_front_server_isolates_a_dead_remote_to_its_own_episodes(tmp_path):
     from moira.client import ServerError, WebsocketClient
 
     back, back_port = _serve("--pool", "metaworld")
-    pool = mixed_pool(f"ws://127.0.0.1:{back_port}")
-    path = tmp_path / "pool.yaml"
-    path.write_text(yaml.safe_dump(pool.to_dict()))
-    front, port = _serve("--pool", str(path))
+    front = None
     try:
+        pool = mixed_pool(f"ws://127.0.0.1:{back_port}")
+        path = tmp_path / "pool.yaml"
+        path.write_text(yaml.safe_dump(pool.to_dict()))
+        front, port = _serve("--pool", str(path))
         push = next(e for e in pool if e.id == REMOTE).examples[0].instruction
         with WebsocketClient("127.0.0.1", port) as a, WebsocketClient("127.0.0.1", port) as b:
             assert a.infer(_obs(push))["expert"] == REMOTE
@@ -118,7 +119,7 @@ def test_front_server_isolates_a_dead_remote_to_its_own_episodes(tmp_path):
             with pytest.raises(ServerError, match=f"remote expert '{REMOTE}'"):
                 a.infer(_obs(push))
             assert b.infer(_obs("open the drawer"))["expert"] == local
-    finally:
-        _stop(front)
-        if back.poll() is None:
-            _stop(back)
+    finally:  # both processes go, whatever failed
+        if front is not None:
+            _stop(front)
+        _stop(back)
