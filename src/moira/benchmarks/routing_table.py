@@ -66,13 +66,27 @@ VARIANTS = (
 )
 DEV_VARIANTS = (Variant("pert dev", True, "dev", False), Variant("pert dev LOO", True, "dev", True))
 
+# Plain rows set the fusion weights to 0 explicitly: a pool whose default router is the embedding
+# router would otherwise lend them its manifest options (make_router's defaults rule).
+_PLAIN = {"description_weight": 0.0, "template_weight": 0.0}
 EMBEDDING_ROWS = [
-    TableRow("embedding", {"descriptions": "simple"}),
-    TableRow("embedding", {"descriptions": "abstract"}),
-    TableRow("embedding", {"descriptions": "examples"}),
-    TableRow("embedding", {"descriptions": "all"}),
-    TableRow("embedding", {"descriptions": "all", "description_weight": 0.3, "template_weight": 0.5}),
+    TableRow("embedding", {"descriptions": "simple", **_PLAIN}),
+    TableRow("embedding", {"descriptions": "abstract", **_PLAIN}),
+    TableRow("embedding", {"descriptions": "examples", **_PLAIN}),
+    TableRow("embedding", {"descriptions": "all", **_PLAIN}),
+    TableRow("embedding", {"descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
+    TableRow("embedding", {"descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
 ]
+
+
+def key_name(row: TableRow) -> str | None:
+    """A row's label: the embedding router's own name (it spells out descriptions and weights)."""
+    if row.router != "embedding":
+        return None
+    c = row.config
+    extra = "".join(f"+{tag}{v:g}" for tag, v in (("d", c.get("description_weight", 0.0)),
+                                                   ("t", c.get("template_weight", 0.0))) if v)
+    return f"embedding/{c.get('descriptions', 'simple')}{extra}"
 
 
 def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | None = None,
@@ -96,6 +110,8 @@ def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | 
         job = bar.add_task("routing table", total=len(plan))
         for row, pool_name, v in plan:
             label = "default" if row is None else row.label
+            if row is not None and key_name(row) is not None:
+                label = key_name(row)
             bar.update(job, description=f"{label} · {pool_name} · {v.key}")
             pool = load_pool(pool_name)
             key = (label, json.dumps(None if row is None else row.config, sort_keys=True), pool_name)
