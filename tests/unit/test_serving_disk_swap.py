@@ -90,3 +90,26 @@ def test_cuda_request_without_cuda_is_refused(setup):
     backbone, adapters, *_ = setup
     with pytest.raises(InputError, match="CUDA is not available"):
         make_regime("multi-lora", copy.deepcopy(backbone), adapters, device="cuda")
+
+
+def test_resizing_the_lru_takes_effect(setup):
+    """``moira bench serving`` builds the regime with ``lru_size=0`` and then sets ``lru_size = 2``
+    to time LRU hits. Old bug: the setter changed a copy on the regime the buffers never saw, so
+    every "hit" it timed read the file (0 hits reported, the figure ~ a raw read on SmolLM2)."""
+    backbone, adapters, x, refs = setup
+    regime = make_regime("disk-swap", copy.deepcopy(backbone), adapters, lru_size=0)
+    regime.activate("a")
+    regime.activate("b")
+    regime.lru_size = 2
+    for eid in ["a", "b", "a", "b"]:
+        torch.testing.assert_close(regime.infer(x, eid), refs[eid], atol=ATOL, rtol=0)
+    s = regime.stats()
+    assert s.extra["lru_size"] == 2
+    assert s.extra["lru_hits"] == 3 and s.extra["lru_misses"] == 3  # a, b, a from disk; then b, a, b hit
+    regime.lru_size = 1  # shrinking evicts at once: only the active expert's bytes stay
+    assert regime.stats().adapters_held == 1
+    torch.testing.assert_close(regime.infer(x, "a"), refs["a"], atol=ATOL, rtol=0)
+    assert regime.stats().extra["lru_misses"] == 4
+    with pytest.raises(InputError, match="lru_size must be >= 0"):
+        regime.lru_size = -1
+    regime.close()

@@ -136,7 +136,11 @@ def _regime_row(name: str, k: int, bb: Backbone, cfg: Any, rng: random.Random, d
                          "read_gb_per_s": size / (pct(raw_ms, 50) / 1e3) / 1e9})  # fmt: skip
             # LRU hits: bounce between two experts with room for both.
             regime.lru_size = 2
+            before = regime.stats().extra["lru_hits"]
             hits = time_switches(regime, [ids[i % 2] for i in range(min(n, 200) + 4)], warmup=4)
+            got = regime.stats().extra["lru_hits"] - before
+            if got < len(hits):  # a figure labelled "LRU hit" must time hits, not file reads
+                raise RuntimeError(f"disk-swap LRU hits: {got} of {len(hits)} timed switches hit the LRU")
             row.update(lru_hit_p50_ms=pct(hits, 50), lru_hit_p99_ms=pct(hits, 99))
     rows.append(row)
 

@@ -72,7 +72,7 @@ class DiskSwapRegime(RegimeBase):
         if verify not in ("header", "sha256"):
             raise InputError(f"verify must be 'header' or 'sha256', got {verify!r}")
         super().__init__(backbone, adapters, device=device, checksums=checksums)
-        self.lru_size, self.verify = lru_size, verify
+        self.verify = verify
         self.pin = pin_memory and self.device.type == "cuda"
         self.backbone = backbone.to(self.device).eval()
         self.layers: dict[str, SwapLoraLinear] = {}
@@ -82,7 +82,7 @@ class DiskSwapRegime(RegimeBase):
         self._plans: dict[str, SwapPlan] = {}
         for eid, lay in self.layouts.items():
             self._register(eid, lay)
-        self._buffers = HostBuffers(lru_size)
+        self._buffers = HostBuffers(lru_size)  # the one copy of the bound: see ``lru_size``
         # The active adapter's bytes on the device (CUDA only; on CPU the host buffer is used).
         self._active_dev: torch.Tensor | None = None
         # Guards ``_buffers`` only, and is never held while reading a file or waiting: the prefetch
@@ -91,6 +91,20 @@ class DiskSwapRegime(RegimeBase):
         self._pool: ThreadPoolExecutor | None = None
         self._closing = False
         self.prefetches = 0
+
+    @property
+    def lru_size(self) -> int:
+        """How many adapters' bytes stay in host memory, the active one included."""
+        return self._buffers.lru_size
+
+    @lru_size.setter
+    def lru_size(self, n: int) -> None:
+        # The bound lives in ``HostBuffers`` alone: a copy on the regime that the buffers never saw
+        # would make a resized LRU read every switch from disk while reporting hits' size.
+        if n < 0:
+            raise InputError(f"lru_size must be >= 0, got {n}")
+        with self._cache_lock:
+            self._buffers.resize(n)
 
     # -- registration ----------------------------------------------------------------------------
     def _register(self, expert_id: str, layout: AdapterLayout | None) -> None:

@@ -66,6 +66,11 @@ class HostBuffers:
         self.reads: dict[str, Future] = {}
         self.hits = self.misses = self.rejected = 0
 
+    def resize(self, lru_size: int) -> None:
+        """A new bound; entries over it are evicted (least recently used first) at once."""
+        self.lru_size = lru_size
+        self._evict()
+
     # -- spares -----------------------------------------------------------------------------------
     def take_spare(self, nbytes: int) -> torch.Tensor | None:
         """A spare of at least ``nbytes`` (now owned by the caller), or None."""
