@@ -91,3 +91,18 @@ def test_rephrasing_split_is_disjoint_covers_every_task_and_keeps_originals():
     assert {it.task for it in dev} == {it.task for it in test} == {it.task for it in items}
     orig = load_task_set("libero", pool)
     assert split_items(orig, "dev") == split_items(orig, "test") == orig
+
+
+def test_describe_writes_each_experts_shape_and_slot_words():
+    from moira.experts import ExpertPool
+    from moira.routers.describe import describe_expert, describe_pool
+
+    data = {"name": "p", "experts": [
+        {"id": "obj", "name": "o", "descriptions": {"simple": "s", "abstract": "a"},
+         "examples": [f"pick up the {x} and place it in the basket" for x in ("milk", "butter", "ketchup")]},
+        {"id": "gen", "name": "g", "descriptions": {"simple": "s", "abstract": "a"}}]}
+    pool = ExpertPool.from_dict(data)
+    assert describe_expert(pool, "obj") == "pick up the … and place it in the basket (with: milk, butter, ketchup)"
+    assert list(describe_pool(pool)) == ["obj"]
+    with pytest.raises(Exception, match="no example instructions"):
+        describe_expert(pool, "gen")

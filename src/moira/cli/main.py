@@ -252,6 +252,26 @@ def calibrate(
                    f"alpha {rec['alpha']} n {rec['n']}")
 
 
+@app.command()
+@handle_errors
+def describe(
+    pool: PoolOpt = "libero-suites",
+    expert: Annotated[str | None, typer.Option(help="Describe only this expert (default: every expert with examples).")] = None,
+    json: JsonOpt = False,
+) -> None:
+    """Write meta-descriptions from each expert's example instructions (their shared shapes and slot words)."""
+    from moira.experts import load_pool
+    from moira.routers.describe import describe_expert, describe_pool
+
+    p = load_pool(pool)
+    out = {expert: describe_expert(p, expert)} if expert else describe_pool(p)
+    if json:
+        print_json({"pool": p.name, "descriptions": out})
+        return
+    for eid, text in out.items():
+        typer.echo(f"{eid}: {text}")
+
+
 @pools_app.command("list")
 @handle_errors
 def pools_list(json: JsonOpt = False) -> None:
