@@ -372,6 +372,36 @@ def test_batcher_serves_waiting_requests_in_one_engine_call_and_isolates_a_bad_e
         b.close()
 
 
+def test_batcher_a_robot_rerouted_to_a_bad_expert_fails_alone():
+    """Old bug: a failed batch was regrouped by each episode's expert *before* the batch's re-routing,
+    so a robot whose new prompt routed it to an expert whose adapter went bad (disk-swap's activate
+    raising AdapterError) sat in its old expert's group and failed every robot still on that expert."""
+    engine, policies = make_engine()
+    real_prepare = engine.backend.prepare
+
+    def prepare(expert_id):
+        if policies[expert_id].broken:  # as disk-swap's activate refuses a file that went bad
+            raise AdapterError(f"adapters/{expert_id}/adapter_model.safetensors: truncated")
+        real_prepare(expert_id)
+
+    engine.backend.prepare = prepare
+    for eid in "abc":
+        engine.start(DRAWER, episode_id=eid)
+    policies["bowl"].broken = True
+    b = Batcher(engine, max_batch=8, window_ms=10_000, expected=lambda: 3)
+    try:
+        futs = {"a": b.infer("a", obs((1, 2, 3))), "b": b.infer("b", obs((1, 2, 3), BOWL)),
+                "c": b.infer("c", obs((3, 2, 1)))}
+        with pytest.raises(AdapterError, match="bowl"):
+            futs["b"].result(timeout=10)
+        for e, state in (("a", (1, 2, 3)), ("c", (3, 2, 1))):
+            r = futs[e].result(timeout=10)
+            assert r.expert == "drawer"
+            np.testing.assert_array_equal(r.chunk, expected(policies, "drawer", np.float32(state)))
+    finally:
+        b.close()
+
+
 def test_batcher_isolates_one_bad_observation_in_a_batch():
     engine, _ = make_engine()
     for eid in "ab":

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from moira.errors import AdapterError, BackendError
+from moira.types import OBS_PROMPT
 
 __all__ = ["BatchStats", "Batcher"]
 
@@ -285,9 +286,16 @@ class Batcher:
         groups: dict[str, dict[str, _Infer]] = {}
         for e, r in reqs.items():
             try:
-                key = self.engine.decision(e).expert_id
+                d = self.engine.decision(e)
             except Exception:  # noqa: BLE001 - not live yet (its start failed): a group of its own
                 key = f"\0{e}"
+            else:
+                # A request whose prompt changes is re-routed by this call, maybe to another expert
+                # (one whose adapter is bad): grouped under its old expert, that expert's failure would
+                # fail the robots still on the old one. Such a request is a group of its own.
+                prompt = r.obs.get(OBS_PROMPT) if isinstance(r.obs, Mapping) else None
+                same = prompt is None or (isinstance(prompt, str) and prompt.strip() == d.instruction)
+                key = d.expert_id if same else f"\0{e}"
             groups.setdefault(key, {})[e] = r
         for group in groups.values():
             try:
