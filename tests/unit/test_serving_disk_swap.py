@@ -113,3 +113,15 @@ def test_resizing_the_lru_takes_effect(setup):
     with pytest.raises(InputError, match="lru_size must be >= 0"):
         regime.lru_size = -1
     regime.close()
+
+
+def test_an_lru_entry_whose_header_is_not_its_files_is_read_again(setup):
+    backbone, adapters, x, refs = setup
+    regime = make_regime("disk-swap", copy.deepcopy(backbone), adapters, lru_size=3)
+    regime.activate("a")
+    regime.activate("b")  # a's bytes are now an LRU entry
+    regime._buffers.lru["a"][8:16] = 0  # its header overwritten
+    torch.testing.assert_close(regime.infer(x, "a"), refs["a"], atol=ATOL, rtol=0)
+    s = regime.stats().extra
+    assert (s["lru_rejected"], s["lru_hits"], s["lru_misses"]) == (1, 0, 3)
+    regime.close()

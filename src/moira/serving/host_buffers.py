@@ -34,7 +34,12 @@ from moira.serving.adapters import AdapterLayout
 
 
 def holds_file(buf: torch.Tensor, layout: AdapterLayout) -> bool:
-    """Whether ``buf`` starts with ``layout``'s validated file header (a cheap identity check)."""
+    """Whether ``buf`` starts with ``layout``'s validated file header.
+
+    A cheap sanity check, not an identity check: adapters with the same targets, ranks and dtypes
+    have byte-identical headers, so it cannot tell one such expert's bytes from another's (buffer
+    ownership is what keeps them apart); it catches a buffer holding another layout or overwritten.
+    """
     n = len(layout.header)
     if buf.numel() < layout.file_bytes:
         return False
