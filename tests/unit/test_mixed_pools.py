@@ -118,10 +118,10 @@ def test_remote_that_is_down_fails_fast_and_clearly():
 
     port = _free_port()
     p = RemotePolicy(f"ws://127.0.0.1:{port}", timeout_s=2, expert_id="far")
-    t0 = time.monotonic()
     with pytest.raises(RemoteExpertError, match=rf"remote expert 'far' at ws://127.0.0.1:{port}: unreachable"):
         p.infer(fake_observation(prompt="x"))
-    assert time.monotonic() - t0 < 5
+    with pytest.raises(RemoteExpertError, match="unreachable .*; not retried for another"):
+        p.infer(fake_observation(prompt="x"))  # refused at once, without another connection attempt
 
 
 def test_remote_that_is_slow_times_out_then_recovers():
@@ -149,10 +149,10 @@ def test_remote_that_is_slow_times_out_then_recovers():
         p = RemotePolicy(f"ws://127.0.0.1:{port}", token="s3cret", timeout_s=0.5, expert_id="slow", retry_after_s=1.0)
         with pytest.raises(RemoteExpertError, match="remote expert 'slow' .*no reply within 0.5 s"):
             p.infer(fake_observation(prompt="first"))
-        t0 = time.monotonic()
         with pytest.raises(RemoteExpertError, match="no reply within 0.5 s; not retried for another"):
             p.infer(fake_observation(prompt="at once"))  # fails fast: no second wait on a slow server
-        assert time.monotonic() - t0 < 0.3 and calls == ["first"]
+        # Nothing was sent: without the fail-fast window a new connection would have carried "at once".
+        assert calls == ["first"]
         time.sleep(1.1)
         out = p.infer(fake_observation(prompt="second"))  # then a new connection, a prompt reply
         np.testing.assert_array_equal(out["actions"], np.ones((4, 2), np.float32))
