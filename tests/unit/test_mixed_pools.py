@@ -177,3 +177,33 @@ def test_lerobot_expert_without_lerobot_says_what_to_install(tmp_path):
     pool = ExpertPool.from_dict(data)
     with pytest.raises(MissingDependencyError, match="make setup-lerobot"):
         backend_for_pool(pool, bare_expert=None)
+
+
+def test_a_remote_that_answers_garbage_fails_as_that_expert():
+    """Old bug: an undecodable reply raised the decoder's WireError (an InputError, which a front server
+    reports as the robot's own bad data), and NaN actions were passed on to the robot."""
+    pytest.importorskip("websockets")
+    from websockets.sync.server import serve
+
+    from moira.policies.remote import RemoteExpertError, RemotePolicy
+    from moira.server import wire
+
+    replies = [b"\xc1 not msgpack", wire.packb({"actions": np.full((4, 2), np.nan, np.float32)}),
+               wire.packb({"actions": [["a", "b"]]}), wire.packb({"actions": np.ones((4, 2), np.float32)})]
+
+    def handler(ws):
+        ws.send(wire.packb({"action_horizon": 4}))
+        for _ in ws:
+            ws.send(replies.pop(0))
+
+    server = serve(handler, "127.0.0.1", 0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        p = RemotePolicy(f"ws://127.0.0.1:{server.socket.getsockname()[1]}", timeout_s=5, expert_id="far",
+                         retry_after_s=0)
+        for match in ("not a msgpack-numpy frame", "NaN or infinite", r"no \(H, A\) action chunk"):
+            with pytest.raises(RemoteExpertError, match=rf"remote expert 'far' .*{match}"):
+                p.infer(fake_observation(prompt="x"))
+        np.testing.assert_array_equal(p.infer(fake_observation(prompt="x"))["actions"], np.ones((4, 2), np.float32))
+    finally:
+        server.shutdown()

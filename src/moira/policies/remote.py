@@ -91,8 +91,6 @@ class RemotePolicy:
         from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
-        from moira.server import wire
-
         headers = {"Authorization": f"Api-Key {self._token}"} if self._token else None
         try:
             ws = connect(self.url, compression=None, max_size=None, additional_headers=headers,
@@ -102,8 +100,7 @@ class RemotePolicy:
         except (OSError, TimeoutError) as err:
             raise self._fail(f"unreachable ({type(err).__name__}: {err})") from None
         self._ws = ws
-        first = self._recv("metadata frame")
-        meta = wire.unpackb(first, max_bytes=None)
+        meta = self._decode(self._recv("metadata frame"), "metadata frame")
         self.metadata = dict(meta) if isinstance(meta, Mapping) else {}
 
     def _recv(self, what: str) -> bytes:
@@ -120,6 +117,16 @@ class RemotePolicy:
         if isinstance(frame, str):
             raise self._fail(f"the server refused the request: {frame}")
         return frame
+
+    def _decode(self, frame: bytes, what: str) -> Any:
+        # The server's frame, not the robot's: a bad one is this expert's failure (RemoteExpertError,
+        # the connection dropped), never an InputError that a front server would blame on its client.
+        from moira.server import wire
+
+        try:
+            return wire.unpackb(frame, max_bytes=None)
+        except wire.WireError as err:
+            raise self._fail(f"the {what} is not a msgpack-numpy frame ({err})") from None
 
     def connect(self) -> dict[str, Any]:
         """Connect now (else at the first request); returns the server's metadata."""
@@ -145,13 +152,19 @@ class RemotePolicy:
                 self._ws.send(wire.packb(obs))
             except (ConnectionClosed, OSError) as err:
                 raise self._fail(f"connection lost ({err})") from None
-            reply = wire.unpackb(self._recv("reply"), max_bytes=None)
+            reply = self._decode(self._recv("reply"), "reply")
             actions = reply.get("actions") if isinstance(reply, Mapping) else None
-            if actions is None or np.asarray(actions).ndim != 2:
-                got = np.asarray(actions).shape if actions is not None else "no 'actions'"
+            try:
+                arr = np.asarray(actions, dtype=np.float32) if actions is not None else None
+            except (TypeError, ValueError):
+                arr = None
+            if arr is None or arr.ndim != 2:
+                got = "no 'actions'" if actions is None else "no numbers" if arr is None else arr.shape
                 raise self._fail(f"the reply holds no (H, A) action chunk (got {got})")
+            if not np.isfinite(arr).all():
+                raise self._fail("the reply's actions hold NaN or infinite values")
             out = dict(reply)
-            out["actions"] = np.asarray(actions, dtype=np.float32)
+            out["actions"] = arr
             out.setdefault("policy_timing", {})["roundtrip_ms"] = (time.perf_counter() - t0) * 1e3
             return out
 
