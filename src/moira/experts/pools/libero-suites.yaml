@@ -26,6 +26,14 @@ calibration:
   sources:
   - 40 example instructions, each with its own task hidden
   - 60 libero rephrasings (dev half)
+- router: prompt/channel/simple
+  model: SmolLM2-135M-Instruct
+  score_threshold: 0.9725
+  alpha: 0.05
+  n: 100
+  sources:
+  - 40 example instructions, each with its own task hidden
+  - 60 libero rephrasings (dev half)
 experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist
