@@ -87,7 +87,8 @@ from moira.routers import make_router
 router = make_router("prompt", load_pool("libero-spatial-goal"), backend=lm)
 router.route("put the black bowl on the plate")
 t3 = time.perf_counter()
-print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "router_ready_s": t3 - t1, "total_s": t3 - t0}))
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "router_ready_s": t3 - t1, "total_s": t3 - t0,
+                  "cpu_s": time.process_time()}))
 """
 
 
