@@ -86,6 +86,8 @@ ROUTING_COMMENT = ("# Measured best (README): MiniLM over descriptions and train
 CALIBRATION: list[dict[str, Any]] = [
     {"router": "embedding/all+d0.6+t1", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.5841, "alpha": 0.05,
      "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
+    {"router": "prompt/channel/simple", "model": "SmolLM2-135M-Instruct", "score_threshold": 0.1708, "alpha": 0.05,
+     "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
 ]
 # Decisions whose top probability is below this abstain to the generalist; 0: never by default.
 CONFIDENCE_THRESHOLD = 0.0

@@ -30,6 +30,14 @@ calibration:
   sources:
   - 46 example instructions, each with its own task hidden
   - 50 metaworld rephrasings (dev half)
+- router: prompt/channel/simple
+  model: SmolLM2-135M-Instruct
+  score_threshold: 0.1708
+  alpha: 0.05
+  n: 96
+  sources:
+  - 46 example instructions, each with its own task hidden
+  - 50 metaworld rephrasings (dev half)
 experts:
 - id: mw_articulate
   name: Articulated open/close specialist
