@@ -23,6 +23,14 @@ calibration:
   sources:
   - 3 example instructions, each with its own task hidden
   - 30 gr1 rephrasings (dev half)
+- router: prompt/channel/simple
+  model: SmolLM2-135M-Instruct
+  score_threshold: 0.3048
+  alpha: 0.05
+  n: 33
+  sources:
+  - 3 example instructions, each with its own task hidden
+  - 30 gr1 rephrasings (dev half)
 experts:
 - id: gr1_arms_only
   name: GR1 arms-only specialist
