@@ -372,6 +372,8 @@ def run_bench(
     # One intra-op thread per process: batches are small and the machine is shared.
     torch.set_num_threads(1)
     t_start, load_start = time.perf_counter(), os.getloadavg()
+    # The revision the run starts from (others may commit while a long run goes on).
+    revision = git_revision()
     prof = get_profile(profile) if isinstance(profile, str) else profile
     if isinstance(pool, ExpertPool):
         raise InputError("run_bench takes pool names or folders (worker processes load them), not pool objects")
@@ -478,7 +480,7 @@ def run_bench(
                    "trained_tasks": trained, "regime": regime, "methods": methods, "workers": n_workers,
                    "note": "every method runs through the episode engine; identical (task, instruction, expert, "
                            "episode) rollouts are simulated once per (pool, task) unit and shared"},
-        "git_revision": git_revision(),
+        "git_revision": revision,
         "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
                     "loadavg_start": list(load_start)},
         "timing": timing,
