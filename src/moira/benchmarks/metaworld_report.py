@@ -48,6 +48,8 @@ def render_markdown(results: dict) -> str:
         f"{results['episodes_simulated']} episodes simulated in {t['rollouts_s']:.0f} s wall over {cfg['workers']} worker "
         f"process(es) ({t.get('rollouts_cpu_s', 0):.0f} s CPU); total {t['total_s']:.0f} s; 1-min load average "
         f"{la:.1f} at the start, {lb:.1f} at the end, on {results['machine'].get('cpus')} cores.", "",
+        *([f"Command: `{results['command']}`" + (f" · {results['note']}" if results.get("note") else ""), ""]
+          if results.get("command") else []),
         f"Trained tasks evaluated (the same in every seed): "
         + "; ".join(f"{f}: {', '.join(ts)}" for f, ts in cfg["trained_tasks"].items()) + ".",
         "Held-out tasks (one fold per seed, retrained): "
