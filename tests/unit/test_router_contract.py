@@ -134,3 +134,15 @@ def test_threshold_one_abstains_to_the_pools_fallback(pool, name):
 def test_threshold_outside_unit_interval_is_refused(pool, name):
     with pytest.raises(InputError, match="threshold"):
         make_test_router(name, pool, threshold=1.5)
+
+
+def test_manifest_options_apply_only_to_the_routing_default_they_were_tuned_for(tmp_path):
+    from moira.routers import make_router
+    from moira.testing import hashing_encoder, tiny_pool
+
+    pool = tiny_pool(routing={"router": "embedding", "descriptions": "all", "options": {"temperature": 0.2}})
+    enc = hashing_encoder(64)
+    assert make_router(None, pool, encoder=enc, cache=False).temperature == 0.2
+    assert make_router("embedding", pool, encoder=enc, cache=False).temperature == 0.2
+    other = make_router("embedding", pool, descriptions="examples", encoder=enc, cache=False)
+    assert other.descriptions == "examples" and other.temperature == 0.05  # the router's own default

@@ -1,8 +1,8 @@
 """The main job of `moira demo`: route a few instructions and run the chosen expert in Meta-World.
 
 One instruction is the catalogue's own, one is a rephrasing the experts never saw, one is a task no
-adapter was trained on. Each starts an episode of the episode engine: the embedding router chooses
-among the specialists from their example instructions (an abstention would go to the generalist),
+adapter was trained on. Each starts an episode of the episode engine: the pool's recommended router
+chooses among the specialists (a calibrated abstention would go to the generalist),
 the chosen adapter is served on the backbone (multi-LoRA regime), and the episode runs in the
 simulator, action chunk by action chunk. Decision, confidence, success and timings are printed.
 
@@ -43,7 +43,7 @@ def run_demo(console: Any = None, pool: str = "metaworld", max_steps: int = 200,
     console = console or Console()
     t0 = time.perf_counter()
     p = load_pool(pool)
-    router = make_router("embedding", specialists_pool(p), descriptions="examples")
+    router = make_router(None, specialists_pool(p))  # the pool's recommended router, calibrated abstention included
     engine = Engine(router, backend_for_pool(p), fallback=generalist_id(p))
     loop = ClosedLoop(seed=seed, max_steps=max_steps)
     console.print(f"[dim]loaded pool {p.name!r} ({len(p)} experts), router and simulator in {time.perf_counter() - t0:.1f} s[/]")

@@ -92,12 +92,16 @@ def make_router(name: str | None, pool: ExpertPool, **config: Any) -> Router:
     """Build a registered router; an unknown name gets "did you mean" and the known names.
 
     ``name=None`` builds the pool's recommended router (``routing`` in its manifest). When ``name``
-    is that router, the manifest's descriptions and options are its defaults; ``config`` overrides.
+    is that router and ``config`` names no other descriptions, the manifest's descriptions and
+    options are its defaults; ``config`` overrides them.
     """
     defaults = pool.manifest.routing
     name = defaults.router if name is None else name
     cls = ROUTERS[name]
-    if name == defaults.router:
+    # The manifest's options belong to its router *with its descriptions*: a caller asking for the
+    # same router over other descriptions (e.g. plain "examples") gets that router's own defaults,
+    # not fusion weights tuned for another configuration.
+    if name == defaults.router and config.get("descriptions", defaults.descriptions) == defaults.descriptions:
         config = {"descriptions": defaults.descriptions, **defaults.options, **config}
     return cls(pool, **config)
 
