@@ -106,3 +106,34 @@ def test_report_renders_every_table():
     md = render_markdown(results)
     for title in ("Table 2", "Table 4", "Table 5", "Table 7", "McNemar", "Holm", "Open-loop", "Findings", "joint-compute"):
         assert title in md, title
+
+
+def _cell_results(cells: dict[tuple[str, str], tuple[list[int], list[int]]]) -> dict:
+    """(seed, task) → (oracle successes, joint-compute successes) per episode, original condition."""
+    fam = {"door-open-v3": "articulate", "reach-v3": "push"}
+    rows = []
+    for (seed, task), (a, b) in cells.items():
+        for m, succ in (("oracle", a), ("joint-compute", b)):
+            for ep, s in enumerate(succ):
+                rows.append([seed, "original", m, task, fam[task], ep, "x", False, bool(s), 100 if s else 500, False])
+    return {"episodes": {"columns": list(EPISODE_COLUMNS), "rows": rows},
+            "config": {"methods": ["joint-compute", "oracle"], "profile": {"bootstrap": 500, "success_within": 150}},
+            "offline": {}}
+
+
+def test_finding_needs_the_seed_and_task_interval_not_only_pooled_mcnemar():
+    # Every discordant pair sits in one (seed, task) cell: pooled McNemar p = 2 * 0.5**10 < 0.05, but
+    # a bootstrap that draws the other seed twice (1 in 4 replicates) sees no difference, so the
+    # interval over seeds and tasks reaches 0 and the verdict must not say "better".
+    same = ([1] * 5 + [0] * 5, [1] * 5 + [0] * 5)
+    one = analyse(_cell_results({("s1", "door-open-v3"): ([1] * 10, [0] * 10), ("s1", "reach-v3"): same,
+                                 ("s2", "door-open-v3"): same, ("s2", "reach-v3"): same}))
+    f = one["findings"]["oracle"]
+    assert f["p_mcnemar"] == pytest.approx(2 * 0.5**10) and f["ci95_points"][0] <= 0
+    assert not f["significant"] and "better than" not in f["text"] and "interval covers 0" in f["text"]
+    # The same pooled counts spread over every cell: the interval excludes 0, the verdict says better.
+    up = ([1] * 10, [1] * 5 + [0] * 5)
+    every = analyse(_cell_results({k: up for k in (("s1", "door-open-v3"), ("s1", "reach-v3"),
+                                                    ("s2", "door-open-v3"), ("s2", "reach-v3"))}))
+    g = every["findings"]["oracle"]
+    assert g["significant"] and g["ci95_points"][0] > 0 and "better than joint-compute" in g["text"]

@@ -222,11 +222,21 @@ def _finding(comp: dict, m: str, ref: str) -> dict | None:
     better = [r["family"] for r in fam if r["diff"] > 0 and r.get("p_holm", 1) < 0.05]
     worse = [r["family"] for r in fam if r["diff"] < 0 and r.get("p_holm", 1) < 0.05]
     lo, hi = allr["ci95"]
-    sig = allr["p_mcnemar"] < 0.05
-    verdict = ("better than" if allr["diff"] > 0 else "worse than") if sig else "not distinguishable from"
+    # Pooled McNemar treats the episodes of a task as independent draws; the seed-and-task bootstrap
+    # does not. A verdict needs both: a pooled p < 0.05 whose interval covers 0 is task-to-task or
+    # seed-to-seed variation, not a difference that would carry to other tasks or seeds.
+    p_sig = allr["p_mcnemar"] < 0.05
+    ci_sig = lo > 0 or hi < 0
+    if p_sig and ci_sig:
+        verdict = f"{'better than' if allr['diff'] > 0 else 'worse than'} {ref}"
+    elif p_sig:
+        verdict = (f"not distinguishable from {ref} over seeds and tasks (pooled McNemar p < 0.05, "
+                   f"but the seed-and-task interval covers 0)")
+    else:
+        verdict = f"not distinguishable from {ref}"
     return {"comparator": ref, "diff_points": 100 * allr["diff"], "ci95_points": [100 * lo, 100 * hi],
-            "p_mcnemar": allr["p_mcnemar"], "p_cmh": allr["p_cmh"], "families_better_holm": better,
-            "families_worse_holm": worse,
+            "p_mcnemar": allr["p_mcnemar"], "p_cmh": allr["p_cmh"], "significant": p_sig and ci_sig,
+            "families_better_holm": better, "families_worse_holm": worse,
             "text": f"{m} vs {ref} on trained tasks: {100 * allr['diff']:+.1f} points "
-                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}], exact McNemar p={allr['p_mcnemar']:.3g}: {verdict} {ref}; "
+                    f"[{100 * lo:+.1f}, {100 * hi:+.1f}], exact McNemar p={allr['p_mcnemar']:.3g}: {verdict}; "
                     f"better after Holm on {better or 'no family'}" + (f", worse on {worse}" if worse else "") + "."}
