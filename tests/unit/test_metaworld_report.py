@@ -137,3 +137,11 @@ def test_finding_needs_the_seed_and_task_interval_not_only_pooled_mcnemar():
                                                     ("s2", "door-open-v3"), ("s2", "reach-v3"))}))
     g = every["findings"]["oracle"]
     assert g["significant"] and g["ci95_points"][0] > 0 and "better than joint-compute" in g["text"]
+
+
+def test_p_values_that_underflow_are_not_printed_as_zero():
+    from moira.benchmarks.metaworld_report import _p
+
+    # statsmodels' CMH gives p = 0.0 when the chi-square tail underflows (the committed report printed 0.0e+00).
+    assert _p(0.0) == "<1e-300*"
+    assert _p(2.4e-05) == "2.4e-05*" and _p(0.55) == "0.550" and _p(None) == "–"

@@ -24,6 +24,8 @@ def _pct(r: dict | None, ci: bool = False) -> str:
 def _p(p: float | None) -> str:
     if p is None:
         return "–"
+    if p <= 0:  # a chi-square tail below the smallest double: not a p-value of exactly 0
+        return "<1e-300*"
     return (f"{p:.3f}" if p >= 0.001 else f"{p:.1e}") + ("*" if p < 0.05 else "")
 
 
