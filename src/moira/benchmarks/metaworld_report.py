@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from moira.benchmarks.metaworld_analysis import FAMILY_ORDER
+from moira.benchmarks.plotting import pyplot, save_figure
 
 COND_NAMES = {"original": "original", "perturbed": "perturbed", "held_out": "held-out",
               "held_out_perturbed": "held-out, rephrased"}
@@ -208,10 +209,7 @@ def render_markdown(results: dict) -> str:
 
 def plot_success(results: dict, path: Path) -> None:
     """Grouped bars (Figure 7 shape): success per family for each method, one panel per condition."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import numpy as np
 
     methods = _methods(results)
@@ -236,16 +234,12 @@ def plot_success(results: dict, path: Path) -> None:
     fig.legend(handles, labels, loc="lower center", ncol=min(len(methods), 5), fontsize=8, frameon=False)
     fig.suptitle(f"MoIRA on Meta-World ({results['config']['profile']['name']}): success, mean ± sd over training seeds")
     fig.tight_layout(rect=(0, 0.12, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_offline(results: dict, path: Path) -> None:
     """Bars of open-loop MSE per split and method (mean ± sd over seeds)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import numpy as np
 
     mse = results.get("mse") or {}
@@ -266,8 +260,7 @@ def plot_offline(results: dict, path: Path) -> None:
     ax.legend(fontsize=7)
     ax.set_title("Open-loop MSE (GR1 protocol), lower is better")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def write_report(results: dict, out: Path) -> None:

@@ -19,6 +19,7 @@ from moira.tasks import TaskItem
 from moira.errors import InputError
 from moira.routers.base import Router
 from moira.types import RouteDecision
+from moira.benchmarks.plotting import pyplot, save_figure
 
 
 class ExpertScore(BaseModel):
@@ -146,10 +147,7 @@ def evaluate_routing(
 
 def plot_confusion(result: RoutingResult, path: str | Path) -> Path:
     """Draw the confusion matrix (counts, row = true expert) to a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     labels = result.confusion.labels
     m = np.asarray(result.confusion.matrix)
@@ -167,11 +165,7 @@ def plot_confusion(result: RoutingResult, path: str | Path) -> Path:
     ax.set_title(f"{result.router} on {result.pool} ({result.tasks}{', LOO' if result.leave_one_out else ''})\n"
                  f"macro-F1 {result.macro_f1:.3f}, n={result.n}", fontsize=10)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 # -- out-of-scope evaluation --------------------------------------------------------------------
@@ -269,10 +263,7 @@ def evaluate_ood(
 
 def plot_ood(result: OODResult, path: str | Path) -> Path:
     """Histogram of the best score, in-scope against out-of-scope rows, with the threshold."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fin = [r.support for r in result.rows if np.isfinite(r.support)]
     lo, hi = (min(fin), max(fin)) if fin else (0.0, 1.0)
@@ -289,8 +280,4 @@ def plot_ood(result: OODResult, path: str | Path) -> Path:
                  f"AUROC {result.auroc:.3f}", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

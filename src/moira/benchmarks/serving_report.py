@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from moira.benchmarks.serving_measure import REGIMES
+from moira.benchmarks.plotting import pyplot, save_figure
 
 # The paper's quoted switch times, drawn on the plot for comparison.
 QUOTED_MS = {"disk swap (quoted)": 10_000.0, "multi-LoRA (quoted)": 20.0}
@@ -20,10 +21,7 @@ def plot_memory_vs_switch(result: dict[str, Any], path: str | Path) -> Path:
     Solid: ``activate()`` p50 alone. Dashed, hollow markers: switch to the first action (activate a
     different expert, then its first inference) p50. Gray band: a warm step of the same batch.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import matplotlib.ticker
 
     backbones = result["config"]["backbones"]
@@ -87,10 +85,7 @@ def plot_memory_vs_switch(result: dict[str, Any], path: str | Path) -> Path:
             handles.setdefault(label, h)
     fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=4, fontsize=7.5, frameon=False)
     fig.tight_layout(rect=(0, 0.1, 1, 1))
-    path = Path(path)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=130)
 
 
 def _f(v: Any, nd: int = 3) -> str:
