@@ -2,7 +2,6 @@
 dynamic batching across connections. No real model: tiny policies whose actions depend on the
 expert and the observation, so a reply from the wrong expert or the wrong robot shows."""
 
-import contextlib
 import threading
 import time
 
@@ -19,9 +18,10 @@ from moira.engine import Engine, PolicyBackend, check_state
 from moira.errors import AdapterError
 from moira.routers import make_router
 from moira.server import wire
-from moira.server.app import ServerConfig, bind, build_app
+from moira.server.app import ServerConfig, build_app
 from moira.server.batching import Batcher
 from moira.testing import hashing_encoder, tiny_pool
+from moira.testing.processes import serve_in_thread
 
 STATE = "observation/state"
 DRAWER, BOWL = "open the top drawer", "put the black bowl on the plate"
@@ -416,22 +416,9 @@ def test_batcher_isolates_one_bad_observation_in_a_batch():
         b.close()
 
 
-@contextlib.contextmanager
 def running(app):
     """``app`` under a real uvicorn on a free loopback port, in a thread."""
-    import uvicorn
-
-    sock = bind("127.0.0.1", 0)
-    srv = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on", ws_per_message_deflate=False))
-    t = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
-    t.start()
-    _wait(lambda: srv.started)
-    try:
-        yield sock.getsockname()[1]
-    finally:
-        srv.should_exit = True
-        t.join(10)
-        sock.close()
+    return serve_in_thread(app, lifespan="on", ws_per_message_deflate=False)
 
 
 def test_sixteen_concurrent_robots_on_different_experts_get_their_own_actions_in_mixed_batches():

@@ -4,8 +4,6 @@ import contextlib
 import subprocess
 import sys
 import textwrap
-import threading
-import time
 
 import numpy as np
 import pytest
@@ -15,6 +13,7 @@ from moira.engine import Engine, PolicyBackend, check_state
 from moira.routers import make_router
 from moira.server.app import ServerConfig, bind, build_app
 from moira.testing import hashing_encoder, tiny_pool
+from moira.testing.processes import serve_in_thread
 
 STATE = "observation/state"
 
@@ -37,25 +36,11 @@ class Backend(PolicyBackend):
 
 @contextlib.contextmanager
 def running(token=None):
-    import uvicorn
-
     pool = tiny_pool()
     router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False)
     engine = Engine(router, Backend({e: Policy(float(i)) for i, e in enumerate(pool.ids)}, horizon=4, action_dim=2))
-    sock = bind("127.0.0.1", 0)
-    srv = uvicorn.Server(uvicorn.Config(build_app(engine, ServerConfig(token=token)), log_level="warning"))
-    t = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
-    t.start()
-    t0 = time.monotonic()
-    while not srv.started:
-        assert time.monotonic() - t0 < 20, "server did not start"
-        time.sleep(0.01)
-    try:
-        yield sock.getsockname()[1]
-    finally:
-        srv.should_exit = True
-        t.join(10)
-        sock.close()
+    with serve_in_thread(build_app(engine, ServerConfig(token=token))) as port:
+        yield port
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,11 @@
-"""A real ``moira serve`` process on loopback, for tests that need a remote policy server.
+"""Real policy servers on loopback for tests: a ``moira serve`` process, or an app in a thread.
 
 Usage::
 
     with moira_serve("--pool", "metaworld", "--token", "s3cret") as (proc, port):
         ...  # ws://127.0.0.1:<port>
+    with serve_in_thread(build_app(engine, ServerConfig())) as port:
+        ...
 """
 
 from __future__ import annotations
@@ -58,3 +60,37 @@ def moira_serve(*args: str) -> Iterator[tuple[subprocess.Popen, int]]:
         yield proc, port
     finally:
         stop_process(proc)
+
+
+@contextlib.contextmanager
+def serve_in_thread(app: object, start_timeout_s: float = 20.0, **config: object) -> Iterator[int]:
+    """``app`` under a real uvicorn on a free loopback port, in a daemon thread; yields the port.
+
+    Args:
+        app: the ASGI app (``moira.server.app.build_app``).
+        start_timeout_s: how long to wait for the server to listen before failing (a hang guard).
+        **config: further ``uvicorn.Config`` options (``lifespan``, ``ws_per_message_deflate``, ...).
+    """
+    import threading
+
+    import uvicorn
+
+    from moira.server.app import bind
+
+    sock = bind("127.0.0.1", 0)
+    srv = uvicorn.Server(uvicorn.Config(app, log_level="warning", **config))
+    t = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)
+    t.start()
+    t0 = time.monotonic()
+    while not srv.started:
+        if time.monotonic() - t0 > start_timeout_s or not t.is_alive():
+            srv.should_exit = True
+            sock.close()
+            raise RuntimeError("the test server did not start")
+        time.sleep(0.01)
+    try:
+        yield sock.getsockname()[1]
+    finally:
+        srv.should_exit = True
+        t.join(10)
+        sock.close()
