@@ -17,7 +17,7 @@ from moira.experts import ExpertPool
 from moira.tasks.catalog import TaskItem, find_task
 from moira.types import NonBlankStr
 
-__all__ = ["is_lerobot_dataset", "load_jsonl_tasks", "load_lerobot_tasks", "load_lerobot_task_set", "read_lerobot_tasks"]
+__all__ = ["is_lerobot_dataset", "load_jsonl_tasks", "load_lerobot_tasks", "load_lerobot_task_set", "read_jsonl", "read_lerobot_tasks"]
 
 
 class _TaskRow(BaseModel):
@@ -36,6 +36,28 @@ def _row_error(path: Path, line: int, err: ValidationError) -> TaskSetError:
     if e["type"] == "missing":
         return TaskSetError(f"{path}:{line}: field {field!r} is missing (each row needs 'instruction' and 'expert')")
     return TaskSetError(f"{path}:{line}: field {field!r}: {e['msg']} (got {e.get('input')!r})")
+
+
+def read_jsonl(path: Path) -> list[tuple[int, Any]]:
+    """The ``(line number, value)`` of every non-blank line of a JSON Lines file.
+
+    Raises:
+        TaskSetError: a line is not JSON; the message names the file, the line and shows it.
+    """
+    return _jsonl_rows(Path(path).read_text(encoding="utf-8"), path)
+
+
+def _jsonl_rows(text: str, path: Path) -> list[tuple[int, Any]]:
+    rows = []
+    for n, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            rows.append((n, json.loads(line)))
+        except json.JSONDecodeError as err:
+            shown = line.strip() if len(line.strip()) <= 60 else line.strip()[:57] + "..."
+            raise TaskSetError(f"{path}:{n}: not valid JSON ({err.msg}): {shown}") from None
+    return rows
 
 
 def load_jsonl_tasks(path: str | Path, pool: ExpertPool) -> list[TaskItem]:
@@ -61,14 +83,7 @@ def load_jsonl_tasks(path: str | Path, pool: ExpertPool) -> list[TaskItem]:
             raise TaskSetError(f"{path}:{err.lineno}: not valid JSON: {err.msg}") from None
         rows = [(k + 1, r) for k, r in enumerate(data)]  # "line" = row number in the array
     else:
-        for n, line in enumerate(text.splitlines(), start=1):
-            if not line.strip():
-                continue
-            try:
-                rows.append((n, json.loads(line)))
-            except json.JSONDecodeError as err:
-                shown = line.strip() if len(line.strip()) <= 60 else line.strip()[:57] + "..."
-                raise TaskSetError(f"{path}:{n}: not valid JSON ({err.msg}): {shown}") from None
+        rows = _jsonl_rows(text, path)  # the file is read once
     if not rows:
         raise TaskSetError(f"{path}: the task file has no rows")
     items = []
@@ -123,13 +138,7 @@ def _task_from_folder(dataset_dir: Path) -> str:
 
 def _tasks_from_jsonl(path: Path) -> list[tuple[int, str]]:
     out = []
-    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise TaskSetError(f"{path}:{n}: not valid JSON ({err.msg})") from None
+    for n, row in read_jsonl(path):
         if not isinstance(row, dict) or "task" not in row or "task_index" not in row:
             raise TaskSetError(f"{path}:{n}: a row needs 'task_index' and 'task', got {row!r}")
         if not isinstance(row["task"], str) or not row["task"].strip():

@@ -14,13 +14,13 @@ and needs no stored list, so a new rephrasing or task keeps every old assignment
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from moira.errors import InputError, TaskSetError
 from moira.tasks.catalog import DATA, TaskItem, read_data_yaml
+from moira.tasks.files import read_jsonl
 
 __all__ = ["PARTS", "OutOfScopeItem", "load_out_of_scope", "split_items"]
 
@@ -89,13 +89,7 @@ def load_out_of_scope(source: str | Path = BUILTIN_OOD, part: str = "all") -> li
             rows = [(str(k), str(x)) for k, v in data.items() for x in v]
         elif path.suffix == ".jsonl":
             rows = []
-            for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-                if not line.strip():
-                    continue
-                try:
-                    obj = json.loads(line)
-                except json.JSONDecodeError as err:
-                    raise TaskSetError(f"{path}:{n}: not JSON ({err.msg})") from None
+            for n, obj in read_jsonl(path):
                 if not isinstance(obj, dict) or not isinstance(obj.get("instruction"), str):
                     raise TaskSetError(f"{path}:{n}: each row needs an 'instruction' string")
                 if obj.get("expert") is not None:
