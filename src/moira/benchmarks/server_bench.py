@@ -10,7 +10,7 @@ new episode re-routes). Measured per N:
 * direct: the same observations through the same kind of engine in this process, N episodes per
   ``engine.infer`` call (what a caller gets without the network), in the same run;
 * cross-talk: every reply is checked against the action its own expert computes directly for its own
-  observation (``backend.infer_batch`` on that expert alone) and against the expert routing picks;
+  observation (one-query engine episodes with that expert fixed) and against the expert routing picks;
   any mismatch counts;
 * crashes: connection errors, error replies, or a server process that died;
 * CPU: what the server process and the clients spent per step (``/proc``), which the machine's other
@@ -273,6 +273,8 @@ def _cross_talk(engine: Any, rows: list[dict[str, Any]], states: np.ndarray,
                 prompts: list[list[str]]) -> tuple[int, float]:
     """Replies that differ from their own expert's direct action on their own observation, and the
     largest difference seen among the replies of the right expert."""
+    from moira.benchmarks.metaworld_eval import predict_chunks
+
     texts = sorted({p for ps in prompts for p in ps})
     # The engine's own decisions (routing plus its fallback rule).
     want = {p: d.expert_id for p, d in zip(texts, engine.route(texts), strict=True)}
@@ -287,8 +289,9 @@ def _cross_talk(engine: Any, rows: list[dict[str, Any]], states: np.ndarray,
     for expert, rs in by_expert.items():
         for i in range(0, len(rs), 256):
             part = rs[i:i + 256]
-            obs = [{OBS_STATE: states[r["c"], r["k"], r["s"]], OBS_PROMPT: prompts[r["c"]][r["k"]]} for r in part]
-            ref = engine.backend.infer_batch(obs, [expert] * len(part))
+            # Through the engine, as one-query episodes with the expert fixed (no routing, no server).
+            ref = predict_chunks(engine, np.stack([states[r["c"], r["k"], r["s"]] for r in part]),
+                                 [prompts[r["c"]][r["k"]] for r in part], [expert] * len(part))
             for r, a in zip(part, ref, strict=True):
                 if r["actions"].shape != a.shape:
                     bad += 1
