@@ -144,6 +144,10 @@ def write_calibration(path: str | Path, records: Sequence[dict[str, Any]]) -> Pa
     text = text[: at + 1] + render_calibration(merged) + text[at + 1:]
     tmp = path.with_suffix(".yaml.tmp")
     tmp.write_text(text, encoding="utf-8")
-    ExpertPool.from_file(tmp)  # never leave an invalid manifest behind
+    try:
+        ExpertPool.from_file(tmp)  # never leave an invalid manifest behind
+    except Exception:
+        tmp.unlink(missing_ok=True)  # nor a half-written temporary beside it
+        raise
     tmp.replace(path)
     return path
