@@ -21,9 +21,13 @@ def test_grid_covers_conditions_and_pairs_rephrasings():
     held = {i.task for i in items if i.condition == "held_out"}
     assert held == {t for e in pool for t in e.held_out_tasks}
     per = [i for i in items if i.condition == "perturbed" and i.task == "door-open-v3"]
-    assert len(per) == 3 and len({i.instruction for i in per}) == 2  # both rephrasings, cycled
+    # the test half only: one of door-open's two rephrasings, on every episode
+    assert len(per) == 3 and len({i.instruction for i in per}) == 1
     # a rephrased episode k has the start state of original episode k (the drop is paired)
     assert sorted(i.episode for i in per) == [0, 1, 2]
+    every = [i for i in build_items(pool, dataclasses.replace(prof, rephrasings="all"))
+             if i.condition == "perturbed" and i.task == "door-open-v3"]
+    assert len({i.instruction for i in every}) == 2  # without the split: both rephrasings, cycled
     assert "mw_generalist" not in specialists_pool(pool).ids
     assert list(fixed_methods(pool)) == ["backbone", "joint", "oracle"]
 
@@ -106,6 +110,10 @@ def test_report_renders_every_table():
     md = render_markdown(results)
     for title in ("Table 2", "Table 4", "Table 5", "Table 7", "McNemar", "Holm", "Open-loop", "Findings", "joint-compute"):
         assert title in md, title
+    assert "**test half** of the hand-written rephrasings" in md and "noise-selection.json" in md
+    old = dict(results, config={**results["config"], "profile": {k: v for k, v in results["config"]["profile"].items()
+                                                                 if k != "rephrasings"}})
+    assert "no dev / test split" in render_markdown(old)  # results made before the split say so
 
 
 def _cell_results(cells: dict[tuple[str, str], tuple[list[int], list[int]]]) -> dict:

@@ -4,7 +4,8 @@ Every training seed is a pool folder (the shipped seed-0 pool, or one written by
 metaworld --seed N --held-out fold:N --baselines compute,params`). For each pool and condition —
 ``original`` (trained tasks, the catalogue instruction), ``perturbed`` (trained tasks, hand-written
 rephrasings), ``held_out`` (the pool's held-out tasks) and ``held_out_perturbed`` (their rephrasings)
-— every method runs the same seeded (task, start state) episodes:
+— every method runs the same seeded (task, start state) episodes. The rephrased conditions use the
+test half of the rephrasings (``moira.tasks.splits``); the dev half is for tuning:
 
 * ``backbone``: the thin pretrained backbone, no adapter;
 * ``joint``: the joint generalist adapter (as many steps as *one* specialist);
@@ -46,7 +47,8 @@ from moira.engine import BACKBONE_EXPERT, Engine, backend_for_pool
 from moira.errors import InputError, UnknownNameError
 from moira.experts import ExpertPool, load_pool
 from moira.provenance import git_revision
-from moira.tasks.metaworld import families, task_by_id
+from moira.tasks.metaworld import families, metaworld_tasks, task_by_id
+from moira.tasks.splits import PARTS, rephrasings_by_task
 
 CONDITIONS = ("original", "perturbed", "held_out", "held_out_perturbed")
 TRAINED_CONDITIONS = ("original", "perturbed")
@@ -92,10 +94,19 @@ class BenchProfile:
     method_conditions: tuple[tuple[str, tuple[str, ...]], ...] = ()
     # Bootstrap replicates for the seed-and-task cluster intervals.
     bootstrap: int = 2000
+    # Which half of the rephrasings the rephrased conditions use (``moira.tasks.splits``: dev, test
+    # or all). Reports use the test half; the dev half is for tuning (the text-noise selection,
+    # ``metaworld_noise``), so no published figure rests on strings a choice was made on.
+    rephrasings: str = "test"
+    # Methods run (empty: every method of the pool and every router); the text-noise selection
+    # runs only the joint adapter and the oracle specialists.
+    methods: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.max_steps < 1 or self.workers < 1:
             raise InputError(f"profile {self.name!r}: episodes, max_steps and workers must be >= 1")
+        if self.rephrasings not in PARTS:
+            raise InputError(f"profile {self.name!r}: rephrasings must be one of {list(PARTS)}, got {self.rephrasings!r}")
         if not self.pools:
             raise InputError(f"profile {self.name!r}: needs at least one pool")
 
@@ -119,8 +130,9 @@ PROFILES: dict[str, BenchProfile] = {
     "smoke": BenchProfile("smoke", tasks_per_family=1, episodes=2, max_steps=500, routers=(_EX_LOO, _SIMPLE),
                           offline_episodes=1, bootstrap=200),
     # The published profile (README): 3 training seeds, 8 trained + 12 held-out tasks (rotated
-    # folds), 20 start states each, 500-step cap, evaluation seed 2000 (seed 1000 and training seed 0
-    # were used to choose hyperparameters). Evaluation only: the pools are trained beforehand.
+    # folds), 20 start states each, 500-step cap, evaluation seed 2000, the test half of the
+    # rephrasings (training seed 0, evaluation seed 1000 and the dev half were used to choose the
+    # text noise: `metaworld_noise`). Evaluation only: the pools are trained beforehand.
     # Budget (measured ~580 env steps per CPU-second with the policy; ~250 steps per trained-task
     # episode, ~400 per held-out one at the 500 cap): ~7,000 distinct rollouts, ~2.1 M steps,
     # ~30 min on 2 uncontended cores.
@@ -206,10 +218,16 @@ class _Item:
 def build_items(pool: ExpertPool, profile: BenchProfile, trained: dict[str, list[str]] | None = None) -> list[_Item]:
     """The (condition, task, episode, instruction) grid every method runs on, for one pool.
 
-    Rephrasings cycle over episodes: episode ``k`` of a perturbed condition has the same start
-    state as episode ``k`` of the original one (a paired drop).
+    The rephrased conditions use the profile's half of the rephrasings (``rephrasings``: the test
+    half in every published profile; with two rephrasings per task that is one per task). They
+    cycle over episodes: episode ``k`` of a perturbed condition has the same start state as
+    episode ``k`` of the original one (a paired drop).
     """
     catalogue = task_by_id()
+    reph = rephrasings_by_task(metaworld_tasks(), profile.rephrasings)
+    empty = sorted(t for t, r in reph.items() if not r)
+    if empty:
+        raise InputError(f"profile {profile.name!r}: no {profile.rephrasings} rephrasing of {empty}")
     fam_of = {t: f for f, ts in families().items() for t in ts}
     trained = trained if trained is not None else eval_tasks([pool], profile)
     items: list[_Item] = []
@@ -218,12 +236,12 @@ def build_items(pool: ExpertPool, profile: BenchProfile, trained: dict[str, list
             info = catalogue[t]
             for k in range(profile.episodes):
                 items.append(_Item("original", t, fam, k, info.instruction))
-                items.append(_Item("perturbed", t, fam, k, info.perturbed[k % len(info.perturbed)]))
+                items.append(_Item("perturbed", t, fam, k, reph[t][k % len(reph[t])]))
     for t in held_out_of(pool):
         info = catalogue[t]
         for k in range(profile.episodes):
             items.append(_Item("held_out", t, fam_of[t], k, info.instruction))
-            items.append(_Item("held_out_perturbed", t, fam_of[t], k, info.perturbed[k % len(info.perturbed)]))
+            items.append(_Item("held_out_perturbed", t, fam_of[t], k, reph[t][k % len(reph[t])]))
     return items
 
 
@@ -316,6 +334,8 @@ def run_unit(pool_ref: str, seed_label: str, regime: str, prof: BenchProfile, it
     loop = ClosedLoop(prof.seed, prof.max_steps, batch=max(1, len(items)))
     out = []
     for m, expert in ctx.experts.items():
+        if prof.methods and m not in prof.methods:
+            continue
         only = dict(prof.method_conditions).get(m)
         mine = [i for i in items if only is None or i.condition in only]
         if not mine:

@@ -30,6 +30,17 @@ def _p(p: float | None) -> str:
     return (f"{p:.3f}" if p >= 0.001 else f"{p:.1e}") + ("*" if p < 0.05 else "")
 
 
+def _rephrasing_note(part: str) -> str:
+    if part == "all":
+        return ("Rephrased conditions: every hand-written rephrasing of each task (no dev / test split; "
+                "results made before the split was applied).")
+    other = "dev" if part == "test" else "test"
+    return (f"Rephrased conditions: the **{part} half** of the hand-written rephrasings only (`moira.tasks.splits`: "
+            f"one of each task's two); the {other} half is "
+            + ("kept for tuning: the text noise was chosen on it (`docs/metaworld/noise-selection.json`)."
+               if part == "test" else "the one reports use."))
+
+
 def _methods(results: dict) -> list[str]:
     return list(results["config"]["methods"])
 
@@ -57,6 +68,7 @@ def render_markdown(results: dict) -> str:
         + "; ".join(f"{f}: {', '.join(ts)}" for f, ts in cfg["trained_tasks"].items()) + ".",
         "Held-out tasks (one fold per seed, retrained): "
         + "; ".join(f"{s}: {', '.join(ts)}" for s, ts in cfg["held_out"].items()) + ".", "",
+        _rephrasing_note(prof.get("rephrasings", "all")), "",
         "Every figure is the mean ± sd over training seeds of the per-seed success rate (%); brackets: 95% "
         "percentile bootstrap over training seeds and tasks. Tests are paired (every method runs the same "
         "(seed, task, start state) episodes): exact McNemar on discordant pairs pooled over seeds, CMH "

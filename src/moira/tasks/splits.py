@@ -19,10 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from moira.errors import InputError, TaskSetError
-from moira.tasks.catalog import DATA, TaskItem, read_data_yaml
+from moira.tasks.catalog import DATA, TaskInfo, TaskItem, read_data_yaml
 from moira.tasks.files import read_jsonl
 
-__all__ = ["PARTS", "OutOfScopeItem", "load_out_of_scope", "split_items"]
+__all__ = ["PARTS", "OutOfScopeItem", "load_out_of_scope", "rephrasings_by_task", "split_items"]
 
 #: The halves ``split_items`` and ``load_out_of_scope`` understand (``all``: no split).
 PARTS: tuple[str, ...] = ("dev", "test", "all")
@@ -51,6 +51,21 @@ def split_items(items: Sequence[TaskItem], part: str) -> list[TaskItem]:
         if ((i + j) % 2 == 0) == (part == "dev"):
             out.append(it)
     return out
+
+
+def rephrasings_by_task(tasks: Sequence[TaskInfo], part: str) -> dict[str, tuple[str, ...]]:
+    """Task id → its rephrasings in half ``part``, by the rule above over ``tasks`` in the order given.
+
+    Pass the whole catalogue in catalogue order (``metaworld_tasks()``), not a subset: the rule is
+    positional, and a subset would renumber the tasks. Over a pool that owns every task of the
+    catalogue this is what ``split_items(load_task_set(..., perturbed=True), part)`` gives.
+    """
+    _check(part)
+    items = [TaskItem(text, t.suite, t.id, "perturbed") for t in tasks for text in t.perturbed]
+    out: dict[str, list[str]] = {t.id: [] for t in tasks}
+    for it in split_items(items, part):
+        out[str(it.task)].append(it.instruction)
+    return {k: tuple(v) for k, v in out.items()}
 
 
 @dataclass(frozen=True)
