@@ -152,6 +152,17 @@ def test_defaults_write_no_new_options(pool_dir):
     assert [e.id for e in load_pool(pool_dir)][-1] == "mw_generalist"
 
 
+def test_text_noise_is_an_option_named_in_the_rebuild_only_when_changed(pool_dir, tmp_path):
+    meta = yaml.safe_load((pool_dir / "pool.yaml").read_text())["meta"]
+    assert meta["train_config"]["text_noise"] == 0.04 and "--text-noise" not in meta["rebuild"]
+    cfg = TrainConfig(dataset=_dataset(tmp_path), out=tmp_path / "pool", backbone_steps=3, adapter_steps=3, batch_size=8,
+                      lora_rank=2, lora_alpha=4, model=MetaWorldMLPConfig(hidden=16, text_proj=8), text_noise=0.02)
+    meta = yaml.safe_load((train_pool(cfg, encoder=ENC, progress=False) / "pool.yaml").read_text())["meta"]
+    assert meta["train_config"]["text_noise"] == 0.02 and "--text-noise 0.02 " in meta["rebuild"]
+    with pytest.raises(Exception, match="text_noise"):
+        TrainConfig(dataset="x", out="y", text_noise=-0.1)
+
+
 def test_rotated_fold_and_matched_baselines(tmp_path):
     from moira.train.metaworld import BASELINE_IDS, HELD_OUT_FOLDS
 

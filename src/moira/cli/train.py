@@ -43,6 +43,7 @@ def train_metaworld_cmd(
     record_episodes: int = typer.Option(0, help="If > 0 and DATASET does not exist, record this many demos per task first."),
     held_out: str = typer.Option("", help="Comma-separated held-out tasks, or fold:N (HELD_OUT_FOLDS); default: the catalogue's."),
     baselines: str = typer.Option("", help="Extra joint adapters, comma-separated: compute (n_families x steps), params (n_families x rank)."),
+    text_noise: float = typer.Option(None, help="Std of the noise on the instruction embedding in training (default: TrainConfig's, chosen by scripts/select_metaworld_noise.sh)."),
 ) -> None:
     """Train the Meta-World backbone, one LoRA adapter per family and the joint generalist."""
     from rich.console import Console
@@ -63,6 +64,7 @@ def train_metaworld_cmd(
     cfg = TrainConfig(dataset=dataset, out=out, seed=seed, backbone_steps=backbone_steps,
                       backbone_demos_per_task=backbone_demos, adapter_steps=adapter_steps, lora_rank=lora_rank,
                       lora_alpha=2 * lora_rank, model=MetaWorldMLPConfig(horizon=horizon), held_out=held,
-                      baselines=tuple(b for b in baselines.split(",") if b))
+                      baselines=tuple(b for b in baselines.split(",") if b),
+                      **({"text_noise": text_noise} if text_noise is not None else {}))
     path = train_pool(cfg, console=console)
     typer.echo(f"wrote pool {path / 'pool.yaml'}")

@@ -98,6 +98,10 @@ GENERALIST_DESCRIPTIONS = {
 }
 
 
+# The text-noise default (TrainConfig.text_noise); a rebuild command names --text-noise only when it differs.
+TEXT_NOISE_DEFAULT = 0.04
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything `moira train metaworld` needs; the seed rebuilds every artefact."""
@@ -125,8 +129,10 @@ class TrainConfig:
     batch_size: int = 256
     # Std of Gaussian noise added per dimension to the (unit-norm) instruction embedding in training,
     # then renormalised: a rephrasing moves the MiniLM embedding by ~0.6 in L2, and without this
-    # the policy treats an unseen wording as an unknown task. 0 disables it.
-    text_noise: float = 0.04
+    # the policy treats an unseen wording as an unknown task. 0 disables it. The value is chosen on
+    # training seed 0, evaluation seed 1000 and the dev half of the rephrasings
+    # (scripts/select_metaworld_noise.sh, docs/metaworld/noise-selection.json).
+    text_noise: float = TEXT_NOISE_DEFAULT
     # Backbone sizes (horizon = action-chunk length).
     model: MetaWorldMLPConfig = field(default_factory=MetaWorldMLPConfig)
     # Held-out tasks (None: the catalogue's, as the shipped pool). Trained by nothing.
@@ -135,6 +141,8 @@ class TrainConfig:
     baselines: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        if not self.text_noise >= 0:
+            raise InputError(f"TrainConfig.text_noise must be >= 0, got {self.text_noise}")
         bad = [b for b in self.baselines if b not in BASELINE_IDS]
         if bad:
             raise InputError(f"TrainConfig.baselines: unknown {bad}; known: {sorted(BASELINE_IDS)}")
@@ -403,8 +411,8 @@ def train_pool(cfg: TrainConfig, encoder: Any = None, progress: bool = True, con
                             f"{max(len(v) for v in demos.values())} --out {cfg.out} --seed {cfg.seed} "
                             + (f"--held-out {','.join(cfg.held_out)} " if cfg.held_out is not None else "")
                             + (f"--baselines {','.join(cfg.baselines)} " if cfg.baselines else "")
-                            + 
-                            f"(records the demonstrations with `moira data record metaworld --seed {cfg.seed}` first "
+                            + (f"--text-noise {cfg.text_noise:g} " if cfg.text_noise != TEXT_NOISE_DEFAULT else "")
+                            +                             f"(records the demonstrations with `moira data record metaworld --seed {cfg.seed}` first "
                             "when the dataset folder does not exist)",
                  "dataset_info": {k: v for k, v in read_lerobot(cfg.dataset).info.get("moira", {}).items() if k != "env_of_task"}},
     }
