@@ -153,3 +153,11 @@ def test_p_values_that_underflow_are_not_printed_as_zero():
     # statsmodels' CMH gives p = 0.0 when the chi-square tail underflows (the committed report printed 0.0e+00).
     assert _p(0.0) == "<1e-300*"
     assert _p(2.4e-05) == "2.4e-05*" and _p(0.55) == "0.550" and _p(None) == "–"
+
+
+def test_the_cli_records_its_command_line(monkeypatch):
+    from moira.cli.bench_metaworld import _command_line
+
+    monkeypatch.setattr("sys.argv", ["/x/moira", "bench", "metaworld", "--profile", "standard", "--out", "a b"])
+    monkeypatch.setenv("MOIRA_NUM_THREADS", "1")
+    assert _command_line() == "MOIRA_NUM_THREADS=1 moira bench metaworld --profile standard --out 'a b'"

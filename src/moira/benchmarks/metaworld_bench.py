@@ -369,6 +369,7 @@ def run_bench(
     profile: str | BenchProfile = "smoke", out: str | Path | None = None, pool: str | ExpertPool | None = None,
     regime: str = "multi-lora", offline_dataset: str | Path | None = None, console: Any = None,
     progress: bool = True, encoder: Any = None, pools: list[str] | None = None, workers: int | None = None,
+    command: str | None = None,
 ) -> dict:
     """Run the benchmark and write ``results.json``, ``report.md`` and charts to ``out``.
 
@@ -381,6 +382,7 @@ def run_bench(
         encoder: a text encoder object (tests); forces one process (objects do not cross processes).
         pools: pool names or folders, one per training seed, instead of the profile's.
         workers: worker processes instead of the profile's.
+        command: the command line to record in the results and the report (the CLI passes its own).
     """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -501,6 +503,7 @@ def run_bench(
                    "note": "every method runs through the episode engine; identical (task, instruction, expert, "
                            "episode) rollouts are simulated once per (pool, task) unit and shared"},
         "git_revision": revision,
+        **({"command": command} if command else {}),
         "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
                     "loadavg_start": list(load_start)},
         "timing": timing,

@@ -13,11 +13,20 @@ Mount with ``bench_app.command("metaworld")(moira.cli.bench_metaworld.bench_meta
 from __future__ import annotations
 
 import json
+import os
+import shlex
+import sys
 from pathlib import Path
 
 import typer
 
 from moira.cli.common import handle_errors
+
+
+def _command_line() -> str:
+    """This invocation as a shell line (with MOIRA_NUM_THREADS when set), for the report."""
+    env = f"MOIRA_NUM_THREADS={os.environ['MOIRA_NUM_THREADS']} " if "MOIRA_NUM_THREADS" in os.environ else ""
+    return env + " ".join(["moira", *(shlex.quote(x) for x in sys.argv[1:])])
 
 
 @handle_errors
@@ -38,7 +47,8 @@ def bench_metaworld(
 
     console = Console(stderr=True)
     res = run_bench(profile, out=out, pool=pool, regime=regime, offline_dataset=offline_dataset, console=console,
-                    pools=[p for p in pools.split(",") if p] if pools else None, workers=workers)
+                    pools=[p for p in pools.split(",") if p] if pools else None, workers=workers,
+                    command=_command_line())
     summary = {"out": str(out), "findings": res["findings"], "routing": res["routing"], "timing": res["timing"]}
     if json_out:
         typer.echo(json.dumps(summary, default=float))
