@@ -23,6 +23,9 @@ def test_sixteen_concurrent_episodes_on_different_experts_get_their_own_actions_
     assert row["clients"] == 16 and row["server"]["replies"] == 16 * 2 * 8
     assert row["cross_talk"] == 0 and row["errors"] == 0  # every action is its own expert's, computed directly
     assert row["server"]["mean_batch_size"] > 1  # robots on different experts really shared batches
+    # 32 episode starts, each either routed or answered from the server's route cache
+    assert row["server"]["route_cache_hits"] + row["server"]["route_cache_misses"] == 16 * 2
+    assert row["server"]["route_cache_misses"] >= 16
     assert res["summary"]["server_alive"] and res["targets"]["cross_talk"]["met"]
     assert "experts mw_articulate, mw_press, mw_grasp, mw_push" in res["server_banner"][1]
 

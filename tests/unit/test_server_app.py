@@ -184,6 +184,17 @@ def test_metrics(server):
     assert 'moira_route_seconds_count{expert="drawer"} 1.0' in text
 
 
+def test_route_cache_counts_in_metrics_and_healthz():
+    engine, _ = make_engine()
+    engine = Engine(engine.router, engine.backend, route_cache=8)
+    with TestClient(build_app(engine, ServerConfig())) as c:
+        for eid in ("r1", "r2"):  # the same instruction twice: routed once
+            c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": eid})
+        text = c.get("/metrics").text
+        assert "moira_route_cache_hits_total 1.0" in text and "moira_route_cache_misses_total 1.0" in text
+        assert c.get("/healthz").json()["route_cache"] == {"hits": 1, "misses": 1, "size": 1, "capacity": 8}
+
+
 def test_openapi_schema_is_served(server):
     c, *_ = server
     paths = c.get("/openapi.json").json()["paths"]

@@ -60,6 +60,10 @@ class BenchConfig:
     batch_window_ms: float = 5.0
     # Rounds over all client counts (alternating); steps per second is the median over rounds.
     rounds: int = 3
+    # The server's route cache (``moira serve --route-cache``; the in-process engine gets the same):
+    # the instructions repeat over rounds, as a fleet's do, so rounds after the first hit it. 0: every
+    # episode is routed from scratch.
+    route_cache: int = 4096
     # Untimed steps before the phases (both paths), so lazy initialisation is not measured.
     warmup_steps: int = 30
     seed: int = 0
@@ -67,6 +71,8 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if not self.clients or min(self.clients) < 1:
             raise InputError(f"clients must be positive whole numbers, got {self.clients}")
+        if self.route_cache < 0:
+            raise InputError(f"route_cache must be 0 (off) or a number of instructions, got {self.route_cache}")
         if self.steps < 1 or self.episodes < 1 or self.rounds < 1:
             raise InputError(f"steps, episodes and rounds must be at least 1, got {self.steps}, {self.episodes} "
                              f"and {self.rounds}")
@@ -250,16 +256,20 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
-def _scrape(port: int) -> tuple[float, float]:
-    """The server's engine batches: (sum of batch sizes, number of batches)."""
+_SCRAPED = ("moira_batch_size_sum", "moira_batch_size_count", "moira_route_cache_hits_total",
+            "moira_route_cache_misses_total")
+
+
+def _scrape(port: int) -> tuple[float, float, float, float]:
+    """The server's counters: (sum of batch sizes, number of batches, route cache hits, misses)."""
     import httpx
 
     text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
-    vals = {}
-    for key in ("moira_batch_size_sum", "moira_batch_size_count"):
+    vals = []
+    for key in _SCRAPED:
         m = re.search(rf"^{key} (\S+)$", text, re.M)
-        vals[key] = float(m.group(1)) if m else 0.0
-    return vals["moira_batch_size_sum"], vals["moira_batch_size_count"]
+        vals.append(float(m.group(1)) if m else 0.0)
+    return vals[0], vals[1], vals[2], vals[3]
 
 
 # Largest difference between a reply and its own expert's direct action that is still the same action.
@@ -318,12 +328,12 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
     pool = load_pool(cfg.pool)
     texts = _instructions(pool)
     args = ["--pool", cfg.pool, "--regime", cfg.regime, "--batch-window-ms", str(cfg.batch_window_ms),
-            "--max-batch", str(max(max(cfg.clients), 1))]
+            "--max-batch", str(max(max(cfg.clients), 1)), "--route-cache", str(cfg.route_cache)]
     say(f"starting moira serve {' '.join(args)}")
     with ServerProcess(args) as server:
         say(f"server on port {server.port}; loading the in-process engine")
         backend = backend_for_pool(pool, regime=cfg.regime, bare_expert=None)
-        engine = Engine(make_router(None, pool), backend)
+        engine = Engine(make_router(None, pool), backend, route_cache=cfg.route_cache)
         dim = int(backend.observation_spec()[OBS_STATE]["shape"][0])
         # warm-up, untimed
         w = _states(BenchConfig(clients=(1,), steps=cfg.warmup_steps, episodes=1, seed=cfg.seed + 1), 1, dim)
@@ -331,7 +341,7 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
         _direct_phase(engine, w, wp)
         _run(_server_phase(server.port, w, wp))
         acc: dict[int, dict[str, Any]] = {n: {"s_lat": [], "s_rate": [], "d_lat": [], "d_rate": [], "b_sum": 0.0,
-                                              "b_n": 0.0, "xt": 0, "worst": 0.0, "errors": 0, "replies": 0,
+                                              "b_n": 0.0, "hits": 0.0, "misses": 0.0, "xt": 0, "worst": 0.0, "errors": 0, "replies": 0,
                                               "server_cpu_s": 0.0, "client_cpu_s": 0.0}
                                           for n in cfg.clients}
         # Rounds alternate over the client counts, so load from elsewhere on the machine hits them alike;
@@ -358,6 +368,8 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
                 a["d_rate"].append(total / d_wall)
                 a["b_sum"] += b1[0] - b0[0]
                 a["b_n"] += b1[1] - b0[1]
+                a["hits"] += b1[2] - b0[2]
+                a["misses"] += b1[3] - b0[3]
                 a["xt"] += xt
                 a["worst"] = max(a["worst"], worst)
                 a["errors"] += errors + (total - len(s_rows) if not errors else 0)
@@ -377,6 +389,8 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
                     "steps_per_s": float(np.median(a["s_rate"])),
                     "steps_per_s_rounds": a["s_rate"],
                     "mean_batch_size": a["b_sum"] / a["b_n"] if a["b_n"] else None,
+                    # Instructions the server answered from its route cache, and ones it routed.
+                    "route_cache_hits": int(a["hits"]), "route_cache_misses": int(a["misses"]),
                     "replies": a["replies"],
                     # CPU the server process and the clients spent per step: what the machine's load
                     # does not change (wall-clock figures above swing with it).

@@ -45,6 +45,8 @@ def serve(
     max_frame_bytes: Annotated[int, typer.Option(help="Refuse websocket frames and HTTP bodies above this size.")] = 8 * 1024 * 1024,
     episode_timeout_s: Annotated[float, typer.Option(help="End episodes idle for this long (s).")] = 600.0,
     router: Annotated[str | None, typer.Option("--router", "-r", help="Router name (default: the pool's).")] = None,
+    route_cache: Annotated[int, typer.Option(help="Keep the routing decisions of this many distinct instructions "
+                                             "(a repeated instruction is not routed again; 0: route every time).")] = 4096,
     device: Annotated[str, typer.Option(help="cpu | cuda | cuda:N.")] = "cpu",
     log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "warning",
 ) -> None:
@@ -64,13 +66,14 @@ def serve(
     # The pool's experts only (the bare backbone is no expert the router can choose); a bad adapter
     # file is refused here.
     backend = backend_for_pool(p, regime=regime, device=device, bare_expert=None)
-    engine = Engine(make_router(router, p), backend)
+    engine = Engine(make_router(router, p), backend, route_cache=route_cache)
     app = build_app(engine, cfg)
     h, bound = sock.getsockname()[:2]
     shown = f"[{h}]" if ":" in h else h
     print(f"moira serve: listening on ws://{shown}:{bound} (HTTP http://{shown}:{bound}/v1, docs /docs, metrics /metrics)",
           flush=True)
-    print(f"moira serve: pool {p.name!r}, regime {regime}, router {engine.metadata()['router']}, "
+    print(f"moira serve: pool {p.name!r}, regime {regime}, router {engine.metadata()['router']} "
+          f"(route cache {route_cache or 'off'}), "
           f"experts {', '.join(backend.expert_ids)}; actions ({backend.horizon}, {backend.action_dim})", flush=True)
     if not _loopback(h) and token is None:
         err_console.print(f"warning: listening on {h} without a token: anyone who can reach this port can drive the robots",
@@ -92,6 +95,7 @@ def bench_server(
     pool: Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")] = "metaworld",
     regime: Annotated[str, typer.Option(help="resident | disk-swap | multi-lora.")] = "multi-lora",
     batch_window_ms: Annotated[float, typer.Option(help="The server's batch window (ms).")] = 5.0,
+    route_cache: Annotated[int, typer.Option(help="The server's route cache (0: every episode routed from scratch).")] = 4096,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else on stdout.")] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Also write the JSON result to this file.")] = None,
 ) -> None:
@@ -104,7 +108,7 @@ def bench_server(
     except ValueError:
         raise InputError(f"--clients takes comma-separated whole numbers, got {clients!r}") from None
     cfg = BenchConfig(clients=counts, steps=steps, episodes=episodes, rounds=rounds, pool=pool, regime=regime,
-                      batch_window_ms=batch_window_ms)
+                      batch_window_ms=batch_window_ms, route_cache=route_cache)
     quiet_libraries()
     result = run_server_bench(cfg, progress=lambda msg: err_console.print(msg, markup=False, highlight=False))
     if out is not None:

@@ -13,6 +13,7 @@ from moira.engine.backends import (
 )
 from moira.engine.episodes import Engine, EpisodeRecord, StepResult, fixed_decision
 from moira.engine.mixed import CompositeBackend, backend_for_mixed_pool
+from moira.engine.route_cache import RouteCache
 
 __all__ = [
     "BACKBONE_EXPERT",
@@ -22,6 +23,7 @@ __all__ = [
     "ExpertBackend",
     "PolicyBackend",
     "RegimeBackend",
+    "RouteCache",
     "StepResult",
     "backend_for_mixed_pool",
     "backend_for_pool",

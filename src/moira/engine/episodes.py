@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from moira.engine.backends import ExpertBackend
+from moira.engine.route_cache import RouteCache
 from moira.errors import AbstentionError, ConfigError, InputError, UnknownNameError
 from moira.routers.base import Router, check_instruction
 from moira.types import OBS_PROMPT, RouteDecision
@@ -131,6 +132,8 @@ class Engine:
         fallback: the expert taking abstained decisions (default: the router's pool's fallback). It
             may lie outside the router's pool (e.g. a generalist the router never chooses).
         validate: check that every expert the router can choose (and the fallback) is served.
+        route_cache: keep the decisions of this many distinct instructions (``RouteCache``: a repeated
+            instruction is not routed again; its decision is flagged ``"cached"``). 0: route every time.
 
     Raises:
         ConfigError: an expert the router can choose is not served by the backend.
@@ -138,7 +141,7 @@ class Engine:
 
     def __init__(
         self, router: Router, backend: ExpertBackend, replan_every: int | None = None,
-        fallback: str | None = None, validate: bool = True,
+        fallback: str | None = None, validate: bool = True, route_cache: int = 0,
     ):
         self.router = router
         self.backend = backend
@@ -156,6 +159,9 @@ class Engine:
                     f"the backend does not serve expert(s) {sorted(set(missing))} of pool {self.pool.name!r} "
                     f"(it serves {sorted(served)})"
                 )
+        if route_cache < 0:
+            raise InputError(f"route_cache must be 0 (off) or a number of instructions, got {route_cache}")
+        self.route_cache = RouteCache(route_cache) if route_cache else None
         self._episodes: dict[str, _Episode] = {}
         self._lock = threading.RLock()
         self._ids = itertools.count()
@@ -179,7 +185,11 @@ class Engine:
             AbstentionError: an instruction is abstained on and there is no fallback.
         """
         texts = [check_instruction(t) for t in instructions]
-        return [self._resolve(d) for d in self.router.route_batch(texts)] if texts else []
+        if not texts:
+            return []
+        cache = self.route_cache
+        decisions = cache.route(texts, self.router.route_batch) if cache is not None else self.router.route_batch(texts)
+        return [self._resolve(d) for d in decisions]
 
     def start(
         self, instruction: str, episode_id: str | None = None, expert_id: str | None = None,
@@ -385,7 +395,7 @@ class Engine:
         return ep
 
     def _reroute(self, ep: _Episode, text: str, decision: RouteDecision | None = None) -> None:
-        d = decision if decision is not None else self._resolve(self.router.route(text))
+        d = decision if decision is not None else self.route([text])[0]
         switch_ms = self._prepare(d.expert_id) if d.expert_id != ep.decision.expert_id else 0.0
         self.backend.reset(d.expert_id)  # a new prompt is a new episode for the expert, too
         ep.decision = d

@@ -253,7 +253,7 @@ class _State:
 
     def __init__(self, engine: Any, config: ServerConfig):
         self.engine, self.config = engine, config
-        self.metrics = ServerMetrics()
+        self.metrics = ServerMetrics(getattr(engine, "route_cache", None))
         self.connections = 0
         self.batch_stats = BatchStats()
         self._batcher: Batcher | None = None
@@ -419,7 +419,9 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
 
     @app.get("/healthz")
     async def healthz() -> dict[str, Any]:
-        return {"status": "ok", "pool": state.metadata["pool"], "connections": state.connections}
+        cache = getattr(engine, "route_cache", None)
+        return {"status": "ok", "pool": state.metadata["pool"], "connections": state.connections,
+                "route_cache": cache.stats() if cache is not None else None}
 
     @app.get("/metrics")
     async def metrics() -> Response:

@@ -10,6 +10,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client import CONTENT_TYPE_LATEST as CONTENT_TYPE  # noqa: N811
 
 __all__ = ["CONTENT_TYPE", "ServerMetrics"]
@@ -19,12 +20,35 @@ _LATENCY_BUCKETS = (0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
 
-class ServerMetrics:
-    """The server's counters and histograms, and their text exposition."""
+class _RouteCacheCollector:
+    """The engine's route cache, read at each scrape (its counters live in the engine)."""
 
-    def __init__(self) -> None:
+    def __init__(self, cache: Any):
+        self.cache = cache
+
+    def collect(self) -> Any:
+        s = self.cache.stats()
+        hits = CounterMetricFamily("moira_route_cache_hits", "Instructions answered from the route cache.")
+        hits.add_metric([], s["hits"])
+        misses = CounterMetricFamily("moira_route_cache_misses", "Instructions the router had to route.")
+        misses.add_metric([], s["misses"])
+        size = GaugeMetricFamily("moira_route_cache_size", "Decisions held by the route cache.")
+        size.add_metric([], s["size"])
+        return [hits, misses, size]
+
+
+class ServerMetrics:
+    """The server's counters and histograms, and their text exposition.
+
+    Args:
+        route_cache: the engine's ``RouteCache`` (its hits and misses are exported), or None.
+    """
+
+    def __init__(self, route_cache: Any = None) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
+        if route_cache is not None:
+            r.register(_RouteCacheCollector(route_cache))
         self.requests = Counter("moira_requests", "Requests served or refused.", ["transport", "endpoint"], registry=r)
         self.errors = Counter("moira_errors", "Requests answered with an error.", ["transport", "kind"], registry=r)
         self.batch_size = Histogram("moira_batch_size", "Episodes per engine batch.", buckets=_BATCH_BUCKETS, registry=r)

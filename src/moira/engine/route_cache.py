@@ -1,0 +1,84 @@
+"""A bounded LRU of routing decisions, keyed by instruction text.
+
+A fleet repeats its instructions ("pick up the cup" is asked every shift), and a router is a
+deterministic function of the text for a fixed pool: its decision for a text it has seen is the one
+it gave before. Routing costs an encoder pass per new text (MiniLM: ~5-20 ms on a CPU core, not
+amortised by batching, since it is compute-bound per token) or an LM call (~0.1-1 s); a hit costs a
+dict lookup. A hit returns the stored decision with ``latency_ms`` set to the lookup's own time and
+the flag ``"cached"``, so what a caller reads as routing time is what routing took.
+
+Only exact texts hit (after ``check_instruction``'s whitespace strip): a rephrasing is a new text and
+is routed. The cache never outlives its engine (router and pool are fixed for an engine's life).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+from moira.types import RouteDecision
+
+__all__ = ["RouteCache"]
+
+
+class RouteCache:
+    """At most ``capacity`` decisions, least recently used evicted first.
+
+    Args:
+        capacity: how many distinct instructions to keep (at least 1).
+    """
+
+    def __init__(self, capacity: int):
+        if capacity < 1:
+            raise ValueError(f"a route cache holds at least 1 decision, got capacity {capacity}")
+        self.capacity = int(capacity)
+        self._items: collections.OrderedDict[str, RouteDecision] = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def route(self, texts: Sequence[str], route_batch: Callable[[list[str]], list[RouteDecision]]) -> list[RouteDecision]:
+        """Decisions for ``texts``: stored ones where there are, else one ``route_batch`` call over the
+        distinct new texts (each routed once, however often it repeats in ``texts``)."""
+        t0 = time.perf_counter()
+        out: list[RouteDecision | None] = [None] * len(texts)
+        missing: dict[str, list[int]] = {}
+        with self._lock:
+            for i, t in enumerate(texts):
+                d = self._items.get(t)
+                if d is None:
+                    missing.setdefault(t, []).append(i)
+                else:
+                    self._items.move_to_end(t)
+                    out[i] = d
+        lookup_ms = (time.perf_counter() - t0) * 1e3
+        hit = [i for i, d in enumerate(out) if d is not None]
+        for i in hit:
+            out[i] = dataclasses.replace(out[i], latency_ms=lookup_ms, flags=(*out[i].flags, "cached"))  # type: ignore[union-attr,arg-type]
+        if missing:
+            fresh = route_batch(list(missing))
+            with self._lock:
+                for t, d in zip(missing, fresh, strict=True):
+                    self._items[t] = d
+                    self._items.move_to_end(t)
+                while len(self._items) > self.capacity:
+                    self._items.popitem(last=False)
+            for t, d in zip(missing, fresh, strict=True):
+                for i in missing[t]:
+                    out[i] = d
+        with self._lock:
+            self.hits += len(hit)
+            self.misses += len(texts) - len(hit)
+        return out  # type: ignore[return-value]
+
+    def stats(self) -> dict[str, int]:
+        """Texts answered from the cache (hits) and texts that needed routing (misses; a text repeated
+        within one call is routed once but counts at each place), and the decisions held."""
+        with self._lock:
+            return {"hits": self.hits, "misses": self.misses, "size": len(self._items), "capacity": self.capacity}

@@ -1,0 +1,145 @@
+"""The engine's route cache: a repeated instruction is not routed again, and nothing else changes."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from moira.engine import Engine, RouteCache
+from moira.errors import AbstentionError, InputError
+from moira.routers import make_router
+from moira.testing import EchoBackend, fake_observation, hashing_encoder, tiny_pool
+
+DRAWER, BOWL = "open the top drawer", "put the black bowl on the plate"
+
+
+class CountingRouter:
+    """Wraps a router and records every text it was asked to route."""
+
+    def __init__(self, router):
+        self.inner, self.pool, self.name = router, router.pool, router.name
+        self.asked: list[str] = []
+
+    def route(self, text, exclude_task=None):
+        return self.route_batch([text])[0]
+
+    def route_batch(self, texts, exclude_tasks=None):
+        self.asked += list(texts)
+        return self.inner.route_batch(texts)
+
+
+def _router(pool=None, **kw):
+    return CountingRouter(make_router("embedding", pool or tiny_pool(), encoder=hashing_encoder(512),
+                                      descriptions="examples", cache=False, **kw))
+
+
+def test_lru_keeps_capacity_and_evicts_the_least_recently_used():
+    r = _router()
+    cache = RouteCache(2)
+    cache.route([DRAWER, BOWL], r.route_batch)
+    cache.route([DRAWER], r.route_batch)  # DRAWER is now the most recent
+    cache.route(["go to the kitchen"], r.route_batch)  # evicts BOWL
+    assert len(cache) == 2
+    r.asked.clear()
+    cache.route([DRAWER, BOWL], r.route_batch)
+    assert r.asked == [BOWL]
+    assert cache.stats() == {"hits": 2, "misses": 4, "size": 2, "capacity": 2}
+
+
+def test_a_hit_is_the_same_decision_flagged_cached_with_its_own_lookup_time():
+    r = _router()
+    cache = RouteCache(8)
+    fresh = cache.route([DRAWER], r.route_batch)[0]
+    hit = cache.route([DRAWER], r.route_batch)[0]
+    assert "cached" not in fresh.flags and "cached" in hit.flags
+    assert (hit.expert_id, hit.scores, hit.confidence, hit.abstained) == (fresh.expert_id, fresh.scores,
+                                                                          fresh.confidence, fresh.abstained)
+    assert hit.latency_ms >= 0.0
+
+
+def test_a_text_repeated_within_one_call_is_routed_once():
+    r = _router()
+    out = RouteCache(8).route([DRAWER, BOWL, DRAWER, DRAWER], r.route_batch)
+    assert r.asked == [DRAWER, BOWL]
+    assert [d.expert_id for d in out] == ["drawer", "bowl", "drawer", "drawer"]
+
+
+def test_a_failing_router_stores_nothing():
+    cache = RouteCache(8)
+
+    def broken(texts):
+        raise RuntimeError("the LM endpoint is down")
+
+    with pytest.raises(RuntimeError, match="down"):
+        cache.route([DRAWER], broken)
+    assert len(cache) == 0
+
+
+def test_capacity_must_be_positive():
+    with pytest.raises(ValueError, match="at least 1"):
+        RouteCache(0)
+
+
+def test_engine_routes_each_instruction_once_across_episodes_and_robots():
+    r = _router()
+    eng = Engine(r, EchoBackend(tiny_pool().ids), route_cache=16)
+    eng.infer({"a": fake_observation(prompt=DRAWER), "b": fake_observation(prompt=BOWL)})
+    eng.infer({"a": fake_observation(prompt=BOWL), "b": fake_observation(prompt=DRAWER)})  # both re-route
+    eng.start(DRAWER, episode_id="c")
+    assert r.asked == [DRAWER, BOWL]
+    out = eng.infer({"a": fake_observation(), "b": fake_observation(), "c": fake_observation()})
+    assert {e: s.expert for e, s in out.items()} == {"a": "bowl", "b": "drawer", "c": "drawer"}
+    rec = eng.end("a")
+    assert [d["expert"] for d in rec.decisions] == ["drawer", "bowl"]
+    assert "cached" in rec.decisions[1]["flags"]
+    assert eng.route_cache.stats()["hits"] == 3
+
+
+def test_engine_without_a_cache_routes_every_time():
+    r = _router()
+    eng = Engine(r, EchoBackend(tiny_pool().ids))
+    assert eng.route_cache is None
+    eng.start(DRAWER, episode_id="a")
+    eng.start(DRAWER, episode_id="b")
+    assert r.asked == [DRAWER, DRAWER]
+    with pytest.raises(InputError, match="route_cache"):
+        Engine(r, EchoBackend(tiny_pool().ids), route_cache=-1)
+
+
+def test_a_cached_abstention_still_goes_to_the_fallback_or_is_refused_each_time():
+    eng = Engine(_router(threshold=1.0), EchoBackend(tiny_pool().ids), route_cache=4)
+    for eid in ("a", "b"):
+        d = eng.start(DRAWER, episode_id=eid)
+        assert d.abstained and d.expert_id == "generalist" and "fallback" in d.flags
+    no_fallback = tiny_pool(fallback=None)
+    eng = Engine(_router(no_fallback, threshold=1.0), EchoBackend(no_fallback.ids), route_cache=4)
+    for eid in ("a", "b"):  # the second refusal comes from the cached decision
+        with pytest.raises(AbstentionError, match="no fallback"):
+            eng.start(DRAWER, episode_id=eid)
+    assert eng.route_cache.stats()["hits"] == 1 and eng.live == []
+
+
+def test_concurrent_callers_get_their_own_decisions():
+    eng = Engine(_router(), EchoBackend(tiny_pool().ids), route_cache=2)  # small: evictions race too
+    texts = [DRAWER, BOWL, "open the top drawer please", "put the bowl on the plate"]
+    want = {t: d.expert_id for t, d in zip(texts, Engine(_router(), EchoBackend(tiny_pool().ids)).route(texts), strict=True)}
+    errors = []
+
+    def work(k):
+        try:
+            for i in range(60):
+                t = texts[(i + k) % len(texts)]
+                if eng.route([t])[0].expert_id != want[t]:
+                    errors.append(t)
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(repr(err))
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert errors == []
+    s = eng.route_cache.stats()
+    assert s["hits"] + s["misses"] == 240 and s["size"] <= 2
