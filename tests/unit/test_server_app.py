@@ -15,7 +15,7 @@ from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
 from moira.engine import Engine, PolicyBackend, check_state
-from moira.errors import AdapterError
+from moira.errors import AdapterError, InputError
 from moira.routers import make_router
 from moira.server import wire
 from moira.server.app import ServerConfig, build_app
@@ -350,9 +350,9 @@ def test_batcher_serves_waiting_requests_in_one_engine_call_and_isolates_a_bad_e
     calls = []
     real = engine.infer
 
-    def counting(reqs):
+    def counting(reqs, **kw):
         calls.append(sorted(reqs))
-        return real(reqs)
+        return real(reqs, **kw)
 
     engine.infer = counting
     for eid, text in (("a", DRAWER), ("b", BOWL), ("c", DRAWER)):
@@ -381,6 +381,22 @@ def test_batcher_serves_waiting_requests_in_one_engine_call_and_isolates_a_bad_e
         assert all(len(set(c)) == len(c) for c in calls)
     finally:
         b.close()
+
+
+def test_observations_the_server_checked_are_not_checked_again_in_the_engine():
+    engine, _ = make_engine()
+    seen = []
+    real = engine.backend.check_observation
+    engine.backend.check_observation = lambda o: (seen.append(1), real(o))
+    with TestClient(build_app(engine, ServerConfig())) as c, c.websocket_connect("/") as ws:
+        wire.unpackb(ws.receive_bytes())
+        for _ in range(3):
+            ws.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))
+            assert "actions" in wire.unpackb(ws.receive_bytes())
+    assert len(seen) == 3  # once per observation, as it arrived (the engine's own check skipped)
+    # the engine still checks what a direct caller gives it
+    with pytest.raises(InputError, match="shape"):
+        engine.infer({"x": obs((1, 2), DRAWER)})
 
 
 def test_batcher_a_robot_rerouted_to_a_bad_expert_fails_alone():

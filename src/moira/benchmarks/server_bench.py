@@ -5,6 +5,8 @@ of ``steps`` steps each, every client with its own instructions (so a batch mixe
 new episode re-routes). Measured per N:
 
 * server: p50 / p99 step latency (send → reply, at the client), steps per second over the phase
+  (from the common start to the last client's last reply; the clients encode their frames before it
+  and decode the replies after it, so the figure is the server's and not the load generator's)
   (median over ``rounds`` rounds that alternate over the client counts), and the server's mean batch
   size (from its ``/metrics``: requests over engine batches);
 * direct: the same observations through the same kind of engine in this process, N episodes per
@@ -173,29 +175,36 @@ def _pct(xs: Sequence[float], q: float) -> float:
 
 # -- the two paths -----------------------------------------------------------------------------------
 async def _client(port: int, c: int, states: np.ndarray, prompts: list[str], go: asyncio.Event,
-                  ready: Callable[[], None]) -> list[dict[str, Any]]:
+                  ready: Callable[[], None]) -> tuple[list[dict[str, Any]], float]:
     from websockets.asyncio.client import connect
 
     from moira.server import wire
 
-    out = []
+    # The load generator's own work stays out of the timed loop: frames are encoded before it and
+    # replies decoded after it (every reply is still checked, below and in ``_cross_talk``).
+    frames = [[wire.packb({OBS_STATE: states[k, s], OBS_PROMPT: prompt}) for s in range(states.shape[1])]
+              for k, prompt in enumerate(prompts)]
+    raw_replies = []
     async with connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None) as ws:
         wire.unpackb(await ws.recv(), max_bytes=None)
         ready()
         await go.wait()
-        for k, prompt in enumerate(prompts):
-            for s in range(states.shape[1]):
-                frame = wire.packb({OBS_STATE: states[k, s], OBS_PROMPT: prompt})
+        for k, episode in enumerate(frames):
+            for s, frame in enumerate(episode):
                 t0 = time.perf_counter()
                 await ws.send(frame)
                 raw = await ws.recv()
                 dt = (time.perf_counter() - t0) * 1e3
                 if isinstance(raw, str):
                     raise RuntimeError(f"client {c}: the server answered {raw!r}")
-                r = wire.unpackb(raw, max_bytes=None)
-                out.append({"c": c, "k": k, "s": s, "ms": dt, "expert": r["expert"],
-                            "actions": np.asarray(r["actions"]), "batch": r["server_timing"]["batch_size"]})
-    return out
+                raw_replies.append((k, s, dt, raw))
+        done = time.perf_counter()
+    out = []
+    for k, s, dt, raw in raw_replies:
+        r = wire.unpackb(raw, max_bytes=None)
+        out.append({"c": c, "k": k, "s": s, "ms": dt, "expert": r["expert"],
+                    "actions": np.asarray(r["actions"]), "batch": r["server_timing"]["batch_size"]})
+    return out, done
 
 
 async def _server_phase(port: int, states: np.ndarray, prompts: list[list[str]]) -> tuple[list[dict[str, Any]], float, int]:
@@ -213,14 +222,16 @@ async def _server_phase(port: int, states: np.ndarray, prompts: list[list[str]])
     await go.wait()
     t0 = time.perf_counter()
     done = await asyncio.gather(*tasks, return_exceptions=True)
-    wall = time.perf_counter() - t0
+    t_last = t0
     rows, errors = [], 0
     for d in done:
         if isinstance(d, BaseException):
             errors += 1
         else:
-            rows += d
-    return rows, wall, errors
+            rows += d[0]
+            t_last = max(t_last, d[1])
+    # The phase ends with the last client's last reply (decoding afterwards is not timed).
+    return rows, (t_last if not errors else time.perf_counter()) - t0, errors
 
 
 def _direct_phase(engine: Any, states: np.ndarray, prompts: list[list[str]]) -> tuple[list[float], float]:

@@ -50,6 +50,13 @@ from moira.types import OBS_PROMPT, RouteDecision
 __all__ = ["Engine", "EpisodeRecord", "StepResult", "fixed_decision"]
 
 
+def _prompt_of(obs: Any) -> Any:
+    """The observation's prompt, or None (a plain dict first: an ABC check costs more than the rest)."""
+    if type(obs) is dict or isinstance(obs, Mapping):
+        return obs.get(OBS_PROMPT)
+    return None
+
+
 def fixed_decision(instruction: str, expert_id: str) -> RouteDecision:
     """The decision of an episode whose expert was given (an oracle, a user's choice), not routed."""
     return RouteDecision(
@@ -267,28 +274,32 @@ class Engine:
             return [self.end(e) for e in stale]
 
     # -- serving -------------------------------------------------------------------------------------
-    def infer(self, requests: Mapping[str, Mapping[str, Any]]) -> dict[str, StepResult]:
+    def infer(self, requests: Mapping[str, Mapping[str, Any]], checked: bool = False) -> dict[str, StepResult]:
         """A fresh action chunk for every episode named, all in one mixed-expert batch.
 
         Args:
             requests: episode id → observation. An observation whose ``prompt`` differs from the
                 episode's instruction re-routes it first; an id that is not live starts an episode
                 from its observation's ``prompt``.
+            checked: the caller already passed every observation through
+                ``backend.check_observation`` (the server does, to refuse a bad one before it joins a
+                batch); it is not checked again.
         """
-        return self._serve(requests, brokered=False)
+        return self._serve(requests, brokered=False, checked=checked)
 
-    def step(self, requests: Mapping[str, Mapping[str, Any]]) -> dict[str, StepResult]:
+    def step(self, requests: Mapping[str, Mapping[str, Any]], checked: bool = False) -> dict[str, StepResult]:
         """One action per episode named; only episodes at a re-planning point query their expert,
-        together in one mixed-expert batch."""
-        return self._serve(requests, brokered=True)
+        together in one mixed-expert batch (``checked`` as for ``infer``)."""
+        return self._serve(requests, brokered=True, checked=checked)
 
-    def _serve(self, requests: Mapping[str, Mapping[str, Any]], brokered: bool) -> dict[str, StepResult]:
+    def _serve(self, requests: Mapping[str, Mapping[str, Any]], brokered: bool, checked: bool) -> dict[str, StepResult]:
         if not requests:
             return {}
         with self._lock:
             eps: dict[str, _Episode] = {}
-            for obs in requests.values():
-                self.backend.check_observation(obs)
+            if not checked:
+                for obs in requests.values():
+                    self.backend.check_observation(obs)
             routed = self._route_prompts(requests)
             for eid, obs in requests.items():
                 eps[eid] = self._episode_for(eid, obs, routed.get(eid))
@@ -371,17 +382,19 @@ class Engine:
         """
         todo: dict[str, str] = {}
         for eid, obs in requests.items():
-            prompt = obs.get(OBS_PROMPT) if isinstance(obs, Mapping) else None
+            prompt = _prompt_of(obs)
             if prompt is None:
                 continue
-            text = check_instruction(prompt)
             ep = self._episodes.get(eid)
+            if ep is not None and prompt == ep.decision.instruction:
+                continue  # the same prompt again (a client sends it every step): nothing to route
+            text = check_instruction(prompt)
             if ep is None or text != ep.decision.instruction:
                 todo[eid] = text
         return dict(zip(todo, self.route(list(todo.values())), strict=True)) if todo else {}
 
     def _episode_for(self, eid: str, obs: Mapping[str, Any], decision: RouteDecision | None = None) -> _Episode:
-        prompt = obs.get(OBS_PROMPT) if isinstance(obs, Mapping) else None
+        prompt = _prompt_of(obs)
         ep = self._episodes.get(eid)
         if ep is None:
             if prompt is None:
@@ -390,8 +403,10 @@ class Engine:
                 self.start(prompt, episode_id=eid)
                 return self._episodes[eid]
             return self._begin(eid, decision, None)
-        if prompt is not None and check_instruction(prompt) != ep.decision.instruction:
-            self._reroute(ep, check_instruction(prompt), decision)
+        if prompt is not None and prompt != ep.decision.instruction:
+            text = check_instruction(prompt)
+            if text != ep.decision.instruction:
+                self._reroute(ep, text, decision)
         return ep
 
     def _reroute(self, ep: _Episode, text: str, decision: RouteDecision | None = None) -> None:

@@ -271,7 +271,7 @@ class _State:
             if self._batcher is None or self._batcher.closed:
                 self._batcher = Batcher(self.engine, self.config.max_batch, self.config.batch_window_ms,
                                         expected=self._expected, on_batch=self.metrics.observe_batch,
-                                        stats=self.batch_stats)
+                                        stats=self.batch_stats, checked=True)
             return self._batcher
 
     def close(self) -> None:

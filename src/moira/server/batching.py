@@ -110,13 +110,15 @@ class Batcher:
         on_batch: called in the worker after each successful ``engine.infer`` with the results by
             episode id and the batch size (metrics).
         stats: counters to add to (shared by successive workers of one server).
+        checked: every observation submitted was already checked with the engine backend's
+            ``check_observation`` (the server checks each one as it arrives); the engine skips it.
     """
 
     def __init__(
         self, engine: Any, max_batch: int = 64, window_ms: float = 5.0,
         expected: Callable[[], int] | None = None,
         on_batch: Callable[[Mapping[str, Any], int], None] | None = None,
-        stats: BatchStats | None = None,
+        stats: BatchStats | None = None, checked: bool = False,
     ):
         if max_batch < 1:
             raise ValueError(f"max_batch must be at least 1, got {max_batch}")
@@ -126,6 +128,7 @@ class Batcher:
         self.expected = expected
         self.on_batch = on_batch
         self.stats = stats if stats is not None else BatchStats()
+        self.checked = checked
         # Submitters append under the condition's lock and wake the worker only when it has something
         # to do: the first request of a batch, a full batch, a call, or shutdown. Waking it for every
         # request would hand the GIL back and forth once per robot.
@@ -258,7 +261,7 @@ class Batcher:
         if not live:
             return
         try:
-            results = self.engine.infer({e: r.obs for e, r in live.items()})
+            results = self.engine.infer({e: r.obs for e, r in live.items()}, checked=self.checked)
         except Exception as err:  # noqa: BLE001 - isolated below
             self.stats.retried_batches += 1
             self._isolate(live, err)
@@ -299,7 +302,7 @@ class Batcher:
             groups.setdefault(key, {})[e] = r
         for group in groups.values():
             try:
-                results = self.engine.infer({e: r.obs for e, r in group.items()})
+                results = self.engine.infer({e: r.obs for e, r in group.items()}, checked=self.checked)
             except AdapterError as gerr:  # the expert's adapter is bad: its requests fail, no others
                 for r in group.values():
                     r.future.set_exception(gerr)
@@ -310,7 +313,7 @@ class Batcher:
                     continue
                 for e, r in group.items():
                     try:
-                        one = self.engine.infer({e: r.obs})
+                        one = self.engine.infer({e: r.obs}, checked=self.checked)
                     except Exception as rerr:  # noqa: BLE001
                         r.future.set_exception(rerr)
                     else:
