@@ -14,6 +14,7 @@ Usage::
 
 from __future__ import annotations
 
+import collections
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -97,18 +98,37 @@ def load_backbone(path: str | Path, config: MetaWorldMLPConfig | dict, sha256: s
 
 
 class TextCache:
-    """Instruction → embedding, computed once per text with a frozen encoder."""
+    """Instruction → embedding, computed once per text with a frozen encoder.
 
-    def __init__(self, encoder: Any):
-        self.encoder = encoder
-        self._cache: dict[str, np.ndarray] = {}
+    Bounded (least recently used out first): a long-lived server whose robots send ever new prompts
+    must not grow without end (65,536 MiniLM embeddings are ~100 MB).
+    """
+
+    def __init__(self, encoder: Any, capacity: int = 65_536):
+        if capacity < 1:
+            raise ValueError(f"capacity must be at least 1, got {capacity}")
+        self.encoder, self.capacity = encoder, int(capacity)
+        self._cache: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._cache)
 
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
-        missing = [t for t in dict.fromkeys(texts) if t not in self._cache]
-        if missing:
-            for t, e in zip(missing, self.encoder.encode(missing), strict=True):
-                self._cache[t] = np.asarray(e, dtype=np.float32)
-        return np.stack([self._cache[t] for t in texts])
+        cache = self._cache
+        missing = [t for t in dict.fromkeys(texts) if t not in cache]
+        fresh = dict(zip(missing, self.encoder.encode(missing), strict=True)) if missing else {}
+        rows = []
+        for t in texts:
+            if t in fresh:
+                rows.append(fresh[t])
+            else:
+                cache.move_to_end(t)
+                rows.append(cache[t])
+        for t, e in fresh.items():
+            cache[t] = np.asarray(e, dtype=np.float32)
+        while len(cache) > self.capacity:
+            cache.popitem(last=False)
+        return np.stack(rows).astype(np.float32, copy=False)
 
 
 class MetaWorldPolicy:

@@ -1,0 +1,45 @@
+"""The backbone's instruction-embedding cache: each text encoded once, and bounded."""
+
+import numpy as np
+import pytest
+
+from moira.policies.metaworld_mlp import TextCache
+from moira.testing import hashing_encoder
+
+
+class Counting:
+    def __init__(self):
+        self.inner, self.seen = hashing_encoder(64), []
+
+    def encode(self, texts):
+        self.seen += list(texts)
+        return self.inner.encode(texts)
+
+
+def test_each_text_is_encoded_once_and_rows_follow_the_input_order():
+    enc = Counting()
+    cache = TextCache(enc)
+    a = cache(["open the drawer", "push the puck", "open the drawer"])
+    b = cache(["push the puck"])
+    assert enc.seen == ["open the drawer", "push the puck"]
+    assert a.shape == (3, 64) and a.dtype == np.float32
+    np.testing.assert_array_equal(a[0], a[2])
+    np.testing.assert_array_equal(a[1], b[0])
+    np.testing.assert_allclose(a, enc.inner.encode(["open the drawer", "push the puck", "open the drawer"]), rtol=1e-6)
+
+
+def test_the_cache_is_bounded_least_recently_used_out_first():
+    enc = Counting()
+    cache = TextCache(enc, capacity=2)
+    cache(["a"])
+    cache(["b"])
+    cache(["a"])  # a is now the most recent
+    cache(["c"])  # b goes
+    assert len(cache) == 2
+    enc.seen.clear()
+    cache(["a", "c"])
+    assert enc.seen == []
+    cache(["b"])
+    assert enc.seen == ["b"]
+    with pytest.raises(ValueError, match="at least 1"):
+        TextCache(enc, capacity=0)
