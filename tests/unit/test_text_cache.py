@@ -43,3 +43,40 @@ def test_the_cache_is_bounded_least_recently_used_out_first():
     assert enc.seen == ["b"]
     with pytest.raises(ValueError, match="at least 1"):
         TextCache(enc, capacity=0)
+
+
+def test_a_row_evicted_by_another_call_while_this_one_encodes_is_still_served():
+    """Old bug: the bounded cache checked which texts it held, encoded the others, then read the held
+    ones back; a call in another thread (engines sharing a backend) evicting them meanwhile made this
+    one fail with KeyError."""
+    import threading
+
+    inner = hashing_encoder(64)
+    entered, go = threading.Event(), threading.Event()
+
+    class Gated:
+        def encode(self, texts):
+            if "slow" in texts:
+                entered.set()
+                assert go.wait(10)
+            return inner.encode(texts)
+
+    cache = TextCache(Gated(), capacity=2)
+    cache(["a", "b"])
+    out, errors = [], []
+
+    def first():
+        try:
+            out.append(cache(["a", "slow"]))  # "a" is held; "slow" is encoded
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    t = threading.Thread(target=first)
+    t.start()
+    assert entered.wait(10)
+    cache(["c", "d"])  # evicts "a" (and "b") while the first call encodes
+    go.set()
+    t.join(10)
+    assert errors == []
+    np.testing.assert_allclose(out[0], inner.encode(["a", "slow"]), rtol=1e-6)
+    assert len(cache) == 2

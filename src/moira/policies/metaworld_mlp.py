@@ -15,6 +15,7 @@ Usage::
 from __future__ import annotations
 
 import collections
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -101,7 +102,9 @@ class TextCache:
     """Instruction → embedding, computed once per text with a frozen encoder.
 
     Bounded (least recently used out first): a long-lived server whose robots send ever new prompts
-    must not grow without end (65,536 MiniLM embeddings are ~100 MB).
+    must not grow without end (65,536 MiniLM embeddings are ~100 MB). Safe to call from several
+    threads (engines sharing one backend): the cached rows a call uses are taken under a lock before
+    it encodes, so another call evicting them meanwhile changes nothing; the encoder runs unlocked.
     """
 
     def __init__(self, encoder: Any, capacity: int = 65_536):
@@ -109,26 +112,33 @@ class TextCache:
             raise ValueError(f"capacity must be at least 1, got {capacity}")
         self.encoder, self.capacity = encoder, int(capacity)
         self._cache: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
+        self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self._cache)
 
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
         cache = self._cache
-        missing = [t for t in dict.fromkeys(texts) if t not in cache]
-        fresh = dict(zip(missing, self.encoder.encode(missing), strict=True)) if missing else {}
-        rows = []
-        for t in texts:
-            if t in fresh:
-                rows.append(fresh[t])
-            else:
-                cache.move_to_end(t)
-                rows.append(cache[t])
-        for t, e in fresh.items():
-            cache[t] = np.asarray(e, dtype=np.float32)
-        while len(cache) > self.capacity:
-            cache.popitem(last=False)
-        return np.stack(rows).astype(np.float32, copy=False)
+        uniq = list(dict.fromkeys(texts))
+        rows: dict[str, np.ndarray] = {}
+        with self._lock:
+            for t in uniq:
+                e = cache.get(t)
+                if e is not None:
+                    cache.move_to_end(t)
+                    rows[t] = e
+        missing = [t for t in uniq if t not in rows]
+        if missing:
+            fresh = {t: np.asarray(e, dtype=np.float32)
+                     for t, e in zip(missing, self.encoder.encode(missing), strict=True)}
+            with self._lock:
+                for t, e in fresh.items():
+                    cache[t] = e
+                    cache.move_to_end(t)
+                while len(cache) > self.capacity:
+                    cache.popitem(last=False)
+            rows.update(fresh)
+        return np.stack([rows[t] for t in texts])
 
 
 class MetaWorldPolicy:
