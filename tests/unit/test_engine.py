@@ -165,3 +165,20 @@ def test_metadata_describes_the_pool_and_the_actions(backend):
     meta = Engine(_router(), backend).metadata()
     assert meta["experts"] == tiny_pool().ids and meta["action_horizon"] == 4 and meta["action_dim"] == 2
     assert "observation/state" in meta["observation"]
+
+
+@pytest.mark.parametrize("prompt", [np.array([DRAWER]), np.array([DRAWER, DRAWER]), [DRAWER]],
+                         ids=["array-1", "array-2", "list"])
+def test_a_prompt_that_is_no_string_is_refused_even_when_it_compares_equal_to_the_instruction(backend, prompt):
+    """Old bug: the same-prompt fast path compared the prompt with the episode's instruction before
+    checking it was a string; a one-element array of the instruction passed as the same prompt, and
+    a longer one raised numpy's ambiguous-truth ValueError instead of InputError."""
+    eng = Engine(_router(), backend)
+    eng.start(DRAWER, episode_id="a")
+    obs = fake_observation()
+    obs["prompt"] = prompt
+    with pytest.raises(InputError, match="must be a string"):
+        eng.infer({"a": obs})
+    with pytest.raises(InputError, match="must be a string"):
+        eng.step({"a": obs})
+    assert eng.infer({"a": fake_observation(prompt=np.str_(DRAWER))})["a"].expert == "drawer"  # a str subclass is a string

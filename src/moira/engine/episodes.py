@@ -386,7 +386,7 @@ class Engine:
             if prompt is None:
                 continue
             ep = self._episodes.get(eid)
-            if ep is not None and prompt == ep.decision.instruction:
+            if ep is not None and isinstance(prompt, str) and prompt == ep.decision.instruction:
                 continue  # the same prompt again (a client sends it every step): nothing to route
             text = check_instruction(prompt)
             if ep is None or text != ep.decision.instruction:
@@ -403,7 +403,7 @@ class Engine:
                 self.start(prompt, episode_id=eid)
                 return self._episodes[eid]
             return self._begin(eid, decision, None)
-        if prompt is not None and prompt != ep.decision.instruction:
+        if prompt is not None and not (isinstance(prompt, str) and prompt == ep.decision.instruction):
             text = check_instruction(prompt)
             if text != ep.decision.instruction:
                 self._reroute(ep, text, decision)
