@@ -2,7 +2,10 @@
 
 For each number of clients N, N websocket clients (asyncio, one process) run ``episodes`` episodes
 of ``steps`` steps each, every client with its own instructions (so a batch mixes experts and every
-new episode re-routes). Measured per N:
+new episode is routed; the instructions repeat over rounds, so with the route cache on (the
+default, as in ``moira serve``) only an instruction's first episode runs the router, and every round
+after the first, hence the median of 3 rounds, answers every episode start from the cache;
+``route_cache=0`` routes every episode). Measured per N:
 
 * server: p50 / p99 step latency (send → reply, at the client), steps per second over the phase
   (from the common start to the last client's last reply; the clients encode their frames before it
@@ -296,9 +299,13 @@ def _cross_talk(engine: Any, rows: list[dict[str, Any]], states: np.ndarray,
     largest difference seen among the replies of the right expert."""
     from moira.benchmarks.metaworld_eval import predict_chunks
 
+    from moira.engine import Engine
+
     texts = sorted({p for ps in prompts for p in ps})
-    # The engine's own decisions (routing plus its fallback rule).
-    want = {p: d.expert_id for p, d in zip(texts, engine.route(texts), strict=True)}
+    # The engine's decisions (routing plus its fallback rule), routed now: not read from its route
+    # cache, which is the same code as the server's, so a wrong cached decision would agree with itself.
+    fresh = Engine(engine.router, engine.backend, fallback=engine.fallback, validate=False)
+    want = {p: d.expert_id for p, d in zip(texts, fresh.route(texts), strict=True)}
     bad, worst = 0, 0.0
     by_expert: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
