@@ -80,3 +80,23 @@ def test_a_row_evicted_by_another_call_while_this_one_encodes_is_still_served():
     assert errors == []
     np.testing.assert_allclose(out[0], inner.encode(["a", "slow"]), rtol=1e-6)
     assert len(cache) == 2
+
+
+def test_a_kept_row_does_not_keep_its_whole_encoder_batch_alive():
+    """Old gap: a cached row was a view of the encoder's (N, D) batch, so one row left of a batch
+    kept all N alive and the capacity did not bound the memory."""
+    import gc
+    import weakref
+
+    inner, batches = hashing_encoder(64), []
+
+    class Watched:
+        def encode(self, texts):
+            out = inner.encode(texts)
+            batches.append(weakref.ref(out))
+            return out
+
+    cache = TextCache(Watched(), capacity=1)
+    cache([f"text {i}" for i in range(50)])  # 49 evicted at once, one row kept
+    gc.collect()
+    assert len(cache) == 1 and batches[0]() is None

@@ -129,7 +129,8 @@ class TextCache:
                     rows[t] = e
         missing = [t for t in uniq if t not in rows]
         if missing:
-            fresh = {t: np.asarray(e, dtype=np.float32)
+            # Copies: a row kept as a view would keep its whole encoder batch alive past the bound.
+            fresh = {t: np.array(e, dtype=np.float32)
                      for t, e in zip(missing, self.encoder.encode(missing), strict=True)}
             with self._lock:
                 for t, e in fresh.items():
