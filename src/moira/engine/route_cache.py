@@ -2,9 +2,9 @@
 
 A fleet repeats its instructions ("pick up the cup" is asked every shift), and a router is a
 deterministic function of the text for a fixed pool: its decision for a text it has seen is the one
-it gave before. Routing costs an encoder pass per new text (MiniLM: ~5-20 ms on a CPU core, not
-amortised by batching, since it is compute-bound per token) or an LM call (~0.1-1 s); a hit costs a
-dict lookup. A hit returns the stored decision with ``latency_ms`` set to the lookup's own time and
+it gave before. Routing costs an encoder pass per new text (the Meta-World pool's router on one CPU
+core: ~19 ms for a text alone, ~6.5 ms per text in a batch of 64; batching cuts it, it does not
+remove it) or an LM call (~0.1-1 s); a hit costs a dict lookup. A hit returns the stored decision with ``latency_ms`` set to the lookup's own time and
 the flag ``"cached"``, so what a caller reads as routing time is what routing took.
 
 Only exact texts hit (after ``check_instruction``'s whitespace strip): a rephrasing is a new text and
