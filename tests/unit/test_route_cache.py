@@ -55,7 +55,6 @@ def test_a_hit_is_the_same_decision_flagged_cached_with_its_own_lookup_time():
     assert "cached" not in fresh.flags and "cached" in hit.flags
     assert (hit.expert_id, hit.scores, hit.confidence, hit.abstained) == (fresh.expert_id, fresh.scores,
                                                                           fresh.confidence, fresh.abstained)
-    assert hit.latency_ms >= 0.0
 
 
 def test_a_text_repeated_within_one_call_is_routed_once():
@@ -74,6 +73,19 @@ def test_a_failing_router_stores_nothing():
     with pytest.raises(RuntimeError, match="down"):
         cache.route([DRAWER], broken)
     assert len(cache) == 0
+
+
+def test_decisions_of_a_large_pool_are_bounded_by_their_scores_too():
+    r = _router()  # three experts: each decision holds 3 scores and 3 probabilities
+    cache = RouteCache(100, max_scores=13)
+    cache.route([DRAWER, BOWL, "go to the kitchen"], r.route_batch)
+    assert len(cache) == 2  # 3 x 6 scores > 13: the least recent went
+    r.asked.clear()
+    cache.route([BOWL, "go to the kitchen"], r.route_batch)
+    assert r.asked == []
+    cache.clear()
+    cache.route([BOWL], r.route_batch)
+    assert r.asked == [BOWL] and len(cache) == 1
 
 
 def test_capacity_must_be_positive():

@@ -190,8 +190,11 @@ def test_route_cache_counts_in_metrics_and_healthz():
     with TestClient(build_app(engine, ServerConfig())) as c:
         for eid in ("r1", "r2"):  # the same instruction twice: routed once
             c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": eid})
+            assert c.post(f"/v1/episodes/{eid}/act", json={"observation": {STATE: [1, 2, 3]}}).status_code == 200
         text = c.get("/metrics").text
         assert "moira_route_cache_hits_total 1.0" in text and "moira_route_cache_misses_total 1.0" in text
+        # the cached decision's microsecond lookup is not counted as routing time
+        assert 'moira_route_seconds_count{expert="drawer"} 1.0' in text
         assert c.get("/healthz").json()["route_cache"] == {"hits": 1, "misses": 1, "size": 1, "capacity": 8}
 
 

@@ -8,7 +8,10 @@ remove it) or an LM call (~0.1-1 s); a hit costs a dict lookup. A hit returns th
 the flag ``"cached"``, so what a caller reads as routing time is what routing took.
 
 Only exact texts hit (after ``check_instruction``'s whitespace strip): a rephrasing is a new text and
-is routed. The cache never outlives its engine (router and pool are fixed for an engine's life).
+is routed. The cache never outlives its engine and assumes the router's settings (threshold, top-k)
+stay as they were; whoever changes them while serving calls ``clear()``. Decisions of a large pool
+are large (every expert's score, twice), so the cache also keeps at most ``max_scores`` scores in
+all: with 10,000 experts that is 100 decisions, not ``capacity``.
 """
 
 from __future__ import annotations
@@ -25,17 +28,19 @@ __all__ = ["RouteCache"]
 
 
 class RouteCache:
-    """At most ``capacity`` decisions, least recently used evicted first.
+    """At most ``capacity`` decisions (and ``max_scores`` scores), least recently used evicted first.
 
     Args:
         capacity: how many distinct instructions to keep (at least 1).
+        max_scores: how many expert scores and probabilities the kept decisions may hold in all.
     """
 
-    def __init__(self, capacity: int):
-        if capacity < 1:
-            raise ValueError(f"a route cache holds at least 1 decision, got capacity {capacity}")
-        self.capacity = int(capacity)
+    def __init__(self, capacity: int, max_scores: int = 2_000_000):
+        if capacity < 1 or max_scores < 1:
+            raise ValueError(f"a route cache holds at least 1 decision, got capacity {capacity}, max_scores {max_scores}")
+        self.capacity, self.max_scores = int(capacity), int(max_scores)
         self._items: collections.OrderedDict[str, RouteDecision] = collections.OrderedDict()
+        self._scores = 0
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
@@ -65,10 +70,13 @@ class RouteCache:
             fresh = route_batch(list(missing))
             with self._lock:
                 for t, d in zip(missing, fresh, strict=True):
+                    old = self._items.pop(t, None)  # another caller routed it meanwhile
+                    if old is not None:
+                        self._scores -= _size(old)
                     self._items[t] = d
-                    self._items.move_to_end(t)
-                while len(self._items) > self.capacity:
-                    self._items.popitem(last=False)
+                    self._scores += _size(d)
+                while self._items and (len(self._items) > self.capacity or self._scores > self.max_scores):
+                    self._scores -= _size(self._items.popitem(last=False)[1])
             for t, d in zip(missing, fresh, strict=True):
                 for i in missing[t]:
                     out[i] = d
@@ -77,8 +85,18 @@ class RouteCache:
             self.misses += len(texts) - len(hit)
         return out  # type: ignore[return-value]
 
+    def clear(self) -> None:
+        """Forget every decision (after changing the router's settings); the counters stay."""
+        with self._lock:
+            self._items.clear()
+            self._scores = 0
+
     def stats(self) -> dict[str, int]:
         """Texts answered from the cache (hits) and texts that needed routing (misses; a text repeated
         within one call is routed once but counts at each place), and the decisions held."""
         with self._lock:
             return {"hits": self.hits, "misses": self.misses, "size": len(self._items), "capacity": self.capacity}
+
+
+def _size(d: RouteDecision) -> int:
+    return len(d.scores) + len(d.probabilities)

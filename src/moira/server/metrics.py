@@ -75,7 +75,9 @@ class ServerMetrics:
             t = res.timing
             route, switch, infer = self._children(res.expert)
             if res.routed:
-                route.observe(t["route_ms"] / 1e3)
+                # A decision from the route cache is counted there (moira_route_cache_hits), not as routing.
+                if "cached" not in res.decision.flags:
+                    route.observe(t["route_ms"] / 1e3)
                 switch.observe(t["switch_ms"] / 1e3)
             infer.observe(t["infer_ms"] / 1e3)
 
