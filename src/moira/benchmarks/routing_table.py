@@ -83,10 +83,11 @@ def key_name(row: TableRow) -> str | None:
     """A row's label: the embedding router's own name (it spells out descriptions and weights)."""
     if row.router != "embedding":
         return None
+    from moira.routers.embedding import embedding_name
+
     c = row.config
-    extra = "".join(f"+{tag}{v:g}" for tag, v in (("d", c.get("description_weight", 0.0)),
-                                                   ("t", c.get("template_weight", 0.0))) if v)
-    return f"embedding/{c.get('descriptions', 'simple')}{extra}"
+    names = ("description_weight", "template_weight", "template_min_df", "probe_c", "probe_augment", "probe_template")
+    return embedding_name(c.get("descriptions", "simple"), **{k: c[k] for k in names if k in c})
 
 
 def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | None = None,

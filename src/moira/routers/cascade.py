@@ -43,6 +43,11 @@ class CascadeOptions(PromptOptions):
     max_subrouters: int = Field(default=256, ge=1)
 
 
+#: The pool's embedding options that shape the shortlist stage (the rest, e.g. thresholds, are the cascade's own).
+EMBEDDING_STAGE_OPTIONS = ("temperature", "description_weight", "template_weight", "template_min_df", "probe_c",
+                           "probe_augment", "probe_template")
+
+
 @register_router("cascade", options=CascadeOptions)
 class CascadeRouter(ScoringRouter):
     """Embedding shortlist, then a prompt-LM choice among the shortlisted experts.
@@ -102,7 +107,7 @@ class CascadeRouter(ScoringRouter):
         emb_kw: dict[str, Any] = {}
         if embedding_descriptions is None and rec.router == "embedding":
             embedding_descriptions = rec.descriptions
-            emb_kw = {k: v for k, v in rec.options.items() if k in ("temperature", "description_weight", "template_weight")}
+            emb_kw = {k: v for k, v in rec.options.items() if k in EMBEDDING_STAGE_OPTIONS}
         self.embedding = EmbeddingRouter(pool, descriptions=embedding_descriptions or descriptions,
                                          encoder=encoder, model=embedding_model, **emb_kw)
         self.lm = make_backend(backend, model=model, endpoint=endpoint, api_model=api_model, api_key=api_key,

@@ -1,7 +1,10 @@
 """Embedding-similarity router: argmax cosine(E(instruction), E(expert text)).
 
 The paper's router, with all-MiniLM-L6-v2 by default. With several texts per expert (``examples``,
-``all``) an expert's score is its best-matching text.
+``all``) an expert's score is its best-matching text, optionally fused with its best description
+and its best *template* similarity (rare words masked). A linear probe over the same texts
+(``probe_c``, ``moira.routers.probe``) can pick the expert instead, for tasks no example covers;
+the fused score then stays the score that calibrated abstention thresholds.
 """
 
 from __future__ import annotations
@@ -17,6 +20,29 @@ from moira.encoders import CachedEncoder, TextEncoder, default_encoder
 from moira.errors import InputError
 from moira.experts import DESCRIPTION_KINDS, ExpertPool
 from moira.routers.base import ScoringRouter, ThresholdOptions, register_router, softmax
+from moira.routers.probe import LinearProbe, slot_augment
+
+
+#: A word belongs to the template vocabulary when at least this many of the pool's examples use it
+#: (the default of ``template_min_df``).
+TEMPLATE_MIN_DF = 3
+
+
+def embedding_name(descriptions: str, description_weight: float = 0.0, template_weight: float = 0.0,
+                   template_min_df: int = TEMPLATE_MIN_DF, probe_c: float | None = None, probe_augment: int = 0,
+                   probe_template: bool = True) -> str:
+    """The router's name, "embedding/all+d0.3+t1+m5+p100a20s": each option that changes decisions,
+    only when in use (a calibration record is keyed by it). ``s``: the probe sees sentence
+    embeddings only (``probe_template=False``)."""
+    tags = [f"d{description_weight:g}"] if description_weight else []
+    if template_weight:
+        tags.append(f"t{template_weight:g}")
+    uses_vocab = template_weight or (probe_c is not None and (probe_template or probe_augment))
+    if uses_vocab and template_min_df != TEMPLATE_MIN_DF:
+        tags.append(f"m{template_min_df}")
+    if probe_c is not None:
+        tags.append(f"p{probe_c:g}" + (f"a{probe_augment}" if probe_augment else "") + ("" if probe_template else "s"))
+    return f"embedding/{descriptions}" + "".join(f"+{t}" for t in tags)
 
 
 class EmbeddingOptions(ThresholdOptions):
@@ -36,6 +62,17 @@ class EmbeddingOptions(ThresholdOptions):
     # compared with their rare words (objects) masked, so "pick up the X and place it in the basket"
     # matches its suite's shape whatever the object.
     template_weight: float = Field(default=0.0, ge=0.0)
+    # A word is in the template vocabulary when at least this many of the pool's examples use it;
+    # higher masks more words (objects that recur in a few tasks of several experts too).
+    template_min_df: int = Field(default=3, ge=1)
+    # Inverse L2 strength C of a logistic-regression probe fitted at load on the expert's texts
+    # (``examples`` / ``all``; see ``moira.routers.probe``): when set, the probe's posterior picks
+    # the expert and the fused score stays the score that calibrated abstention thresholds.
+    probe_c: float | None = Field(default=None, gt=0.0)
+    # Slot-substituted copies of each example added to the probe's texts (0: none).
+    probe_augment: int = Field(default=0, ge=0)
+    # The probe also sees each text's template embedding (rare words masked) beside its embedding.
+    probe_template: bool = True
 
 
 @register_router("embedding", options=EmbeddingOptions)
@@ -53,6 +90,10 @@ class EmbeddingRouter(ScoringRouter):
         threshold: abstention threshold on the top probability (default: the pool's).
         cache: cache description embeddings on disk, keyed by model and text.
         top: keep only the ``top`` experts in each decision record.
+        description_weight, template_weight: fusion weights (see ``EmbeddingOptions``).
+        template_min_df: how many examples must use a word for it to be a template word.
+        probe_c, probe_augment, probe_template: the linear probe (``moira.routers.probe``); off
+            when ``probe_c`` is None.
     """
 
     def __init__(
@@ -69,10 +110,20 @@ class EmbeddingRouter(ScoringRouter):
         template_weight: float = 0.0,
         score_threshold: float | None = None,
         calibrated: bool = True,
+        template_min_df: int = TEMPLATE_MIN_DF,
+        probe_c: float | None = None,
+        probe_augment: int = 0,
+        probe_template: bool = True,
     ):
         super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
         if description_weight < 0 or template_weight < 0:
             raise InputError(f"description_weight and template_weight must be >= 0, got {description_weight}, {template_weight}")
+        if not isinstance(template_min_df, int) or template_min_df < 1:
+            raise InputError(f"template_min_df must be an integer >= 1, got {template_min_df!r}")
+        if probe_c is not None and not probe_c > 0:
+            raise InputError(f"probe_c must be > 0 (or None: no probe), got {probe_c}")
+        if not isinstance(probe_augment, int) or probe_augment < 0:
+            raise InputError(f"probe_augment must be an integer >= 0, got {probe_augment!r}")
         if descriptions not in DESCRIPTION_KINDS:
             raise InputError(f"descriptions must be one of {list(DESCRIPTION_KINDS)}, got {descriptions!r}")
         if temperature <= 0:
@@ -85,8 +136,13 @@ class EmbeddingRouter(ScoringRouter):
         uses_examples = descriptions in ("examples", "all") and any(e.examples for e in pool)
         self.description_weight = description_weight if uses_examples else 0.0
         self.template_weight = template_weight if uses_examples else 0.0
-        extra = "".join(f"+{tag}{v:g}" for tag, v in (("d", self.description_weight), ("t", self.template_weight)) if v)
-        self.name = f"embedding/{descriptions}{extra}"
+        self.template_min_df = template_min_df
+        # The probe needs several texts per expert: like the fusion weights, it is off without examples.
+        self.probe_c = probe_c if uses_examples else None
+        self.probe_augment = probe_augment if self.probe_c is not None else 0
+        self.probe_template = bool(probe_template)
+        self.name = embedding_name(descriptions, self.description_weight, self.template_weight, template_min_df,
+                                   self.probe_c, self.probe_augment, self.probe_template)
         # One row per text; each row knows its expert (column in pool.ids) and its task (for LOO).
         rows, owner, task, backup = [], [], [], []
         for k, e in enumerate(pool):
@@ -114,6 +170,9 @@ class EmbeddingRouter(ScoringRouter):
         # Description rows of each expert (the simple one is the backup row in examples mode).
         self._is_desc = np.asarray([t is None for t in task])
         self._templates: dict[str | None, tuple[frozenset[str], np.ndarray]] = {}
+        self._probes: dict[str | None, LinearProbe | None] = {}
+        if self.probe_c is not None:
+            self._probe(None)  # bad data fails at construction, not at the first query
 
     @property
     def model_name(self) -> str:
@@ -122,23 +181,27 @@ class EmbeddingRouter(ScoringRouter):
     # -- template similarity ----------------------------------------------------------------------
     def _template_state(self, exclude: str | None) -> tuple[frozenset[str], np.ndarray]:
         """(template vocabulary, (R, D) template embeddings of the example rows) with ``exclude``'s
-        examples hidden: the vocabulary is the words of at least ``TEMPLATE_MIN_DF`` live examples,
+        examples hidden: the vocabulary is the words of at least ``template_min_df`` live examples,
         so a hidden task leaves no trace in it."""
         hit = self._templates.get(exclude)
         if hit is not None:
             return hit
-        live = [i for i, t in enumerate(self._task) if t is not None and t != exclude]
-        df: dict[str, int] = {}
-        for i in live:
-            for w in set(_words(self._rows[i])):
-                df[w] = df.get(w, 0) + 1
-        vocab = frozenset(w for w, c in df.items() if c >= TEMPLATE_MIN_DF)
+        vocab = self._vocab(exclude)
         emb = np.zeros_like(self._emb)
         ex_rows = [i for i, t in enumerate(self._task) if t is not None]
         if ex_rows:
             emb[ex_rows] = self._enc.encode([mask_rare_words(self._rows[i], vocab) for i in ex_rows])
         self._templates[exclude] = (vocab, emb)
         return vocab, emb
+
+    def _vocab(self, exclude: str | None) -> frozenset[str]:
+        """The template vocabulary: words used by at least ``template_min_df`` live examples."""
+        df: dict[str, int] = {}
+        for i, t in enumerate(self._task):
+            if t is not None and t != exclude:
+                for w in set(_words(self._rows[i])):
+                    df[w] = df.get(w, 0) + 1
+        return frozenset(w for w, c in df.items() if c >= self.template_min_df)
 
     def _template_sims(self, instructions: list[str], exclude_tasks: list[str | None]) -> np.ndarray:
         """(N, R) cosine between each masked instruction and each masked example (0 for other rows)."""
@@ -152,8 +215,65 @@ class EmbeddingRouter(ScoringRouter):
             out[idx] = q @ emb.T
         return out
 
+    # -- linear probe ------------------------------------------------------------------------------
+    def _probe_features(self, texts: list[str], vocab: frozenset[str], emb: np.ndarray | None = None,
+                        query: bool = False) -> np.ndarray:
+        """(N, D) embeddings of ``texts``, with (N, D) template embeddings beside them (``probe_template``).
+        Queries are encoded without the disk cache (which is for the pool's own texts)."""
+        enc = self.encoder if query else self._enc
+        emb = enc.encode(texts) if emb is None else emb
+        if not self.probe_template:
+            return emb
+        return np.hstack([emb, enc.encode([mask_rare_words(t, vocab) for t in texts])])
+
+    def _probe(self, exclude: str | None) -> LinearProbe | None:
+        """The probe fitted with ``exclude``'s examples hidden (cached); None when fewer than two
+        experts have texts left (the softmax over fused scores then decides)."""
+        key = exclude if self._has_tasks else None
+        if key in self._probes:
+            return self._probes[key]
+        vocab = self._vocab(key)
+        live = [i for i, t in enumerate(self._task) if (t is None and not self._backup[i]) or (t is not None and t != key)]
+        have = {int(self._owner[i]) for i in live}
+        live += [i for i in np.flatnonzero(self._backup) if int(self._owner[i]) not in have]
+        texts = [self._rows[i] for i in live]
+        labels = [int(self._owner[i]) for i in live]
+        feats = self._probe_features(texts, vocab, emb=self._emb[live])
+        if self.probe_augment:
+            ex = [i for i in live if self._task[i] is not None]
+            aug_t, aug_y = slot_augment([self._rows[i] for i in ex], [int(self._owner[i]) for i in ex], vocab,
+                                        self.probe_augment)
+            if aug_t:
+                feats = np.vstack([feats, self._probe_features(aug_t, vocab)])
+                labels += aug_y
+        probe = LinearProbe(feats, labels, len(self.pool), c=float(self.probe_c)) if len(set(labels)) >= 2 else None
+        self._probes[key] = probe
+        return probe
+
+    def _probe_probs(self, instructions: list[str], exclude_tasks: list[str | None], q: np.ndarray,
+                     probs: np.ndarray) -> np.ndarray:
+        """``probs`` with each row the probe's posterior where a probe could be fitted."""
+        out = np.array(probs, dtype=np.float64)
+        groups: dict[str | None, list[int]] = {}
+        for i, ex in enumerate(exclude_tasks):
+            groups.setdefault(ex if self._has_tasks else None, []).append(i)
+        for ex, idx in groups.items():
+            probe = self._probe(ex)
+            if probe is None:
+                continue
+            vocab = self._vocab(ex)
+            feats = self._probe_features([instructions[i] for i in idx], vocab, emb=q[idx], query=True)
+            out[idx] = probe.predict_proba(feats)
+        return out
+
     def score_batch(self, instructions, exclude_tasks):
         q = self.encoder.encode(instructions)  # (N, D)
+        scores, probs, raw, flags = self._score_batch(instructions, exclude_tasks, q)
+        if self.probe_c is not None:
+            probs = self._probe_probs(list(instructions), list(exclude_tasks), q, probs)
+        return scores, probs, raw, flags
+
+    def _score_batch(self, instructions, exclude_tasks, q):
         sim = q @ self._emb.T  # (N, R)
         if self.description_weight or self.template_weight:
             return self._fused(instructions, exclude_tasks, sim)
@@ -200,9 +320,6 @@ class EmbeddingRouter(ScoringRouter):
             out[i] = score
         return out, softmax(out, self.temperature), [None] * len(instructions), [[] for _ in instructions]
 
-
-#: A word belongs to the template vocabulary when at least this many of the pool's examples use it.
-TEMPLATE_MIN_DF = 3
 
 
 def _words(text: str) -> list[str]:
