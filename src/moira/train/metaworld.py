@@ -76,17 +76,17 @@ DESCRIPTIONS: dict[str, dict[str, str]] = {
 # table: MiniLM over the specialists' trained instructions, max similarity. Training writes it, so a
 # rebuild never silently changes the default router; the comment is written above it.
 ROUTING: dict[str, Any] = {"router": "embedding", "descriptions": "all",
-                           "options": {"description_weight": 0.6, "template_weight": 1.0}}
-ROUTING_COMMENT = ("# Measured best (README): MiniLM over descriptions and trained instructions, plus 0.6 x description "
-                   "and 1.0 x template similarity (dev half, leave-one-task-out).")
+                           "options": {"description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5}}
+ROUTING_COMMENT = ("# Measured best (README): MiniLM over descriptions and trained instructions, plus 1.0 x description "
+                   "and 1.0 x template similarity, template words used by >= 5 examples (dev half, leave-one-task-out).")
 # Calibrated abstention of the shipped pool, as `moira calibrate --pool metaworld [--router prompt]`
 # computed it. The thresholds depend only on the examples and descriptions training writes (from the
 # catalogue) and on the catalogue's dev rephrasings, so a rebuild keeps them; rerun `moira calibrate`
 # on the rebuilt pool after changing the catalogue, the descriptions or ROUTING, and copy its records here.
 CALIBRATION: list[dict[str, Any]] = [
-    {"router": "embedding/all+d0.6+t1", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.5841, "alpha": 0.05,
-     "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
     {"router": "prompt/channel/simple", "model": "SmolLM2-135M-Instruct", "score_threshold": 0.1708, "alpha": 0.05,
+     "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
+    {"router": "embedding/all+d1+t1+m5", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.6985, "alpha": 0.05,
      "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
 ]
 # Decisions whose top probability is below this abstain to the generalist; 0: never by default.

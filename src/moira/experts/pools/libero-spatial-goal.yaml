@@ -8,27 +8,31 @@ backbone:
   kind: pi0-base
 # Measured best (README routing table): MiniLM over the descriptions and the trained tasks'
 # instructions, max similarity, plus 0.3 x the best description similarity and 1.0 x the template
-# similarity (rare words masked), chosen on the dev half of the rephrasings with every task's own
-# examples hidden: an unseen task of a suite still matches its suite's instruction shape.
+# similarity (rare words masked; a template word is used by >= 5 examples), and a logistic-regression
+# probe (C 100) over the same texts and their templates picks the expert (moira.routers.probe).
+# Chosen on the dev half of the rephrasings with every task's own examples hidden (dev LOO 1.00,
+# against 0.87 for the fused score alone): an unseen task of a suite still has its suite's shape.
 routing:
   router: embedding
   descriptions: all
   options:
     description_weight: 0.3
     template_weight: 1.0
+    template_min_df: 5
+    probe_c: 100.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
-- router: embedding/all+d0.3+t1
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.4947
+- router: prompt/channel/simple
+  model: SmolLM2-135M-Instruct
+  score_threshold: 0.9725
   alpha: 0.05
   n: 50
   sources:
   - 20 example instructions, each with its own task hidden
   - 30 libero rephrasings (dev half)
-- router: prompt/channel/simple
-  model: SmolLM2-135M-Instruct
-  score_threshold: 0.9725
+- router: embedding/all+d0.3+t1+m5+p100
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.5467
   alpha: 0.05
   n: 50
   sources:

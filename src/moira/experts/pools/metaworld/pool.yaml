@@ -12,27 +12,28 @@ backbone:
     hidden: 256
     horizon: 4
 fallback: mw_generalist
-# Measured best (README): MiniLM over descriptions and trained instructions, plus 0.6 x description and 1.0 x template similarity (dev half, leave-one-task-out).
+# Measured best (README): MiniLM over descriptions and trained instructions, plus 1.0 x description and 1.0 x template similarity, template words used by >= 5 examples (dev half, leave-one-task-out).
 routing:
   router: embedding
   descriptions: all
   options:
-    description_weight: 0.6
+    description_weight: 1.0
     template_weight: 1.0
+    template_min_df: 5
 confidence_threshold: 0.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
-- router: embedding/all+d0.6+t1
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.5841
+- router: prompt/channel/simple
+  model: SmolLM2-135M-Instruct
+  score_threshold: 0.1708
   alpha: 0.05
   n: 96
   sources:
   - 46 example instructions, each with its own task hidden
   - 50 metaworld rephrasings (dev half)
-- router: prompt/channel/simple
-  model: SmolLM2-135M-Instruct
-  score_threshold: 0.1708
+- router: embedding/all+d1+t1+m5
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.6985
   alpha: 0.05
   n: 96
   sources:
