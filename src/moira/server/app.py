@@ -25,284 +25,53 @@ Usage::
     serve(app, host="127.0.0.1", port=8000)         # or: moira serve --pool metaworld
 """
 
+
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import http
 import logging
 import socket
-import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Annotated, Any
 
 import numpy as np
 from fastapi import Depends, FastAPI, Header, Path, Request, WebSocket
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
-from pydantic import BaseModel, Field
+from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.websockets import WebSocketDisconnect
 
-from moira.errors import (
-    AbstentionError,
-    AdapterError,
-    BackendError,
-    InputError,
-    MoiraError,
-    UnknownNameError,
+from moira.errors import InputError, MoiraError, UnknownNameError
+from moira.server.metrics import CONTENT_TYPE
+from moira.server.models import (
+    ERRORS,
+    ActRequest,
+    ActResponse,
+    Decision,
+    EpisodeCreate,
+    EpisodeCreated,
+    EpisodeEnded,
+    ErrorBody,
+    ExpertInfo,
+    ExpertsResponse,
+    RouteRequest,
+    Timing,
 )
-from moira.server import wire
-from moira.server.batching import Batcher, BatchStats
-from moira.server.metrics import CONTENT_TYPE, ServerMetrics
-from moira.types import OBS_PROMPT
+from moira.server.state import ServerConfig, ServerState, error_status, observation_from_json, one_line
+from moira.server.websocket import serve_websocket
 
 __all__ = ["ServerConfig", "build_app", "error_status", "observation_from_json", "serve"]
 
 log = logging.getLogger("moira.server")
 
-# Websocket close codes (RFC 6455): the client sent something we refuse / cannot decode / too big;
-# the server failed.
-_CLOSE_POLICY, _CLOSE_DATA, _CLOSE_TOO_BIG, _CLOSE_INTERNAL = 1008, 1003, 1009, 1011
-
-
-@dataclass(frozen=True)
-class ServerConfig:
-    """How the server batches, guards and cleans up."""
-
-    # At most this many episodes per engine batch.
-    max_batch: int = 64
-    # How long the first observation of a batch waits for others (ms); a lone robot never waits.
-    batch_window_ms: float = 5.0
-    # When set, websocket handshakes and /v1 requests must carry ``Authorization: Api-Key <token>``.
-    token: str | None = None
-    # Websocket frames and HTTP bodies above this many bytes are refused.
-    max_frame_bytes: int = 8 * 1024 * 1024
-    # Episodes that received nothing for this long are ended (abandoned robots).
-    episode_timeout_s: float = 600.0
-    # How often the reaper looks for abandoned episodes.
-    reap_every_s: float = 10.0
-
-    def __post_init__(self) -> None:
-        if self.max_batch < 1:
-            raise InputError(f"max_batch must be at least 1, got {self.max_batch}")
-        if self.batch_window_ms < 0:
-            raise InputError(f"batch_window_ms must be at least 0, got {self.batch_window_ms}")
-        if self.max_frame_bytes < 1024:
-            raise InputError(f"max_frame_bytes must be at least 1024, got {self.max_frame_bytes}")
-        if self.episode_timeout_s <= 0 or self.reap_every_s <= 0:
-            raise InputError(f"episode_timeout_s and reap_every_s must be positive, got "
-                             f"{self.episode_timeout_s} and {self.reap_every_s}")
-        if self.token is not None and not self.token.strip():
-            raise InputError("the token must not be empty")
-
-
-# -- HTTP bodies -------------------------------------------------------------------------------------
-class RouteRequest(BaseModel):
-    instruction: str = Field(description="The task in words.", max_length=4096)
-
-
-class Decision(BaseModel):
-    expert: str
-    scores: dict[str, float]
-    probabilities: dict[str, float]
-    confidence: float
-    abstained: bool
-    latency_ms: float
-    router: str
-    instruction: str
-    predicted_id: str
-    raw_output: str | None = None
-    flags: list[str] = []
-
-
-class EpisodeCreate(BaseModel):
-    instruction: str = Field(description="The task in words; routed unless expert_id is given.", max_length=4096)
-    expert_id: str | None = Field(None, description="Serve this expert without routing.", max_length=256)
-    episode_id: str | None = Field(None, description="The caller's id (default: a new one).",
-                                   min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")
-
-
-class EpisodeCreated(BaseModel):
-    episode_id: str
-    decision: Decision
-
-
-class ActRequest(BaseModel):
-    observation: dict[str, Any] = Field(description="Observation keys → nested lists of numbers, or the prompt string.")
-
-
-class Timing(BaseModel):
-    infer_ms: float
-    batch_size: int
-    server_ms: float
-
-
-class ActResponse(BaseModel):
-    episode_id: str
-    expert: str
-    routed: bool
-    actions: list[list[float]] = Field(description="(H, A) action chunk.")
-    route_ms: float
-    switch_ms: float
-    server_timing: Timing
-
-
-class EpisodeEnded(BaseModel):
-    episode_id: str
-    decisions: list[dict[str, Any]]
-    steps: int
-    queries: int
-    started_s: float
-    ended_s: float | None
-    expert: str | None
-    meta: dict[str, Any]
-
-
-class ExpertInfo(BaseModel):
-    id: str
-    name: str | None = None
-    descriptions: dict[str, str] = {}
-    tasks: list[str] = []
-
-
-class ExpertsResponse(BaseModel):
-    pool: str
-    fallback: str | None
-    router: str
-    action_horizon: int
-    action_dim: int
-    observation: dict[str, Any]
-    experts: list[ExpertInfo]
-
-
-class ErrorBody(BaseModel):
-    error: str
-    detail: str = Field(description="One line saying what is wrong.")
-    # For a request that does not validate: pydantic's error list.
-    errors: list[dict[str, Any]] | None = None
-
-
-_ERRORS = {400: {"model": ErrorBody}, 401: {"model": ErrorBody}, 404: {"model": ErrorBody},
-           413: {"model": ErrorBody}, 422: {"model": ErrorBody}, 503: {"model": ErrorBody}}
-
-
 _STATUSES = {s.value for s in http.HTTPStatus}
 
 
-def error_status(err: BaseException) -> int:
-    """The HTTP status of a MoIRA error: the client's mistakes are 4xx, a failing expert is 503."""
-    if isinstance(err, UnknownNameError):
-        return 404
-    if isinstance(err, AbstentionError | wire.WireError):
-        return 422 if isinstance(err, AbstentionError) else 400
-    if isinstance(err, InputError):
-        return 422
-    if isinstance(err, AdapterError | BackendError):
-        return 503
-    return 400
-
-
-def _one_line(err: BaseException) -> str:
-    text = " ".join(str(err).split()) or type(err).__name__
-    return text[:500]
-
-
-def observation_from_json(obs: dict[str, Any], spec: dict[str, Any]) -> dict[str, Any]:
-    """A JSON observation (nested lists, the prompt string) as the engine's arrays.
-
-    Raises:
-        InputError: a value that is neither a string nor a (nested list of) numbers.
-    """
-    out: dict[str, Any] = {}
-    for key, value in obs.items():
-        if isinstance(value, str) or value is None:
-            out[key] = value
-            continue
-        dtype = (spec.get(key) or {}).get("dtype")
-        try:
-            arr = np.asarray(value)
-        except (TypeError, ValueError):
-            raise InputError(f"{key!r} must be a number or a rectangular nested list of numbers") from None
-        if arr.dtype.kind not in "biuf":
-            raise InputError(f"{key!r} must hold numbers only (a rectangular nested list), got {arr.dtype.kind!r} values")
-        if dtype not in (None, "str"):
-            try:
-                arr = arr.astype(dtype)
-            except (TypeError, ValueError, OverflowError):
-                raise InputError(f"{key!r} cannot be read as {dtype}") from None
-        out[key] = arr
-    return out
-
-
-def _check_prompt(obs: dict[str, Any]) -> None:
-    if OBS_PROMPT in obs and not isinstance(obs[OBS_PROMPT], str):
-        raise InputError(f"{OBS_PROMPT!r} must be a string, got {type(obs[OBS_PROMPT]).__name__}")
-
-
 EpisodeId = Annotated[str, Path(min_length=1, max_length=128, description="The episode's id.")]
-
-
-class _State:
-    """What the handlers share: the engine behind its worker, the metrics, the connection count."""
-
-    def __init__(self, engine: Any, config: ServerConfig):
-        self.engine, self.config = engine, config
-        self.metrics = ServerMetrics(getattr(engine, "route_cache", None))
-        self.connections = 0
-        self.batch_stats = BatchStats()
-        self._batcher: Batcher | None = None
-        self._batcher_lock = threading.Lock()
-        meta = dict(engine.metadata())
-        meta.update(server="moira", protocol="openpi-websocket", max_batch=config.max_batch,
-                    max_frame_bytes=config.max_frame_bytes, token_required=config.token is not None)
-        self.metadata = meta
-        self.spec = dict(meta.get("observation") or {})
-
-    @property
-    def batcher(self) -> Batcher:
-        """The engine's worker; started on first use (and again after a lifespan shut it down)."""
-        with self._batcher_lock:
-            if self._batcher is None or self._batcher.closed:
-                self._batcher = Batcher(self.engine, self.config.max_batch, self.config.batch_window_ms,
-                                        expected=self._expected, on_batch=self.metrics.observe_batch,
-                                        stats=self.batch_stats, checked=True)
-            return self._batcher
-
-    def close(self) -> None:
-        with self._batcher_lock:
-            if self._batcher is not None:
-                self._batcher.close()
-
-    def _expected(self) -> int:
-        # Each websocket connection has at most one observation in flight.
-        return self.connections
-
-    async def call(self, fn: Callable[[], Any]) -> Any:
-        return await self.batcher.call_async(fn)
-
-    def token_ok(self, header: str | None) -> bool:
-        token = self.config.token
-        if token is None:
-            return True
-        if not header:
-            return False
-        scheme, _, value = header.strip().partition(" ")
-        if scheme.lower() not in ("api-key", "bearer"):
-            return False
-        return hmac.compare_digest(value.strip().encode(), token.encode())
-
-    def check(self, obs: Any) -> dict[str, Any]:
-        if not isinstance(obs, dict) or not all(isinstance(k, str) for k in obs):
-            raise InputError(f"an observation must be a map with string keys, got {type(obs).__name__}")
-        _check_prompt(obs)
-        self.engine.backend.check_observation(obs)
-        return obs
 
 
 class _BodyLimit:
@@ -365,7 +134,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     worker at shutdown.
     """
     config = config or ServerConfig()
-    state = _State(engine, config)
+    state = ServerState(engine, config)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -403,7 +172,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     @app.exception_handler(MoiraError)
     async def _moira_error(request: Request, err: MoiraError) -> JSONResponse:
         state.metrics.error("http", err)
-        return JSONResponse({"error": type(err).__name__, "detail": _one_line(err)}, status_code=error_status(err))
+        return JSONResponse({"error": type(err).__name__, "detail": one_line(err)}, status_code=error_status(err))
 
     async def auth(authorization: Annotated[str | None, Header(description="Api-Key <token>, when the server has one")] = None) -> None:
         if not state.token_ok(authorization):
@@ -427,7 +196,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     async def metrics() -> Response:
         return Response(state.metrics.exposition(), media_type=CONTENT_TYPE)
 
-    @app.get("/v1/experts", dependencies=v1, responses=_ERRORS)
+    @app.get("/v1/experts", dependencies=v1, responses=ERRORS)
     async def experts() -> ExpertsResponse:
         state.metrics.requests.labels("http", "experts").inc()
         pool = engine.pool
@@ -439,7 +208,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
                                action_horizon=int(m["action_horizon"]), action_dim=int(m["action_dim"]),
                                observation=state.spec, experts=rows)
 
-    @app.post("/v1/route", dependencies=v1, responses=_ERRORS)
+    @app.post("/v1/route", dependencies=v1, responses=ERRORS)
     async def route(body: RouteRequest) -> Decision:
         state.metrics.requests.labels("http", "route").inc()
         from moira.routers.base import check_instruction
@@ -448,7 +217,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
         d = (await state.call(lambda: engine.route([text])))[0]  # the fallback rule applied, as for an episode
         return Decision(**d.to_dict())
 
-    @app.post("/v1/episodes", dependencies=v1, responses={**_ERRORS, 409: {"model": ErrorBody}}, status_code=201)
+    @app.post("/v1/episodes", dependencies=v1, responses={**ERRORS, 409: {"model": ErrorBody}}, status_code=201)
     async def start_episode(body: EpisodeCreate) -> EpisodeCreated:
         state.metrics.requests.labels("http", "start").inc()
         eid = body.episode_id or f"http-{uuid.uuid4().hex[:16]}"
@@ -465,7 +234,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     async def _conflict(request: Request, err: Exception) -> JSONResponse:
         return JSONResponse({"error": "Conflict", "detail": str(err)}, status_code=409)
 
-    @app.post("/v1/episodes/{episode_id}/act", dependencies=v1, responses=_ERRORS)
+    @app.post("/v1/episodes/{episode_id}/act", dependencies=v1, responses=ERRORS)
     async def act(episode_id: EpisodeId, body: ActRequest) -> ActResponse:
         t0 = time.perf_counter()
         state.metrics.requests.labels("http", "act").inc()
@@ -484,7 +253,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
                                  server_ms=(time.perf_counter() - t0) * 1e3),
         )
 
-    @app.delete("/v1/episodes/{episode_id}", dependencies=v1, responses=_ERRORS)
+    @app.delete("/v1/episodes/{episode_id}", dependencies=v1, responses=ERRORS)
     async def end_episode(episode_id: EpisodeId) -> EpisodeEnded:
         state.metrics.requests.labels("http", "end").inc()
         rec = await state.call(lambda: engine.end(episode_id))
@@ -492,7 +261,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
 
     @app.websocket("/")
     async def websocket_policy(ws: WebSocket) -> None:
-        await _serve_websocket(state, ws)
+        await serve_websocket(state, ws)
 
     return app
 
@@ -514,7 +283,7 @@ def _descriptions(expert: Any) -> dict[str, Any]:
     return {k: v for k, v in dict(d).items() if isinstance(v, str)}
 
 
-async def _reap_forever(state: _State) -> None:
+async def _reap_forever(state: ServerState) -> None:
     while True:
         await asyncio.sleep(state.config.reap_every_s)
         try:
@@ -524,84 +293,6 @@ async def _reap_forever(state: _State) -> None:
             continue
         if ended:
             log.info("ended %d abandoned episode(s): %s", len(ended), [r.episode_id for r in ended])
-
-
-async def _serve_websocket(state: _State, ws: WebSocket) -> None:
-    m = state.metrics
-    if not state.token_ok(ws.headers.get("authorization")):
-        m.error("websocket", "Unauthorized")
-        resp = PlainTextResponse("missing or wrong token: send 'Authorization: Api-Key <token>'", status_code=401)
-        try:
-            await ws.send_denial_response(resp)
-        except RuntimeError:  # the ASGI server cannot send a denial body: a plain refusal (HTTP 403)
-            await ws.close(code=_CLOSE_POLICY)
-        return
-    await ws.accept()
-    m.connections.inc()
-    state.connections += 1
-    state.batcher.poke()
-    eid = f"ws-{uuid.uuid4().hex[:16]}"
-    started = False
-    ws_requests = m.requests.labels("websocket", "infer")
-    try:
-        await ws.send_bytes(wire.packb(state.metadata))
-        while True:
-            msg = await ws.receive()
-            if msg["type"] == "websocket.disconnect":
-                return
-            t0 = time.perf_counter()
-            ws_requests.inc()
-            data = msg.get("bytes")
-            try:
-                if data is None:
-                    raise wire.WireError("expected a binary msgpack frame, got a text frame")
-                obs = state.check(wire.unpackb(data, max_bytes=state.config.max_frame_bytes))
-                if not started and obs.get(OBS_PROMPT) is None:
-                    raise InputError(f"the first observation of an episode must carry a {OBS_PROMPT!r} (the instruction)")
-                try:
-                    res = await state.batcher.infer_async(eid, obs)
-                except UnknownNameError as err:
-                    if err.name == eid:
-                        raise InputError(f"this connection's episode ended after {state.config.episode_timeout_s:g} s "
-                                         f"without observations; send a {OBS_PROMPT!r} to start a new one") from None
-                    raise
-            except MoiraError as err:
-                m.error("websocket", err)
-                code = _CLOSE_TOO_BIG if isinstance(err, wire.FrameTooLargeError) else _CLOSE_DATA if isinstance(err, wire.WireError) else (
-                    _CLOSE_INTERNAL if isinstance(err, AdapterError | BackendError) else _CLOSE_POLICY)
-                await _refuse(ws, f"{type(err).__name__}: {_one_line(err)}", code)
-                return
-            started = True
-            reply = {
-                "actions": np.ascontiguousarray(res.chunk, dtype=np.float32),
-                "expert": res.expert,
-                "routed": bool(res.routed),
-                "route_ms": float(res.timing["route_ms"]),
-                "switch_ms": float(res.timing["switch_ms"]),
-                "server_timing": {"infer_ms": float(res.timing["infer_ms"]),
-                                  "batch_size": int(res.timing["batch_size"]),
-                                  "server_ms": (time.perf_counter() - t0) * 1e3},
-            }
-            await ws.send_bytes(wire.packb(reply))
-    except (WebSocketDisconnect, ConnectionError):
-        pass  # the robot went away (mid-request too): its episode ends below
-    except Exception as err:  # noqa: BLE001 - one connection's failure never takes the server down
-        if "disconnect" in str(err).lower() or "close message has been sent" in str(err).lower():
-            return
-        log.exception("websocket connection failed")
-        m.error("websocket", err)
-        with contextlib.suppress(Exception):
-            await _refuse(ws, f"internal error: {type(err).__name__}: {_one_line(err)}", _CLOSE_INTERNAL)
-    finally:
-        state.connections -= 1
-        state.batcher.poke()  # a batch waiting for this robot's observation need not wait any more
-        state.batcher.call(lambda: state.engine.end(eid) if eid in state.engine.live else None)
-
-
-async def _refuse(ws: WebSocket, text: str, code: int) -> None:
-    with contextlib.suppress(Exception):
-        await ws.send_text(text)
-        await ws.close(code=code, reason=text[:120])
 
 
 # -- running it ---------------------------------------------------------------------------------------

@@ -1,0 +1,100 @@
+"""The HTTP API's request and response bodies (pydantic: the OpenAPI schema is generated from them)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+__all__ = ["ERRORS", "ActRequest", "ActResponse", "Decision", "EpisodeCreate", "EpisodeCreated", "EpisodeEnded",
+           "ErrorBody", "ExpertInfo", "ExpertsResponse", "RouteRequest", "Timing"]
+
+
+class RouteRequest(BaseModel):
+    instruction: str = Field(description="The task in words.", max_length=4096)
+
+
+class Decision(BaseModel):
+    expert: str
+    scores: dict[str, float]
+    probabilities: dict[str, float]
+    confidence: float
+    abstained: bool
+    latency_ms: float
+    router: str
+    instruction: str
+    predicted_id: str
+    raw_output: str | None = None
+    flags: list[str] = []
+
+
+class EpisodeCreate(BaseModel):
+    instruction: str = Field(description="The task in words; routed unless expert_id is given.", max_length=4096)
+    expert_id: str | None = Field(None, description="Serve this expert without routing.", max_length=256)
+    episode_id: str | None = Field(None, description="The caller's id (default: a new one).",
+                                   min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")
+
+
+class EpisodeCreated(BaseModel):
+    episode_id: str
+    decision: Decision
+
+
+class ActRequest(BaseModel):
+    observation: dict[str, Any] = Field(description="Observation keys → nested lists of numbers, or the prompt string.")
+
+
+class Timing(BaseModel):
+    infer_ms: float
+    batch_size: int
+    server_ms: float
+
+
+class ActResponse(BaseModel):
+    episode_id: str
+    expert: str
+    routed: bool
+    actions: list[list[float]] = Field(description="(H, A) action chunk.")
+    route_ms: float
+    switch_ms: float
+    server_timing: Timing
+
+
+class EpisodeEnded(BaseModel):
+    episode_id: str
+    decisions: list[dict[str, Any]]
+    steps: int
+    queries: int
+    started_s: float
+    ended_s: float | None
+    expert: str | None
+    meta: dict[str, Any]
+
+
+class ExpertInfo(BaseModel):
+    id: str
+    name: str | None = None
+    descriptions: dict[str, str] = {}
+    tasks: list[str] = []
+
+
+class ExpertsResponse(BaseModel):
+    pool: str
+    fallback: str | None
+    router: str
+    action_horizon: int
+    action_dim: int
+    observation: dict[str, Any]
+    experts: list[ExpertInfo]
+
+
+class ErrorBody(BaseModel):
+    error: str
+    detail: str = Field(description="One line saying what is wrong.")
+    # For a request that does not validate: pydantic's error list.
+    errors: list[dict[str, Any]] | None = None
+
+
+ERRORS = {400: {"model": ErrorBody}, 401: {"model": ErrorBody}, 404: {"model": ErrorBody},
+           413: {"model": ErrorBody}, 422: {"model": ErrorBody}, 503: {"model": ErrorBody}}
+
