@@ -15,7 +15,7 @@ pytestmark = [
 from openpi_client.websocket_client_policy import WebsocketClientPolicy  # noqa: E402
 from websockets.exceptions import InvalidStatus  # noqa: E402
 
-from moira.benchmarks.server_bench import ServerProcess  # noqa: E402
+from moira.server.process import ServerProcess  # noqa: E402
 
 TOKEN = "integration-s3cret"
 STATE = "observation/state"

@@ -49,7 +49,7 @@ def test_a_bad_adapter_file_is_refused_at_start_up_with_one_error_line(tmp_path)
 def test_an_adapter_file_that_goes_bad_while_serving_fails_only_its_experts_robots(tmp_path):
     import numpy as np
 
-    from moira.benchmarks.server_bench import ServerProcess
+    from moira.server.process import ServerProcess
     from moira.client import ServerError, WebsocketClient
     from moira.experts import load_pool
 

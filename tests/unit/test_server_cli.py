@@ -48,3 +48,44 @@ def test_a_busy_port_is_one_error_line():
 def test_bad_options_are_refused(args, match):
     r = runner.invoke(app, args)
     assert r.exit_code == 1 and "error:" in r.output and match in r.output, r.output
+
+
+def test_a_server_process_that_cannot_start_says_why(tmp_path):
+    from moira.errors import InputError
+    from moira.server.process import ServerProcess
+
+    with pytest.raises(InputError, match=r"exited with code 1 before listening: .*error: .*no-such-pool"):
+        ServerProcess(["--pool", str(tmp_path / "no-such-pool.yaml")], timeout_s=60).start()
+
+
+def test_a_server_process_output_is_drained_so_a_chatty_server_never_blocks(tmp_path, monkeypatch):
+    """The child's output pipe is read for as long as it runs: 1 MB of logging (16 pipe buffers) after
+    the banner must not stall it."""
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    from moira.server.process import ServerProcess
+
+    fake = tmp_path / "fake_serve.py"
+    fake.write_text(textwrap.dedent('''
+        import sys, time
+        print("moira serve: listening on ws://127.0.0.1:4242 (HTTP ...)", flush=True)
+        print("moira serve: pool 'x', experts a, b", flush=True)
+        for i in range(16_000):
+            sys.stderr.write("warning " + "x" * 60 + "\\n")
+        sys.stderr.flush()
+        print("done", flush=True)
+        time.sleep(60)
+    '''))
+    srv = ServerProcess([])
+    real = subprocess.Popen
+    monkeypatch.setattr(subprocess, "Popen", lambda cmd, **kw: real([sys.executable, str(fake)], **kw))
+    with srv:
+        assert srv.port == 4242 and srv.banner[1].startswith("moira serve: pool")
+        for _ in range(200):
+            if srv.output.endswith("done"):
+                break
+            time.sleep(0.05)
+        assert srv.output.endswith("done") and srv.alive

@@ -31,8 +31,6 @@ import asyncio
 import os
 import platform
 import re
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -44,7 +42,7 @@ from moira.errors import InputError
 from moira.provenance import git_revision
 from moira.types import OBS_PROMPT, OBS_STATE
 
-__all__ = ["BenchConfig", "ServerProcess", "check_targets", "markdown_table", "run_server_bench"]
+__all__ = ["BenchConfig", "check_targets", "markdown_table", "run_server_bench"]
 
 Progress = Callable[[str], None]
 
@@ -81,64 +79,6 @@ class BenchConfig:
         if self.steps < 1 or self.episodes < 1 or self.rounds < 1:
             raise InputError(f"steps, episodes and rounds must be at least 1, got {self.steps}, {self.episodes} "
                              f"and {self.rounds}")
-
-
-# -- the server process ------------------------------------------------------------------------------
-class ServerProcess:
-    """``moira serve`` in a child process on a free loopback port; stops when the block ends.
-
-    Args:
-        args: extra ``moira serve`` options (``--pool``, ``--regime``, ...).
-        timeout_s: how long to wait for it to listen.
-    """
-
-    _LISTEN = re.compile(r"listening on ws://(\S+):(\d+)")
-
-    def __init__(self, args: Sequence[str], timeout_s: float = 180.0, env: dict[str, str] | None = None):
-        self.args, self.timeout_s = list(args), timeout_s
-        self.env = {**os.environ, **(env or {})}
-        self.proc: subprocess.Popen | None = None
-        self.port = 0
-        self.banner: list[str] = []
-
-    def __enter__(self) -> ServerProcess:
-        cmd = [sys.executable, "-m", "moira.cli.main", "serve", "--host", "127.0.0.1", "--port", "0", *self.args]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=self.env)
-        deadline = time.monotonic() + self.timeout_s
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                err = self.proc.stderr.read() if self.proc.stderr else ""
-                raise InputError(f"moira serve exited with code {self.proc.wait()} before listening: {err.strip()[-2000:]}")
-            self.banner.append(line.rstrip())
-            m = self._LISTEN.search(line)
-            if m:
-                self.port = int(m.group(2))
-                # the second banner line names the experts
-                self.banner.append(self.proc.stdout.readline().rstrip())
-                return self
-        self.stop()
-        raise InputError(f"moira serve did not listen within {self.timeout_s:.0f} s")
-
-    @property
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def stop(self) -> int | None:
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        return self.proc.returncode
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop()
 
 
 # -- workload ----------------------------------------------------------------------------------------
@@ -339,6 +279,7 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
     from moira.engine import Engine, backend_for_pool
     from moira.experts import load_pool
     from moira.routers import make_router
+    from moira.server.process import ServerProcess
 
     say = progress or (lambda msg: None)
     t_start = time.perf_counter()

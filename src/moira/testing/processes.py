@@ -11,10 +11,7 @@ Usage::
 from __future__ import annotations
 
 import contextlib
-import os
-import re
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 
@@ -22,23 +19,13 @@ __all__ = ["moira_serve", "start_moira_serve", "stop_process"]
 
 
 def start_moira_serve(*args: str, timeout_s: float = 180.0) -> tuple[subprocess.Popen, int]:
-    """Start ``moira serve --port 0 ARGS`` with this interpreter; (process, the port it listens on)."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "moira.cli.main", "serve", "--port", "0", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    seen = []
-    deadline = time.monotonic() + timeout_s
-    assert proc.stdout is not None
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line and proc.poll() is not None:
-            break
-        seen.append(line)
-        m = re.search(r"listening on ws://\S+:(\d+)", line)
-        if m:
-            return proc, int(m.group(1))
-    stop_process(proc)
-    raise RuntimeError("moira serve did not start:\n" + "".join(seen))
+    """Start ``moira serve ARGS`` on a free loopback port (``moira.server.process.ServerProcess``);
+    (process, the port it listens on). Stop it with ``stop_process``."""
+    from moira.server.process import ServerProcess
+
+    srv = ServerProcess(args, timeout_s=timeout_s).start()
+    assert srv.proc is not None
+    return srv.proc, srv.port
 
 
 def stop_process(proc: subprocess.Popen, timeout_s: float = 20.0) -> None:
