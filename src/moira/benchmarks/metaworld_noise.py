@@ -55,9 +55,9 @@ CRITERION = ("highest mean success over {oracle specialists, joint adapter} x {o
              "are reported and do not enter the choice")
 # Cells of the criterion: the methods and conditions it averages over.
 METHODS = ("joint", "oracle")
-# 5 start states per task and condition: 38 trained tasks x 2 conditions x 2 methods x 5 = 760
-# episodes per value, about 6 CPU-minutes each on this machine; enough to separate values a few
-# points apart in total, not per task.
+# 5 start states per task and condition: 46 trained tasks x 2 conditions x 2 methods x 5 = 920
+# episodes per value, about 3.6 CPU-minutes each on this machine (measured); enough to separate
+# values a few points apart in total, not per task.
 SELECTION_PROFILE = BenchProfile(
     "noise-selection", tasks_per_family=None, episodes=5, max_steps=500, routers=(_EX_LOO,), offline_episodes=0,
     seed=1000, rephrasings="dev", methods=METHODS, pools=("metaworld",),
