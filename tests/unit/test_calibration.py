@@ -12,6 +12,7 @@ from moira.errors import AbstentionError, InputError
 from moira.experts import ExpertPool, load_pool
 from moira.routers import make_router
 from moira.routers.base import make_decision
+from moira.routers.prompt import prompt_name
 from moira.routers.calibration import (
     CALIBRATION_COMMENT,
     calibrate_router,
@@ -175,6 +176,6 @@ def test_every_builtin_pool_ships_calibrated_for_its_default_and_the_prompt_rout
     routers = {r.router for r in pool.manifest.calibration}
     default = pool.manifest.routing
     assert any(r.startswith(f"{default.router}/{default.descriptions}") for r in routers), routers
-    assert "prompt/channel/simple" in routers
+    assert prompt_name(pool, "channel", "simple") in routers  # the prompt router's default name
     for rec in pool.manifest.calibration:
         assert rec.n >= 1 / rec.alpha - 1

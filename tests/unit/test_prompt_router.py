@@ -52,7 +52,9 @@ def route_all(router) -> list[str]:
 def test_registered_with_mode_and_description_in_its_name(pool):
     r = make_router("prompt", pool, mode="score", descriptions="abstract", backend=KeywordLM())
     assert isinstance(r, PromptRouter) and r.name == "prompt/score/abstract"
-    assert make_router("prompt", pool, backend=KeywordLM()).name == "prompt/channel/simple"
+    assert make_router("prompt", pool, backend=KeywordLM()).name == "prompt/channel/simple+x6"
+    assert make_router("prompt", pool, backend=KeywordLM(), channel_examples=0).name == "prompt/channel/simple"
+    assert make_router("prompt", pool, backend=KeywordLM(), mode="score").name == "prompt/score/simple"
 
 
 @pytest.mark.parametrize("kw, match", [
@@ -129,7 +131,7 @@ def test_content_free_distribution_is_computed_once_per_prefix(pool):
 
 def test_channel_scores_are_mean_token_log_likelihood_ratios_and_probs_the_posterior(pool):
     lm = KeywordLM()
-    r = PromptRouter(pool, mode="channel", backend=lm, calibrate=False)
+    r = PromptRouter(pool, mode="channel", backend=lm, calibrate=False, channel_examples=0)
     assert r._channel_prefixes[1] == "a robot skill that opens and closes the drawer of the cabinet. An example instruction:"
     scores, probs, _, _ = r.score_batch(["open the drawer"], [None])
     *ll, null = lm.continuation_logprobs([*r._channel_prefixes, NULL_CHANNEL_PREFIX], " open the drawer")
@@ -208,7 +210,7 @@ def test_all_modes_run_on_a_real_tiny_transformer(pool):
         for d in decisions:
             assert set(d.probabilities) == set(pool.ids)
             assert sum(d.probabilities.values()) == pytest.approx(1.0)
-            assert d.router == f"prompt/{mode}/simple"
+            assert d.router == f"prompt/{mode}/simple" + ("+x6" if mode == "channel" else "")
         one = r.route("open the drawer")
         assert one.probabilities == pytest.approx(decisions[1].probabilities, abs=1e-6)
 

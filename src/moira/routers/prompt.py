@@ -25,7 +25,10 @@ macro-F1 original / perturbed): plain label scoring collapses onto one expert (0
 calibration lifts one ordering to 0.85 / 0.76 (simple) and 0.95 / 0.90 (abstract), but averaging
 two orderings falls back to about 0.33-0.67, because the 135M model's preference follows the label
 letter, not the expert behind it. ``channel`` with simple descriptions reaches 1.00 / 0.95, so it
-is the default mode, uncalibrated (calibration measured 0.95 / 0.86 there).
+is the default mode, uncalibrated (calibration measured 0.95 / 0.86 there). Each expert's channel
+prefix also lists up to ``CHANNEL_EXAMPLES`` (6) of its example instructions, so the LM sees the
+expert's instruction shape: on the dev half of the four-suite rephrasings 0.77 without them, 0.97
+with six.
 """
 
 from __future__ import annotations
@@ -45,13 +48,27 @@ from moira.routers.lm import LMBackend, TransformersLM, make_backend
 from moira.routers.templates import PromptTemplate, as_clause, get_template, make_labels, render_expert_list
 
 # make_backend and parse_answer lived here before the split; they stay importable from here.
-__all__ = ["CONTENT_FREE", "MODES", "PROMPT_DESCRIPTIONS", "PromptOptions", "PromptRouter", "make_backend",
-           "parse_answer"]
+__all__ = ["CHANNEL_EXAMPLES", "CONTENT_FREE", "MODES", "PROMPT_DESCRIPTIONS", "PromptOptions", "PromptRouter",
+           "make_backend", "parse_answer", "prompt_name"]
 
 MODES = ("channel", "score", "generate")
 PROMPT_DESCRIPTIONS = ("simple", "abstract", "all")
 # Content-free inputs of Zhao et al. (2021); channel mode skips the empty one (nothing to score).
 CONTENT_FREE = ("N/A", "", "[MASK]")
+
+
+#: Channel mode's default number of example instructions in each expert's prefix. Chosen on the dev
+#: half of the rephrasings (SmolLM2-135M, macro-F1): four LIBERO suites 0.77 (0) / 0.85 (2) / 0.87 (4)
+#: / 0.97 (6) / 0.95 (10); libero-spatial-goal 0.97 (0) / 0.97 (6); gr1-embodiments 0.95 (0) / 1.00 (6);
+#: metaworld 0.87 (0) / 0.87 (6).
+CHANNEL_EXAMPLES = 6
+
+
+def prompt_name(pool: ExpertPool, mode: str, descriptions: str, channel_examples: int = CHANNEL_EXAMPLES) -> str:
+    """The prompt router's name ("prompt/channel/simple+x6"); the example count is part of it only
+    where it changes the prompts: channel mode over a pool with example instructions."""
+    uses = mode == "channel" and channel_examples and any(e.examples for e in pool)
+    return f"prompt/{mode}/{descriptions}" + (f"+x{channel_examples}" if uses else "")
 
 
 class PromptOptions(ThresholdOptions):
@@ -74,7 +91,7 @@ class PromptOptions(ThresholdOptions):
     max_new_tokens: int = Field(default=48, ge=1)
     warm: bool = True
     # Channel mode: this many of the expert's example instructions in its prefix (0: description only).
-    channel_examples: int = Field(default=0, ge=0)
+    channel_examples: int = Field(default=CHANNEL_EXAMPLES, ge=0)
 
 
 #: The channel mode's expert-free prefix (the denominator of its log-likelihood ratio scores).
@@ -139,7 +156,7 @@ class PromptRouter(ScoringRouter):
         warm: bool = True,
         score_threshold: float | None = None,
         calibrated: bool = True,
-        channel_examples: int = 0,
+        channel_examples: int = CHANNEL_EXAMPLES,
     ):
         super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
         if channel_examples < 0:
@@ -171,7 +188,7 @@ class PromptRouter(ScoringRouter):
         self.max_new_tokens = max_new_tokens
         self.lm = make_backend(backend, model=model, endpoint=endpoint, api_model=api_model,
                                api_key=api_key, timeout=timeout)
-        self.name = f"prompt/{mode}/{descriptions}" + (f"+x{self.channel_examples}" if self.channel_examples else "")
+        self.name = prompt_name(pool, mode, descriptions, self.channel_examples)
         K = len(pool)
         self.labels = self._pick_labels(K)
         self._desc = [self._description(e) for e in pool]

@@ -84,9 +84,9 @@ ROUTING_COMMENT = ("# Measured best (README): MiniLM over descriptions and train
 # catalogue) and on the catalogue's dev rephrasings, so a rebuild keeps them; rerun `moira calibrate`
 # on the rebuilt pool after changing the catalogue, the descriptions or ROUTING, and copy its records here.
 CALIBRATION: list[dict[str, Any]] = [
-    {"router": "prompt/channel/simple", "model": "SmolLM2-135M-Instruct", "score_threshold": 0.1708, "alpha": 0.05,
-     "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
     {"router": "embedding/all+d1+t1+m5", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.6985, "alpha": 0.05,
+     "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
+    {"router": "prompt/channel/simple+x6", "model": "SmolLM2-135M-Instruct", "score_threshold": 0.9105, "alpha": 0.05,
      "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
 ]
 # Decisions whose top probability is below this abstain to the generalist; 0: never by default.

@@ -23,9 +23,9 @@ calibration:
   sources:
   - 3 example instructions, each with its own task hidden
   - 30 gr1 rephrasings (dev half)
-- router: prompt/channel/simple
+- router: prompt/channel/simple+x6
   model: SmolLM2-135M-Instruct
-  score_threshold: 0.3048
+  score_threshold: 0.9309
   alpha: 0.05
   n: 33
   sources:

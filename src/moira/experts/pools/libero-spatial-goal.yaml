@@ -22,17 +22,17 @@ routing:
     probe_c: 100.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
-- router: prompt/channel/simple
-  model: SmolLM2-135M-Instruct
-  score_threshold: 0.9725
+- router: embedding/all+d0.3+t1+m5+p100
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.5467
   alpha: 0.05
   n: 50
   sources:
   - 20 example instructions, each with its own task hidden
   - 30 libero rephrasings (dev half)
-- router: embedding/all+d0.3+t1+m5+p100
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.5467
+- router: prompt/channel/simple+x6
+  model: SmolLM2-135M-Instruct
+  score_threshold: 1.5779
   alpha: 0.05
   n: 50
   sources:

@@ -23,17 +23,17 @@ routing:
 confidence_threshold: 0.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
-- router: prompt/channel/simple
-  model: SmolLM2-135M-Instruct
-  score_threshold: 0.1708
+- router: embedding/all+d1+t1+m5
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.6985
   alpha: 0.05
   n: 96
   sources:
   - 46 example instructions, each with its own task hidden
   - 50 metaworld rephrasings (dev half)
-- router: embedding/all+d1+t1+m5
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.6985
+- router: prompt/channel/simple+x6
+  model: SmolLM2-135M-Instruct
+  score_threshold: 0.9105
   alpha: 0.05
   n: 96
   sources:
