@@ -129,3 +129,58 @@ def test_cascade_abstains_where_its_embedding_stage_does(pool):
     assert r.score_threshold is None
     for q in ["open the drawer", "what is the capital of France"]:
         assert r2.route(q).abstained == emb.route(q).abstained
+
+
+class _Stage:
+    """An embedding stage double: fixed (scores, probabilities) rows for every query."""
+
+    def __init__(self, scores, probs):
+        self.scores, self.probs = np.asarray(scores, float), np.asarray(probs, float)
+        self.score_threshold = None
+        self.model_name = "stage-double"
+
+    def score_batch(self, instructions, exclude_tasks):
+        n = len(instructions)
+        return np.tile(self.scores, (n, 1)), np.tile(self.probs, (n, 1)), [None] * n, [[] for _ in range(n)]
+
+
+def _with_stage(r, scores, probs):
+    K = len(r.pool)
+    r.embedding = _Stage(list(scores) + [0.0] * (K - len(scores)), list(probs) + [0.0] * (K - len(probs)))
+    return r
+
+
+def test_gate_on_probability_measures_the_probability_gap(pool):
+    lm = KeywordLM()
+    # Scores 0.50 / 0.49 (within the score gate) but probabilities 0.9 / 0.1 (far apart).
+    clear = _with_stage(cascade(pool, lm=lm, shortlist=2, mode="channel", gate=0.5, gate_on="probability"),
+                        [0.50, 0.49], [0.9, 0.1])
+    assert clear.name.endswith("/g0.5")
+    d = clear.route("open the drawer")
+    assert "embedding-decided" in d.flags and lm.calls == 0
+    close = _with_stage(cascade(pool, lm=lm, shortlist=2, mode="channel", gate=0.5, gate_on="score"),
+                        [0.50, 0.49], [0.9, 0.1])
+    assert close.name.endswith("/g0.5/score")
+    assert "embedding-decided" not in close.route("open the drawer").flags and lm.calls > 0
+
+
+def test_the_shortlist_follows_the_stage_ranking_and_a_probe_disagreement_goes_to_the_lm(pool):
+    lm = KeywordLM()
+    # A probe ranks expert 1 first although expert 0 has the higher score: the score gap of the
+    # stage's best two (1, then 0) is negative, so even a zero-width score gate asks the LM.
+    r = _with_stage(cascade(pool, lm=lm, shortlist=2, mode="channel", gate=0.0, gate_on="score"),
+                    [0.6, 0.5, 0.55], [0.2, 0.7, 0.1])
+    d = r.route("open the drawer")
+    assert "embedding-decided" not in d.flags and lm.calls > 0
+    on_list = {k for k, p in d.probabilities.items() if p > 0}
+    assert on_list <= {pool.ids[0], pool.ids[1]}  # the stage's best two by probability, not by score
+    # Where probe and score agree and the gap is wide, the stage decides with its own probabilities.
+    r2 = _with_stage(cascade(pool, lm=KeywordLM(), shortlist=2, mode="channel", gate=0.05, gate_on="score"),
+                     [0.5, 0.9], [0.1, 0.9])
+    d2 = r2.route("open the drawer")
+    assert "embedding-decided" in d2.flags and d2.predicted_id == pool.ids[1]
+
+
+def test_bad_gate_on_is_an_input_error(pool):
+    with pytest.raises(InputError, match="gate_on must be one of"):
+        cascade(pool, gate_on="margin")

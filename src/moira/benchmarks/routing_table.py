@@ -76,6 +76,11 @@ EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "all", **_PLAIN}),
     TableRow("embedding", {"descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
     TableRow("embedding", {"descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
+    # The linear probe with slot substitution: best dev LOO on four suites (0.92), but it fell below
+    # the routing tests' 0.95 floor on rephrasings of trained tasks, so it is recorded, not shipped.
+    TableRow("embedding", {"descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
+                           "template_min_df": 5, "probe_c": 10.0, "probe_augment": 20, "probe_template": False},
+             pools=("libero-suites",)),
 ]
 
 
@@ -164,6 +169,6 @@ LM_ROWS = [
     TableRow("prompt", {"mode": "score", "descriptions": "abstract"}),
     TableRow("prompt", {"mode": "generate", "descriptions": "simple"}, pools=("libero-spatial-goal",)),
     # The cascade: the pool's recommended embedding router shortlists two, the LM decides only
-    # where the embedding stage's best two scores are within the gate.
+    # where the embedding stage's best two probabilities are within the gate (0.1, tuned on dev).
     TableRow("cascade", {"mode": "channel", "descriptions": "simple", "shortlist": 2}),
 ]

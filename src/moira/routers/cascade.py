@@ -6,6 +6,9 @@ the number of experts it reads. The cascade keeps the LM's quality at the embedd
 scale: MiniLM picks the ``shortlist`` best experts, a ``PromptRouter`` over just those (a sub-pool,
 built once per distinct shortlist and cached) chooses among them.
 
+The LM is asked only about near-ties (``gate``: the embedding stage's best two probabilities within
+0.1 by default), so the cascade keeps its embedding stage's decision wherever that stage is sure.
+
 The decision covers all K experts: shortlisted experts carry the LM's probabilities (they sum to
 1), every other expert probability 0. ``scores`` are the embedding cosines for every expert, so the
 ranking is "shortlisted by LM probability, then the rest by cosine" (ties in probability broken by
@@ -30,18 +33,34 @@ from moira.routers.lm import make_backend
 from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptOptions, PromptRouter
 
 
+#: The default gate, tuned on the dev half (rephrasings of every built-in pool, with and without
+#: each task's own examples hidden; SmolLM2-135M channel over the best two): the summed macro-F1 of
+#: the eight dev cells was 7.754 for probability gates 0 to 0.1 (the LM changes no dev decision
+#: there) and fell beyond (7.715 at 0.2, 7.664 at 0.5); score gates did no better (7.723 at 0 to
+#: 0.01, 7.58 at 0.1). 0.1 is the widest gate at the dev optimum: only near-ties reach the LM.
+DEFAULT_GATE = 0.1
+DEFAULT_GATE_ON = "probability"
+
+
 class CascadeOptions(PromptOptions):
     """What a pool manifest may set for the cascade router: the prompt router's options (passed to
     every sub-router) plus the shortlist stage's."""
 
     shortlist: int = Field(default=4, ge=1)
-    # The LM decides only when the embedding stage's best two scores are closer than this
-    # (cosine units); 0: never (the embedding router), a large value: always (the old cascade).
-    gate: float = Field(default=0.02, ge=0.0)
+    # The LM decides only when the embedding stage's best two are closer than this; 0: never (the
+    # embedding router), a large value: always (the old cascade).
+    gate: float = Field(default=DEFAULT_GATE, ge=0.0)
+    # What the gate measures: "score" (the gap between the stage's best two scores, cosine units;
+    # negative where a probe ranks an expert with the lower score first) or "probability" (the gap
+    # between its best two probabilities).
+    gate_on: Literal["score", "probability"] = DEFAULT_GATE_ON
     embedding_descriptions: Literal["simple", "abstract", "examples", "all"] | None = None
     embedding_model: str | None = None
     max_subrouters: int = Field(default=256, ge=1)
 
+
+#: What ``gate`` can measure (``gate_on``).
+GATE_KINDS = ("score", "probability")
 
 #: The pool's embedding options that shape the shortlist stage (the rest, e.g. thresholds, are the cascade's own).
 EMBEDDING_STAGE_OPTIONS = ("temperature", "description_weight", "template_weight", "template_min_df", "probe_c",
@@ -63,6 +82,12 @@ class CascadeRouter(ScoringRouter):
         model, backend, endpoint, api_model, api_key, timeout: the LM (see ``PromptRouter``); one
             backend is shared by every sub-router.
         max_subrouters: how many shortlists keep a built prompt router (LRU).
+        gate: the LM decides only where the embedding stage's best two are closer than this
+            (0: never, the cascade is its embedding stage); elsewhere the stage decides.
+        gate_on: what ``gate`` measures: ``"score"``, the gap between the stage's best two scores
+            (negative where its probe ranks the lower-scored expert first, so a disagreement
+            between probe and score always goes to the LM), or ``"probability"``, their
+            probability gap.
         threshold: abstention threshold on the top probability (default: the pool's).
         top: keep only the ``top`` experts in each decision record.
         **prompt_options: passed to every ``PromptRouter`` (``mode``, ``calibrate``, ``shots``, ...).
@@ -85,7 +110,8 @@ class CascadeRouter(ScoringRouter):
         max_subrouters: int = 256,
         threshold: float | None = None,
         top: int | None = None,
-        gate: float = 0.02,
+        gate: float = DEFAULT_GATE,
+        gate_on: str = DEFAULT_GATE_ON,
         score_threshold: float | None = None,
         calibrated: bool = True,
         **prompt_options: Any,
@@ -93,7 +119,10 @@ class CascadeRouter(ScoringRouter):
         super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
         if gate < 0:
             raise InputError(f"gate must be >= 0, got {gate}")
+        if gate_on not in GATE_KINDS:
+            raise InputError(f"gate_on must be one of {list(GATE_KINDS)}, got {gate_on!r}")
         self.gate = gate
+        self.gate_on = gate_on
         if shortlist < 1:
             raise InputError(f"shortlist must be >= 1, got {shortlist}")
         if descriptions not in PROMPT_DESCRIPTIONS:
@@ -116,7 +145,8 @@ class CascadeRouter(ScoringRouter):
         self.max_subrouters = max_subrouters
         self._subs: OrderedDict[tuple[int, ...], PromptRouter] = OrderedDict()
         mode = prompt_options.get("mode", "channel")
-        self.name = f"cascade/{mode}/{descriptions}/m{self.shortlist}" + (f"/g{gate:g}" if gate != 0.02 else "")
+        self.name = (f"cascade/{mode}/{descriptions}/m{self.shortlist}" + (f"/g{gate:g}" if gate != DEFAULT_GATE else "")
+                     + (f"/{gate_on}" if gate_on != DEFAULT_GATE_ON else ""))
         # Build one sub-router now, so bad prompt options fail at construction, not at first query.
         self._sub(tuple(range(self.shortlist)))
 
@@ -157,8 +187,11 @@ class CascadeRouter(ScoringRouter):
         # Group queries by (shortlist, excluded task) so each sub-router runs once per group.
         groups: dict[tuple[tuple[int, ...], str | None], list[int]] = {}
         for i in range(N):
-            best = np.argsort(-emb[i], kind="stable")[:m]
-            if m < 2 or emb[i, best[0]] - emb[i, best[1]] >= self.gate:
+            # The stage's own ranking: by probability, ties by score (as its decisions rank; with a
+            # probe the two can differ, and the shortlist must hold the stage's pick).
+            best = np.lexsort((-emb[i], -emb_probs[i]))[:m]
+            gap = emb_probs[i] if self.gate_on == "probability" else emb[i]
+            if m < 2 or gap[best[0]] - gap[best[1]] >= self.gate:
                 # A clear embedding decision: the LM is not asked (the cascade is never worse than
                 # its embedding stage where that stage is sure).
                 probs[i] = emb_probs[i]
