@@ -156,3 +156,16 @@ def test_bad_probe_options_are_refused(enc, kwargs, needle):
 def test_bad_probe_options_in_a_manifest_fail_at_load(options):
     with pytest.raises(Exception, match="probe|template"):
         shape_pool(**options)
+
+
+@pytest.mark.parametrize("pool_name", ["libero-suites", "metaworld"])
+def test_routing_table_rows_are_the_routers_they_are_labelled(pool_name):
+    # A row must not borrow the pool's default options (fusion weights, probe): its label is the
+    # name of the router that actually ran.
+    from moira.benchmarks.routing_table import EMBEDDING_ROWS, key_name
+    from moira.experts import load_pool
+
+    pool = load_pool(pool_name)
+    for row in EMBEDDING_ROWS:
+        r = make_router("embedding", pool, encoder=HashingEncoder(64), cache=False, **row.config)
+        assert r.name == key_name(row), row.config

@@ -68,17 +68,19 @@ DEV_VARIANTS = (Variant("pert dev", True, "dev", False), Variant("pert dev LOO",
 
 # Plain rows set the fusion weights to 0 explicitly: a pool whose default router is the embedding
 # router would otherwise lend them its manifest options (make_router's defaults rule).
-_PLAIN = {"description_weight": 0.0, "template_weight": 0.0}
+# Every row names every option (the probe's too), so none is lent by the manifest.
+_PLAIN = {"description_weight": 0.0, "template_weight": 0.0, "template_min_df": 3, "probe_c": None,
+          "probe_augment": 0, "probe_template": True}
 EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "simple", **_PLAIN}),
     TableRow("embedding", {"descriptions": "abstract", **_PLAIN}),
     TableRow("embedding", {"descriptions": "examples", **_PLAIN}),
     TableRow("embedding", {"descriptions": "all", **_PLAIN}),
-    TableRow("embedding", {"descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
-    TableRow("embedding", {"descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
+    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
+    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
     # The linear probe with slot substitution: best dev LOO on four suites (0.92), but it fell below
     # the routing tests' 0.95 floor on rephrasings of trained tasks, so it is recorded, not shipped.
-    TableRow("embedding", {"descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
+    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
                            "template_min_df": 5, "probe_c": 10.0, "probe_augment": 20, "probe_template": False},
              pools=("libero-suites",)),
 ]
