@@ -1,0 +1,124 @@
+"""Regenerate the routing result files the README quotes (issue 9), from the committed code.
+
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py ood      # docs/results/routing-ood.json
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py cascade  # docs/results/routing-cascade.json
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py channel  # docs/results/routing-channel-suites.json
+
+Every cell is what ``moira eval routing`` computes (``evaluate_routing`` / ``evaluate_ood``); each
+file records the git revision, the machine and the load average. The routing table itself is
+``moira bench routing-table`` (docs/results/routing-table.json and .md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MOIRA_NUM_THREADS", "1")
+
+from moira.benchmarks.routing_eval import evaluate_ood, evaluate_routing  # noqa: E402
+from moira.experts import load_pool  # noqa: E402
+from moira.provenance import git_revision  # noqa: E402
+from moira.routers import make_router  # noqa: E402
+from moira.tasks import default_task_set, load_task_set  # noqa: E402
+from moira.tasks.splits import load_out_of_scope, split_items  # noqa: E402
+
+OUT = Path(__file__).resolve().parents[1] / "docs" / "results"
+POOLS = ("libero-spatial-goal", "libero-suites", "gr1-embodiments", "metaworld")
+# (key, perturbed, split, leave_one_out): the routing table's test-half columns.
+COLUMNS = (("orig", False, "all", False), ("orig LOO", False, "all", True),
+           ("pert test", True, "test", False), ("pert test LOO", True, "test", True))
+
+
+def header() -> dict:
+    return {"git_revision": git_revision(), "machine": platform.platform(), "threads": 1,
+            "load_average_start": list(os.getloadavg())}
+
+
+def items(pool, perturbed: bool, split: str):
+    return split_items(load_task_set(default_task_set(pool), pool, perturbed=perturbed), split)
+
+
+def ood() -> dict:
+    """Out-of-scope abstention of every pool's default router (dev and test halves), and of the
+    SmolLM2 channel router on libero-spatial-goal (test half)."""
+    res = {**header(), "command": "moira eval routing --pool P --perturbed --split dev|test --ood out-of-scope --json "
+           "(default router; prompt: --router prompt)", "summary": [], "runs": {}}
+    plan = [(p, s, None) for p in POOLS for s in ("dev", "test")] + [("libero-spatial-goal", "test", "prompt")]
+    for pool_name, split, router in plan:
+        pool = load_pool(pool_name)
+        r = make_router(router, pool)
+        its = items(pool, True, split)
+        o = evaluate_ood(r, its, load_out_of_scope("out-of-scope", split), tasks_name=f"{default_task_set(pool)}/perturbed/{split}",
+                         ood_name="out-of-scope", split=split, progress=False)
+        key = f"{pool_name}/{split}" if router is None else f"{pool_name}/{router}/{split}"
+        res["runs"][key] = o.model_dump()
+        res["summary"].append({"pool": pool_name, "split": split, "router": o.router, "score_threshold": o.score_threshold,
+                               "n_in": o.n_in, "n_out": o.n_out, "out_abstained": o.out_abstained,
+                               "in_abstained": o.in_abstained, "auroc": o.auroc, "auroc_confidence": o.auroc_confidence,
+                               "by_kind": o.out_abstained_by_kind})
+        print(key, o.router, f"out {o.out_abstained:.3f} in {o.in_abstained:.3f}", flush=True)
+    return res
+
+
+def cascade() -> dict:
+    """The cascade (its default gate) against its embedding stage and the channel router alone
+    (the channel router on the columns without leave-one-out)."""
+    res = {**header(), "cells": {}}
+    for pool_name in POOLS:
+        pool = load_pool(pool_name)
+        cas = make_router("cascade", pool, mode="channel", descriptions="simple", shortlist=2)
+        lm = make_router("prompt", pool, mode="channel", descriptions="simple")
+        for key, pert, split, loo in COLUMNS:
+            its = items(pool, pert, split)
+            t0 = time.perf_counter()
+            c = evaluate_routing(cas, its, leave_one_out=loo, progress=False)
+            e = evaluate_routing(cas.embedding, its, leave_one_out=loo, progress=False)
+            # The channel router alone on the columns without leave-one-out only (with it, every hidden
+            # task rebuilds every expert's prefix: too slow for this machine).
+            p = None if loo else evaluate_routing(lm, its, progress=False)
+            res["cells"][f"{pool_name}/{key}"] = {
+                "cascade": c.macro_f1, "embedding": e.macro_f1, "channel": None if p is None else p.macro_f1,
+                "lm_decided": sum("embedding-decided" not in r.flags for r in c.rows), "n": c.n,
+                "cascade_name": c.router, "embedding_name": e.router, "channel_name": lm.name,
+                "seconds": time.perf_counter() - t0}
+            print(pool_name, key, json.dumps({k: v for k, v in res["cells"][f"{pool_name}/{key}"].items()
+                                               if k in ("cascade", "embedding", "channel", "lm_decided")}), flush=True)
+    return res
+
+
+def channel() -> dict:
+    """The SmolLM2-135M channel router on libero-suites rephrasings, dev and test halves."""
+    res = {**header(), "note": "SmolLM2-135M channel router on libero-suites rephrasings; channel_examples chosen on "
+           "the dev half (prompt.CHANNEL_EXAMPLES), the test half reported", "rows": []}
+    pool = load_pool("libero-suites")
+    for x in (0, 6):
+        r = make_router("prompt", pool, mode="channel", descriptions="simple", channel_examples=x)
+        for split in ("dev", "test"):
+            t0 = time.perf_counter()
+            o = evaluate_routing(r, items(pool, True, split), progress=False)
+            res["rows"].append({"router": o.router, "pool": pool.name, "variant": f"pert {split}", "n": o.n,
+                                "macro_f1": o.macro_f1, "abstained": o.abstained,
+                                "seconds": time.perf_counter() - t0, "rows": [row.model_dump() for row in o.rows]})
+            print(o.router, split, round(o.macro_f1, 3), flush=True)
+    return res
+
+
+FILES = {"ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
+         "channel": ("routing-channel-suites.json", channel)}
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2 or sys.argv[1] not in FILES:
+        sys.exit(f"usage: {sys.argv[0]} {'|'.join(FILES)}")
+    from moira.cli.common import quiet_libraries
+
+    quiet_libraries()
+    name, fn = FILES[sys.argv[1]]
+    out = fn()
+    out["load_average_end"] = list(os.getloadavg())
+    (OUT / name).write_text(json.dumps(out, indent=2) + "\n")
+    print(f"→ {OUT / name}")
