@@ -78,6 +78,12 @@ EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "all", **_PLAIN}),
     TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
     TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
+    # The linear probe (logistic regression fitted at load on the pool's texts): best dev LOO on the
+    # LIBERO pools (1.00 spatial-goal, 0.86 four suites), recorded as an option and not the default,
+    # because a fitted classifier is not MoIRA's zero-shot router.
+    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
+                           "template_min_df": 5, "probe_c": 100.0},
+             pools=("libero-spatial-goal", "libero-suites")),
     # The linear probe with slot substitution: best dev LOO on four suites (0.92), but it fell below
     # the routing tests' 0.95 floor on rephrasings of trained tasks, so it is recorded, not shipped.
     TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,

@@ -6,20 +6,19 @@ name: libero-spatial-goal
 description: 'The paper''s LIBERO setting: one specialist for LIBERO-Spatial, one for LIBERO-Goal (LoRA on pi0-base).'
 backbone:
   kind: pi0-base
-# Measured best (README routing table): MiniLM over the descriptions and the trained tasks'
-# instructions, max similarity, plus 0.3 x the best description similarity and 1.0 x the template
-# similarity (rare words masked; a template word is used by >= 5 examples), and a logistic-regression
-# probe (C 100) over the same texts and their templates picks the expert (moira.routers.probe).
-# Chosen on the dev half of the rephrasings with every task's own examples hidden (dev LOO 1.00,
-# against 0.87 for the fused score alone): an unseen task of a suite still has its suite's shape.
+# Default: MiniLM over the descriptions and the trained tasks' instructions, max similarity, plus
+# 0.3 x the best description similarity and 1.0 x the template similarity (rare words masked),
+# chosen on the dev half of the rephrasings with every task's own examples hidden: an unseen task of
+# a suite still matches its suite's instruction shape. Zero-shot: nothing is fitted to the texts.
+# The linear probe (probe_c: 100, template_min_df: 5: logistic regression fitted at load on these
+# texts) reached dev LOO 1.00 against 0.87, but a fitted classifier is not the zero-shot router
+# MoIRA promises, so it is an option (README routing table), not the default.
 routing:
   router: embedding
   descriptions: all
   options:
     description_weight: 0.3
     template_weight: 1.0
-    template_min_df: 5
-    probe_c: 100.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
 - router: embedding/all+d0.3+t1+m5+p100
@@ -33,6 +32,14 @@ calibration:
 - router: prompt/channel/simple+x6
   model: SmolLM2-135M-Instruct
   score_threshold: 1.5779
+  alpha: 0.05
+  n: 50
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
+- router: embedding/all+d0.3+t1
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.4947
   alpha: 0.05
   n: 50
   sources:

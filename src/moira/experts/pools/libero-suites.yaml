@@ -6,23 +6,19 @@ name: libero-suites
 description: 'One specialist per main LIBERO suite: Spatial, Object, Goal and LIBERO-10 (long-horizon).'
 backbone:
   kind: pi0-base
-# Measured best (README routing table): MiniLM over the descriptions and the trained tasks'
-# instructions, max similarity, plus 0.3 x the best description similarity and 1.0 x the template
-# similarity (rare words masked; a template word is used by >= 5 examples), and a logistic-regression
-# probe (C 100) over the same texts and their templates picks the expert (moira.routers.probe).
-# Chosen on the dev half of the rephrasings with every task's own examples hidden (dev LOO 0.86,
-# against 0.73 for the fused score alone), keeping the original and dev rephrasing rows at 1.00.
-# With 20 slot-substituted copies per example (probe_augment: 20, probe_c: 10, probe_template:
-# false) dev LOO was 0.92, but rephrasings of trained tasks fell below the 0.95 floor of the
-# routing tests, so it is an option, not the default.
+# Default: MiniLM over the descriptions and the trained tasks' instructions, max similarity, plus
+# 0.3 x the best description similarity and 1.0 x the template similarity (rare words masked),
+# chosen on the dev half of the rephrasings with every task's own examples hidden: an unseen task of
+# a suite still matches its suite's instruction shape. Zero-shot: nothing is fitted to the texts.
+# The linear probe (probe_c: 100, template_min_df: 5: logistic regression fitted at load on these
+# texts) reached dev LOO 0.86 against 0.73, but a fitted classifier is not the zero-shot router
+# MoIRA promises, so it is an option (README routing table), not the default.
 routing:
   router: embedding
   descriptions: all
   options:
     description_weight: 0.3
     template_weight: 1.0
-    template_min_df: 5
-    probe_c: 100.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
 - router: embedding/all+d0.3+t1+m5+p100
@@ -36,6 +32,14 @@ calibration:
 - router: prompt/channel/simple+x6
   model: SmolLM2-135M-Instruct
   score_threshold: 1.5288
+  alpha: 0.05
+  n: 100
+  sources:
+  - 40 example instructions, each with its own task hidden
+  - 60 libero rephrasings (dev half)
+- router: embedding/all+d0.3+t1
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.6127
   alpha: 0.05
   n: 100
   sources:
