@@ -7,10 +7,14 @@ methods (the backbone alone, the joint generalist, the oracle specialist) start 
 a given expert; routed methods let the engine's router choose. ``run_episodes`` steps many
 environments in lock-step, and each engine step serves all of them as one mixed-expert batch.
 
-Rollouts are deterministic given (task, instruction, expert, episode): the environment's
-configuration comes from the seed and the policy is deterministic. ``ClosedLoop`` therefore
-simulates each distinct rollout once; an episode whose engine chose an expert already run on the
-same (task, instruction, episode) reuses that rollout (its own decision is still recorded).
+Rollouts are deterministic given (task, instruction, expert, episode) and the batch they run in:
+the environment's configuration comes from the seed and the policy is deterministic, but its
+float results move slightly with the batch (the text cache keeps the embedding of the first batch
+that encoded an instruction; the policy's batch shrinks as episodes end), and a closed loop can
+turn that into a different outcome; the same jobs in the same order reproduce exactly.
+``ClosedLoop`` therefore simulates each distinct rollout once; an episode whose engine chose an
+expert already run on the same (task, instruction, episode) reuses that rollout (its own
+decision is still recorded).
 
 Usage::
 
