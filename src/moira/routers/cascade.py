@@ -7,7 +7,7 @@ scale: MiniLM picks the ``shortlist`` best experts, a ``PromptRouter`` over just
 built once per distinct shortlist and cached) chooses among them.
 
 The LM is asked only about near-ties (``gate``: the embedding stage's best two probabilities within
-0.1 by default), so the cascade keeps its embedding stage's decision wherever that stage is sure.
+0.05 by default), so the cascade keeps its embedding stage's decision wherever that stage is sure.
 
 The decision covers all K experts: shortlisted experts carry the LM's probabilities (they sum to
 1), every other expert probability 0. ``scores`` are the embedding cosines for every expert, so the
@@ -34,11 +34,12 @@ from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptOptions, PromptRoute
 
 
 #: The default gate, tuned on the dev half (rephrasings of every built-in pool, with and without
-#: each task's own examples hidden; SmolLM2-135M channel over the best two): the summed macro-F1 of
-#: the eight dev cells was 7.754 for probability gates 0 to 0.1 (the LM changes no dev decision
-#: there) and fell beyond (7.715 at 0.2, 7.664 at 0.5); score gates did no better (7.723 at 0 to
-#: 0.01, 7.58 at 0.1). 0.1 is the widest gate at the dev optimum: only near-ties reach the LM.
-DEFAULT_GATE = 0.1
+#: each task's own examples hidden; SmolLM2-135M channel over the best two; the widest gate at the
+#: dev optimum). With the zero-shot LIBERO stages (docs/results/routing-cascade-gate-dev.json) the
+#: summed macro-F1 of the eight dev cells was 7.484 for probability gates 0 and 0.05, 7.469 at 0.1,
+#: 7.479 at 0.2, 7.476 at 0.3, 7.462 at 0.5: the 135M LM corrected a few dev decisions and broke as
+#: many, so only the nearest ties reach it. (With the fitted probe as the LIBERO stage it had been 0.1.)
+DEFAULT_GATE = 0.05
 DEFAULT_GATE_ON = "probability"
 
 
