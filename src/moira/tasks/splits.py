@@ -2,7 +2,9 @@
 
 Descriptions, abstention thresholds and router options are tuned on the **dev** half; tables report
 the **test** half (and the whole set, for comparison with older figures). The rule is positional
-and needs no stored list, so a new rephrasing or task keeps every old assignment:
+and needs no stored list, so a rephrasing or task *appended* at the end keeps every old assignment
+(one inserted mid-catalogue moves every later one: ``tests/unit/test_split_pinned.py`` pins the
+built-in test halves):
 
 - rephrasings (``variant == "perturbed"``): the i-th rephrasing of the j-th task (catalogue order)
   is dev when ``i + j`` is even, test otherwise, so tasks with three rephrasings alternate 2/1 and
