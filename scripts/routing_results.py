@@ -22,7 +22,7 @@ os.environ.setdefault("MOIRA_NUM_THREADS", "1")
 
 from moira.benchmarks.routing_eval import evaluate_ood, evaluate_routing  # noqa: E402
 from moira.experts import load_pool  # noqa: E402
-from moira.provenance import git_revision  # noqa: E402
+from moira.provenance import git_revision, load_average  # noqa: E402
 from moira.routers import make_router  # noqa: E402
 from moira.tasks import default_task_set, load_task_set  # noqa: E402
 from moira.tasks.splits import load_out_of_scope, split_items  # noqa: E402
@@ -36,7 +36,7 @@ COLUMNS = (("orig", False, "all", False), ("orig LOO", False, "all", True),
 
 def header() -> dict:
     return {"git_revision": git_revision(), "machine": platform.platform(), "threads": 1,
-            "load_average_start": list(os.getloadavg())}
+            "load_average_start": load_average()}
 
 
 def items(pool, perturbed: bool, split: str):
@@ -119,6 +119,6 @@ if __name__ == "__main__":
     quiet_libraries()
     name, fn = FILES[sys.argv[1]]
     out = fn()
-    out["load_average_end"] = list(os.getloadavg())
+    out["load_average_end"] = load_average()
     (OUT / name).write_text(json.dumps(out, indent=2) + "\n")
     print(f"→ {OUT / name}")

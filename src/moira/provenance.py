@@ -8,6 +8,7 @@ verified the same way by ``serving``.
 from __future__ import annotations
 
 import hashlib
+import os
 import subprocess
 from pathlib import Path
 
@@ -24,6 +25,16 @@ def git_revision(short: bool = False) -> str:
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def load_average(ndigits: int | None = None) -> list[float] | None:
+    """The machine's 1-, 5- and 15-minute load averages (what every result file records beside its
+    revision: other work on the machine moves wall-clock figures), or None where the OS has none."""
+    try:
+        loads = os.getloadavg()
+    except (AttributeError, OSError):
+        return None
+    return [round(x, ndigits) for x in loads] if ndigits is not None else list(loads)
 
 
 def sha256_file(path: str | Path) -> str:

@@ -46,7 +46,7 @@ from moira.benchmarks.routing_eval import metrics
 from moira.engine import BACKBONE_EXPERT, Engine, backend_for_pool
 from moira.errors import InputError, UnknownNameError
 from moira.experts import ExpertPool, load_pool
-from moira.provenance import git_revision
+from moira.provenance import git_revision, load_average
 from moira.tasks.metaworld import families, metaworld_tasks, task_by_id
 from moira.tasks.splits import PARTS, rephrasings_by_task
 
@@ -393,7 +393,7 @@ def run_bench(
 
     # One intra-op thread per process: batches are small and the machine is shared.
     torch.set_num_threads(1)
-    t_start, load_start = time.perf_counter(), os.getloadavg()
+    t_start, load_start = time.perf_counter(), load_average()
     # The revision the run starts from (others may commit while a long run goes on).
     revision = git_revision()
     prof = get_profile(profile) if isinstance(profile, str) else profile
@@ -505,7 +505,7 @@ def run_bench(
         "git_revision": revision,
         **({"command": command} if command else {}),
         "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
-                    "loadavg_start": list(load_start)},
+                    "loadavg_start": load_start},
         "timing": timing,
         "episodes_simulated": sum(1 for r in episodes if not r[-1]),
         "episodes": {"columns": list(EPISODE_COLUMNS), "rows": [list(r) for r in episodes]},
@@ -514,7 +514,7 @@ def run_bench(
         "offline": offline,
     }
     results.update(analyse(results))
-    results["machine"]["loadavg_end"] = list(os.getloadavg())
+    results["machine"]["loadavg_end"] = load_average()
     timing["total_s"] = time.perf_counter() - t_start
     if out is not None:
         from moira.benchmarks.metaworld_report import write_report

@@ -157,7 +157,7 @@ def run_selection(pools: Mapping[float, str], profile: BenchProfile = SELECTION_
     import torch
 
     from moira.experts import load_pool
-    from moira.provenance import git_revision
+    from moira.provenance import git_revision, load_average
     from moira.train.metaworld import TEXT_NOISE_DEFAULT
 
     torch.set_num_threads(1)
@@ -167,7 +167,7 @@ def run_selection(pools: Mapping[float, str], profile: BenchProfile = SELECTION_
     values = sorted(pools)
     if incumbent not in values:
         raise InputError(f"the grid {values} must hold the incumbent text noise {incumbent}")
-    t0, load_start, revision = time.perf_counter(), os.getloadavg(), git_revision()
+    t0, load_start, revision = time.perf_counter(), load_average(), git_revision()
     loaded = {v: load_pool(pools[v]) for v in values}
     records = {_label(v): _pool_record(pools[v]) for v in values}
     for v, rec in zip(values, records.values(), strict=True):
@@ -227,7 +227,7 @@ def run_selection(pools: Mapping[float, str], profile: BenchProfile = SELECTION_
         "incumbent_pool_is_shipped": same_as_shipped,
         "git_revision": revision,
         "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
-                    "loadavg_start": list(load_start), "loadavg_end": list(os.getloadavg())},
+                    "loadavg_start": load_start, "loadavg_end": load_average()},
         "timing": {"wall_s": time.perf_counter() - t0, "rollouts_cpu_s": cpu},
         "episodes": {"columns": list(EPISODE_COLUMNS), "rows": [list(r) for r in rows]},
     }

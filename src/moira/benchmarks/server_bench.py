@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from moira.errors import InputError
-from moira.provenance import git_revision
+from moira.provenance import git_revision, load_average
 from moira.types import OBS_PROMPT, OBS_STATE
 
 __all__ = ["BenchConfig", "check_targets", "markdown_table", "run_server_bench"]
@@ -194,13 +194,6 @@ def _direct_phase(engine: Any, states: np.ndarray, prompts: list[list[str]]) -> 
     return lat, wall
 
 
-def _loadavg() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        return None
-
-
 def _cpu_s(pid: int) -> float | None:
     """CPU seconds (user + system) a process has used so far (Linux ``/proc``; None elsewhere)."""
     try:
@@ -223,7 +216,7 @@ def _scrape(port: int) -> tuple[float, float, float, float]:
     for key in _SCRAPED:
         m = re.search(rf"^{key} (\S+)$", text, re.M)
         vals.append(float(m.group(1)) if m else 0.0)
-    return vals[0], vals[1], vals[2], vals[3]
+    return tuple(vals)  # type: ignore[return-value]
 
 
 # Largest difference between a reply and its own expert's direct action that is still the same action.
@@ -283,7 +276,7 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
 
     say = progress or (lambda msg: None)
     t_start = time.perf_counter()
-    load_start = _loadavg()
+    load_start = load_average(2)
     pool = load_pool(cfg.pool)
     texts = _instructions(pool)
     args = ["--pool", cfg.pool, "--regime", cfg.regime, "--batch-window-ms", str(cfg.batch_window_ms),
@@ -376,7 +369,7 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
             "MOIRA_NUM_THREADS": os.environ.get("MOIRA_NUM_THREADS"),
             # The machine's 1/5/15-minute load averages: other work on it moves the wall-clock figures.
-            "loadavg_start": load_start, "loadavg_end": _loadavg(),
+            "loadavg_start": load_start, "loadavg_end": load_average(2),
             "transport": "websocket on 127.0.0.1; clients: asyncio in the benchmark's process; server: its own process",
         },
         "server_banner": banner,

@@ -39,7 +39,7 @@ from moira.benchmarks.serving_backbones import BACKBONES, make_backbone
 from moira.benchmarks.serving_measure import DISK_FLOOR_STEPS, REGIMES, Progress, bench_backbone
 from moira.benchmarks.serving_report import markdown_table, plot_memory_vs_switch
 from moira.errors import InputError
-from moira.provenance import git_revision
+from moira.provenance import git_revision, load_average
 
 __all__ = [
     "BACKBONES", "FULL", "QUICK", "REGIMES", "TARGETS", "ServingBenchConfig", "Target", "check_targets", "config_for",
@@ -266,7 +266,7 @@ def run_serving_bench(cfg: ServingBenchConfig, progress: Progress | None = None)
             "python": platform.python_version(),
             "cpus": os.cpu_count(),
             "torch_threads": torch_threads,
-            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+            "load_average": load_average(),
             "git_revision": revision,
         },
         "summary": summary,
