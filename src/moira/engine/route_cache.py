@@ -16,12 +16,12 @@ all: with 10,000 experts that is 100 decisions, not ``capacity``.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import threading
 import time
 from collections.abc import Callable, Sequence
 
+from moira.lru import LRU
 from moira.types import RouteDecision
 
 __all__ = ["RouteCache"]
@@ -39,9 +39,8 @@ class RouteCache:
         if capacity < 1 or max_scores < 1:
             raise ValueError(f"a route cache holds at least 1 decision, got capacity {capacity}, max_scores {max_scores}")
         self.capacity, self.max_scores = int(capacity), int(max_scores)
-        self._items: collections.OrderedDict[str, RouteDecision] = collections.OrderedDict()
-        self._scores = 0
-        self._lock = threading.Lock()
+        self._items: LRU[str, RouteDecision] = LRU(capacity, weight=_size, max_weight=max_scores)
+        self._lock = threading.Lock()  # the counters
         self.hits = 0
         self.misses = 0
 
@@ -52,44 +51,23 @@ class RouteCache:
         """Decisions for ``texts``: stored ones where there are, else one ``route_batch`` call over the
         distinct new texts (each routed once, however often it repeats in ``texts``)."""
         t0 = time.perf_counter()
-        out: list[RouteDecision | None] = [None] * len(texts)
-        missing: dict[str, list[int]] = {}
-        with self._lock:
-            for i, t in enumerate(texts):
-                d = self._items.get(t)
-                if d is None:
-                    missing.setdefault(t, []).append(i)
-                else:
-                    self._items.move_to_end(t)
-                    out[i] = d
+        held = self._items.take(texts)
         lookup_ms = (time.perf_counter() - t0) * 1e3
-        hit = [i for i, d in enumerate(out) if d is not None]
-        for i in hit:
-            out[i] = dataclasses.replace(out[i], latency_ms=lookup_ms, flags=(*out[i].flags, "cached"))  # type: ignore[union-attr,arg-type]
+        hits = {t: dataclasses.replace(d, latency_ms=lookup_ms, flags=(*d.flags, "cached")) for t, d in held.items()}
+        missing = [t for t in dict.fromkeys(texts) if t not in held]
+        fresh: dict[str, RouteDecision] = {}
         if missing:
-            fresh = route_batch(list(missing))
-            with self._lock:
-                for t, d in zip(missing, fresh, strict=True):
-                    old = self._items.pop(t, None)  # another caller routed it meanwhile
-                    if old is not None:
-                        self._scores -= _size(old)
-                    self._items[t] = d
-                    self._scores += _size(d)
-                while self._items and (len(self._items) > self.capacity or self._scores > self.max_scores):
-                    self._scores -= _size(self._items.popitem(last=False)[1])
-            for t, d in zip(missing, fresh, strict=True):
-                for i in missing[t]:
-                    out[i] = d
+            fresh = dict(zip(missing, route_batch(missing), strict=True))
+            self._items.put(fresh)
+        n_hit = sum(t in hits for t in texts)
         with self._lock:
-            self.hits += len(hit)
-            self.misses += len(texts) - len(hit)
-        return out  # type: ignore[return-value]
+            self.hits += n_hit
+            self.misses += len(texts) - n_hit
+        return [hits[t] if t in hits else fresh[t] for t in texts]
 
     def clear(self) -> None:
         """Forget every decision (after changing the router's settings); the counters stay."""
-        with self._lock:
-            self._items.clear()
-            self._scores = 0
+        self._items.clear()
 
     def stats(self) -> dict[str, int]:
         """Texts answered from the cache (hits) and texts that needed routing (misses; a text repeated

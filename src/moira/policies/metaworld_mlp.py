@@ -14,8 +14,6 @@ Usage::
 
 from __future__ import annotations
 
-import collections
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -26,6 +24,7 @@ import torch
 from torch import nn
 
 from moira.errors import InputError
+from moira.lru import LRU
 from moira.policies.metaworld_config import MetaWorldMLPConfig
 from moira.types import OBS_PROMPT, OBS_STATE
 
@@ -111,33 +110,20 @@ class TextCache:
         if capacity < 1:
             raise ValueError(f"capacity must be at least 1, got {capacity}")
         self.encoder, self.capacity = encoder, int(capacity)
-        self._cache: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
-        self._lock = threading.Lock()
+        self._cache: LRU[str, np.ndarray] = LRU(capacity)
 
     def __len__(self) -> int:
         return len(self._cache)
 
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
-        cache = self._cache
         uniq = list(dict.fromkeys(texts))
-        rows: dict[str, np.ndarray] = {}
-        with self._lock:
-            for t in uniq:
-                e = cache.get(t)
-                if e is not None:
-                    cache.move_to_end(t)
-                    rows[t] = e
+        rows = self._cache.take(uniq)
         missing = [t for t in uniq if t not in rows]
         if missing:
             # Copies: a row kept as a view would keep its whole encoder batch alive past the bound.
             fresh = {t: np.array(e, dtype=np.float32)
                      for t, e in zip(missing, self.encoder.encode(missing), strict=True)}
-            with self._lock:
-                for t, e in fresh.items():
-                    cache[t] = e
-                    cache.move_to_end(t)
-                while len(cache) > self.capacity:
-                    cache.popitem(last=False)
+            self._cache.put(fresh)
             rows.update(fresh)
         return np.stack([rows[t] for t in texts])
 
