@@ -57,6 +57,11 @@ def _prompt_of(obs: Any) -> Any:
     return None
 
 
+def _same_prompt(ep: _Episode, prompt: Any) -> bool:
+    """``prompt`` is exactly the episode's (checked, stripped) instruction: nothing to check or route."""
+    return isinstance(prompt, str) and prompt == ep.decision.instruction
+
+
 def fixed_decision(instruction: str, expert_id: str) -> RouteDecision:
     """The decision of an episode whose expert was given (an oracle, a user's choice), not routed."""
     return RouteDecision(
@@ -386,7 +391,7 @@ class Engine:
             if prompt is None:
                 continue
             ep = self._episodes.get(eid)
-            if ep is not None and isinstance(prompt, str) and prompt == ep.decision.instruction:
+            if ep is not None and _same_prompt(ep, prompt):
                 continue  # the same prompt again (a client sends it every step): nothing to route
             text = check_instruction(prompt)
             if ep is None or text != ep.decision.instruction:
@@ -403,7 +408,7 @@ class Engine:
                 self.start(prompt, episode_id=eid)
                 return self._episodes[eid]
             return self._begin(eid, decision, None)
-        if prompt is not None and not (isinstance(prompt, str) and prompt == ep.decision.instruction):
+        if prompt is not None and not _same_prompt(ep, prompt):
             text = check_instruction(prompt)
             if text != ep.decision.instruction:
                 self._reroute(ep, text, decision)
