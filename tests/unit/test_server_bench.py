@@ -39,7 +39,8 @@ def test_a_wrong_decision_in_both_route_caches_is_still_counted_as_cross_talk():
 
     # The drawer instruction's cached decision now names the bowl expert; a server with the same
     # wrong entry serves the bowl expert's actions to the drawer robot.
-    engine.route_cache._items[DRAWER] = engine.route_cache._items[BOWL]
+    held = engine.route_cache._items
+    held.put({DRAWER: held.take([BOWL])[BOWL]})
     wrong = {DRAWER: "bowl", BOWL: "bowl"}
     assert engine.route([DRAWER])[0].expert_id == "bowl"
     bad, _ = _cross_talk(engine, _rows(backend, states, prompts, wrong), states, prompts)
