@@ -3,6 +3,7 @@
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py ood      # docs/results/routing-ood.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py cascade  # docs/results/routing-cascade.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py channel  # docs/results/routing-channel-suites.json
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py novelty  # docs/results/routing-novelty-dev.json
 
 Every cell is what ``moira eval routing`` computes (``evaluate_routing`` / ``evaluate_ood``); each
 file records the git revision, the machine and the load average. The routing table itself is
@@ -108,7 +109,52 @@ def channel() -> dict:
     return res
 
 
-FILES = {"ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
+#: The dev cells the novelty gate is chosen on: rephrasings of the dev half with and without each task's
+#: examples hidden, and the original instructions (which belong to both halves) with and without.
+DEV_COLUMNS = (("pert dev LOO", True, "dev", True), ("pert dev", True, "dev", False),
+               ("orig LOO", False, "all", True), ("orig", False, "all", False))
+NOVELTY_GRID = (0.8, 0.85, 0.9)
+LM_WEIGHTS = (None, 1.0, 2.0, 3.0, 5.0)
+
+
+def novelty() -> dict:
+    """Dev-half choice of the novelty gate (issue 9: unseen tasks). For each threshold τ, the
+    embedding router with novel instructions weighing descriptions by 2 (LM weight "none") and the
+    novelty-gated cascade (the SmolLM2 channel router's probabilities multiply the stage's, power λ)
+    on every dev cell; the choice per pool family (the LIBERO pools together, Meta-World) is the
+    highest summed macro-F1 over its cells, ties to the smaller λ, then the smaller τ."""
+    res = {**header(), "criterion": "highest summed macro-F1 over the DEV_COLUMNS cells of the family's pools; "
+           "ties: smaller lm_weight (none < numbers), then smaller novelty_threshold",
+           "families": {"libero": ["libero-spatial-goal", "libero-suites"], "metaworld": ["metaworld"]},
+           "cells": [], "chosen": {}}
+    base = {"libero": {"description_weight": 0.3, "template_weight": 1.0},
+            "metaworld": {"description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5}}
+    for family, pools in res["families"].items():
+        best = None
+        for tau in NOVELTY_GRID:
+            for lam in LM_WEIGHTS if family == "libero" else (None, 1.0, 2.0):
+                opts = {**base[family], "novelty_threshold": tau, "novel_description_weight": 2.0}
+                total = 0.0
+                for pool_name in pools:
+                    pool = load_pool(pool_name)
+                    r = (make_router("embedding", pool, descriptions="all", **opts) if lam is None else
+                         make_router("cascade", pool, mode="channel", descriptions="simple", embedding_descriptions="all",
+                                     embedding_options=opts, gate_on="novelty", lm_weight=lam, shortlist=len(pool)))
+                    for key, pert, split, loo in DEV_COLUMNS:
+                        o = evaluate_routing(r, items(pool, pert, split), leave_one_out=loo, progress=False)
+                        total += o.macro_f1
+                        res["cells"].append({"family": family, "pool": pool_name, "novelty_threshold": tau,
+                                             "lm_weight": lam, "variant": key, "router": o.router, "n": o.n,
+                                             "macro_f1": o.macro_f1})
+                        print(family, pool_name, tau, lam, key, round(o.macro_f1, 3), flush=True)
+                rank = (round(total, 9), -(0 if lam is None else lam + 1), -tau)
+                if best is None or rank > best[0]:
+                    best = (rank, {"novelty_threshold": tau, "lm_weight": lam, "summed_macro_f1": total})
+        res["chosen"][family] = best[1]
+    return res
+
+
+FILES = {"novelty": ("routing-novelty-dev.json", novelty), "ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
          "channel": ("routing-channel-suites.json", channel)}
 
 if __name__ == "__main__":

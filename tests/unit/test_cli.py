@@ -100,7 +100,9 @@ def test_unreachable_lm_endpoint(runner, pool_file):
 MANIFEST_TYPOS = [
     pytest.param({"routing": {"router": "embedding", "options": {"temprature": 0.05}}},
                  "routing.options.temprature: unknown option 'temprature' of router 'embedding'. "
-                 "Did you mean 'temperature'? Allowed: cache, calibrated, description_weight, model, probe_augment, probe_c, probe_template, score_threshold, temperature, template_min_df, template_weight, threshold, top.",
+                 "Did you mean 'temperature'? Allowed: cache, calibrated, description_weight, model, novel_description_weight, novelty_threshold, "
+                 "probe_augment, probe_c, probe_template, score_threshold, temperature, template_min_df, template_weight, "
+                 "threshold, top.",
                  id="routing-option-typo"),
     pytest.param({"routing": {"router": "embedding", "options": {"temperature": "low"}}},
                  "routing.options.temperature: Input should be a valid number (got 'low')", id="routing-option-type"),

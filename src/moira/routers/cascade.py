@@ -8,6 +8,10 @@ built once per distinct shortlist and cached) chooses among them.
 
 The LM is asked only about near-ties (``gate``: the embedding stage's best two probabilities within
 0.05 by default), so the cascade keeps its embedding stage's decision wherever that stage is sure.
+With ``gate_on="novelty"`` it is asked instead about the instructions the embedding stage flags
+novel (no example of any task comes close: most likely a task no expert was shown), the case the
+embedding stage is worst at; with ``lm_weight`` its probabilities multiply the stage's
+(``p_emb · p_lm ** lm_weight``, renormalised) instead of replacing them.
 
 The decision covers all K experts: shortlisted experts carry the LM's probabilities (they sum to
 1), every other expert probability 0. ``scores`` are the embedding cosines for every expert, so the
@@ -27,7 +31,7 @@ from pydantic import Field
 from moira.encoders import TextEncoder
 from moira.errors import InputError
 from moira.experts import ExpertPool
-from moira.routers.base import ScoringRouter, register_router
+from moira.routers.base import ScoringRouter, register_router, softmax
 from moira.routers.embedding import EmbeddingRouter
 from moira.routers.lm import make_backend
 from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptOptions, PromptRouter
@@ -54,18 +58,24 @@ class CascadeOptions(PromptOptions):
     # What the gate measures: "score" (the gap between the stage's best two scores, cosine units;
     # negative where a probe ranks an expert with the lower score first) or "probability" (the gap
     # between its best two probabilities).
-    gate_on: Literal["score", "probability"] = DEFAULT_GATE_ON
+    gate_on: Literal["score", "probability", "novelty"] = DEFAULT_GATE_ON
+    # None: the LM's probabilities replace the stage's on the rows it is asked about; a number λ:
+    # they are multiplied, p_emb · p_lm ** λ (a product of experts).
+    lm_weight: float | None = Field(default=None, ge=0.0)
+    # The shortlist stage's embedding options (``EmbeddingOptions``), over the pool's own when its
+    # recommended router is the embedding router.
+    embedding_options: dict[str, Any] = Field(default_factory=dict)
     embedding_descriptions: Literal["simple", "abstract", "examples", "all"] | None = None
     embedding_model: str | None = None
     max_subrouters: int = Field(default=256, ge=1)
 
 
 #: What ``gate`` can measure (``gate_on``).
-GATE_KINDS = ("score", "probability")
+GATE_KINDS = ("score", "probability", "novelty")
 
 #: The pool's embedding options that shape the shortlist stage (the rest, e.g. thresholds, are the cascade's own).
 EMBEDDING_STAGE_OPTIONS = ("temperature", "description_weight", "template_weight", "template_min_df", "probe_c",
-                           "probe_augment", "probe_template")
+                           "probe_augment", "probe_template", "novelty_threshold", "novel_description_weight")
 
 
 @register_router("cascade", options=CascadeOptions)
@@ -88,7 +98,12 @@ class CascadeRouter(ScoringRouter):
         gate_on: what ``gate`` measures: ``"score"``, the gap between the stage's best two scores
             (negative where its probe ranks the lower-scored expert first, so a disagreement
             between probe and score always goes to the LM), or ``"probability"``, their
-            probability gap.
+            probability gap; ``"novelty"`` ignores ``gate`` and asks the LM about every instruction
+            the stage flags novel (its ``novelty_threshold`` must be set).
+        lm_weight: None: the LM's probabilities replace the stage's where it is asked; λ: the
+            product ``p_emb · p_lm ** λ``, renormalised over the shortlist.
+        embedding_options: the shortlist stage's ``EmbeddingRouter`` options (over the pool's own
+            when its recommended router is the embedding router).
         threshold: abstention threshold on the top probability (default: the pool's).
         top: keep only the ``top`` experts in each decision record.
         **prompt_options: passed to every ``PromptRouter`` (``mode``, ``calibrate``, ``shots``, ...).
@@ -113,6 +128,8 @@ class CascadeRouter(ScoringRouter):
         top: int | None = None,
         gate: float = DEFAULT_GATE,
         gate_on: str = DEFAULT_GATE_ON,
+        lm_weight: float | None = None,
+        embedding_options: dict[str, Any] | None = None,
         score_threshold: float | None = None,
         calibrated: bool = True,
         **prompt_options: Any,
@@ -122,8 +139,14 @@ class CascadeRouter(ScoringRouter):
             raise InputError(f"gate must be >= 0, got {gate}")
         if gate_on not in GATE_KINDS:
             raise InputError(f"gate_on must be one of {list(GATE_KINDS)}, got {gate_on!r}")
+        if lm_weight is not None and not lm_weight >= 0:
+            raise InputError(f"lm_weight must be >= 0 (or None: the LM's probabilities replace the stage's), got {lm_weight}")
+        unknown = sorted(set(embedding_options or {}) - set(EMBEDDING_STAGE_OPTIONS))
+        if unknown:
+            raise InputError(f"embedding_options has unknown keys {unknown}; known: {list(EMBEDDING_STAGE_OPTIONS)}")
         self.gate = gate
         self.gate_on = gate_on
+        self.lm_weight = lm_weight
         if shortlist < 1:
             raise InputError(f"shortlist must be >= 1, got {shortlist}")
         if descriptions not in PROMPT_DESCRIPTIONS:
@@ -138,16 +161,22 @@ class CascadeRouter(ScoringRouter):
         if embedding_descriptions is None and rec.router == "embedding":
             embedding_descriptions = rec.descriptions
             emb_kw = {k: v for k, v in rec.options.items() if k in EMBEDDING_STAGE_OPTIONS}
+        emb_kw.update(embedding_options or {})
         self.embedding = EmbeddingRouter(pool, descriptions=embedding_descriptions or descriptions,
                                          encoder=encoder, model=embedding_model, **emb_kw)
+        if gate_on == "novelty" and self.embedding.novelty_threshold is None:
+            raise InputError("gate_on='novelty' needs the embedding stage's novelty_threshold (embedding_options="
+                             "{'novelty_threshold': 0.85}) and example instructions in the pool")
         self.lm = make_backend(backend, model=model, endpoint=endpoint, api_model=api_model, api_key=api_key,
                                timeout=timeout)
         self.prompt_options = {"descriptions": descriptions, **prompt_options}
         self.max_subrouters = max_subrouters
         self._subs: OrderedDict[tuple[int, ...], PromptRouter] = OrderedDict()
         mode = prompt_options.get("mode", "channel")
-        self.name = (f"cascade/{mode}/{descriptions}/m{self.shortlist}" + (f"/g{gate:g}" if gate != DEFAULT_GATE else "")
-                     + (f"/{gate_on}" if gate_on != DEFAULT_GATE_ON else ""))
+        self.name = (f"cascade/{mode}/{descriptions}/m{self.shortlist}"
+                     + (f"/g{gate:g}" if gate != DEFAULT_GATE and gate_on != "novelty" else "")
+                     + (f"/{gate_on}" if gate_on != DEFAULT_GATE_ON else "")
+                     + (f"/l{lm_weight:g}" if lm_weight is not None else ""))
         # Build one sub-router now, so bad prompt options fail at construction, not at first query.
         self._sub(tuple(range(self.shortlist)))
 
@@ -179,7 +208,7 @@ class CascadeRouter(ScoringRouter):
         return router
 
     def score_batch(self, instructions, exclude_tasks):
-        emb, emb_probs, _, _ = self.embedding.score_batch(instructions, exclude_tasks)  # (N, K) cosines
+        emb, emb_probs, _, emb_flags = self.embedding.score_batch(instructions, exclude_tasks)  # (N, K) cosines
         N, K = emb.shape
         m = self.shortlist
         probs = np.zeros((N, K))
@@ -191,18 +220,31 @@ class CascadeRouter(ScoringRouter):
             # The stage's own ranking: by probability, ties by score (as its decisions rank; with a
             # probe the two can differ, and the shortlist must hold the stage's pick).
             best = np.lexsort((-emb[i], -emb_probs[i]))[:m]
-            gap = emb_probs[i] if self.gate_on == "probability" else emb[i]
-            if m < 2 or gap[best[0]] - gap[best[1]] >= self.gate:
+            if self.gate_on == "novelty":
+                sure = "novel" not in emb_flags[i]
+            else:
+                gap = emb_probs[i] if self.gate_on == "probability" else emb[i]
+                sure = gap[best[0]] - gap[best[1]] >= self.gate
+            if m < 2 or sure:
                 # A clear embedding decision: the LM is not asked (the cascade is never worse than
                 # its embedding stage where that stage is sure).
                 probs[i] = emb_probs[i]
-                flags[i] = ["embedding-decided"]
+                flags[i] = [*emb_flags[i], "embedding-decided"]
                 continue
             groups.setdefault((tuple(sorted(int(k) for k in best)), exclude_tasks[i]), []).append(i)
         for (members, ex), rows in groups.items():
             sub = self._sub(members)
             _, p, r, f = sub.score_batch([instructions[i] for i in rows], [ex] * len(rows))
+            cols = list(members)
             for j, i in enumerate(rows):
-                probs[i, list(members)] = p[j]
-                raw[i], flags[i] = r[j], list(f[j])
+                if self.lm_weight is None:
+                    probs[i, cols] = p[j]
+                else:
+                    # Product of experts over the shortlist, in log space (either factor may
+                    # underflow to 0 for some expert; 1e-300 keeps the other's ranking there).
+                    tiny = 1e-300
+                    logj = (np.log(np.maximum(emb_probs[i, cols], tiny))
+                            + self.lm_weight * np.log(np.maximum(np.asarray(p[j], dtype=np.float64), tiny)))
+                    probs[i, cols] = softmax(logj)
+                raw[i], flags[i] = r[j], [*emb_flags[i], *f[j]]
         return emb.astype(np.float64), probs, raw, flags

@@ -2,7 +2,9 @@
 
 The paper's router, with all-MiniLM-L6-v2 by default. With several texts per expert (``examples``,
 ``all``) an expert's score is its best-matching text, optionally fused with its best description
-and its best *template* similarity (rare words masked). A linear probe over the same texts
+and its best *template* similarity (rare words masked). An instruction no example comes close to
+(``novelty_threshold``: a task the expert was never shown) is flagged ``novel`` and may lean on the
+descriptions more (``novel_description_weight``). A linear probe over the same texts
 (``probe_c``, ``moira.routers.probe``) can pick the expert instead, for tasks no example covers;
 the fused score then stays the score that calibrated abstention thresholds.
 """
@@ -30,16 +32,20 @@ TEMPLATE_MIN_DF = 3
 
 def embedding_name(descriptions: str, description_weight: float = 0.0, template_weight: float = 0.0,
                    template_min_df: int = TEMPLATE_MIN_DF, probe_c: float | None = None, probe_augment: int = 0,
-                   probe_template: bool = True) -> str:
-    """The router's name, "embedding/all+d0.3+t1+m5+p100a20s": each option that changes decisions,
-    only when in use (a calibration record is keyed by it). ``s``: the probe sees sentence
-    embeddings only (``probe_template=False``)."""
+                   probe_template: bool = True, novelty_threshold: float | None = None,
+                   novel_description_weight: float | None = None) -> str:
+    """The router's name, "embedding/all+d0.3+t1+m5+n0.85d2+p100a20s": each option that changes
+    decisions, only when in use (a calibration record is keyed by it). ``n0.85d2``: instructions
+    whose best example similarity is below 0.85 are novel and weigh descriptions by 2; ``s``: the
+    probe sees sentence embeddings only (``probe_template=False``)."""
     tags = [f"d{description_weight:g}"] if description_weight else []
     if template_weight:
         tags.append(f"t{template_weight:g}")
     uses_vocab = template_weight or (probe_c is not None and (probe_template or probe_augment))
     if uses_vocab and template_min_df != TEMPLATE_MIN_DF:
         tags.append(f"m{template_min_df}")
+    if novelty_threshold is not None:
+        tags.append(f"n{novelty_threshold:g}" + ("" if novel_description_weight is None else f"d{novel_description_weight:g}"))
     if probe_c is not None:
         tags.append(f"p{probe_c:g}" + (f"a{probe_augment}" if probe_augment else "") + ("" if probe_template else "s"))
     return f"embedding/{descriptions}" + "".join(f"+{t}" for t in tags)
@@ -65,6 +71,13 @@ class EmbeddingOptions(ThresholdOptions):
     # A word is in the template vocabulary when at least this many of the pool's examples use it;
     # higher masks more words (objects that recur in a few tasks of several experts too).
     template_min_df: int = Field(default=3, ge=1)
+    # An instruction whose best cosine to any live example is below this is *novel* (flagged
+    # "novel"): most likely a task no expert was shown (``examples`` / ``all``; None: no test).
+    novelty_threshold: float | None = Field(default=None, gt=-1.0, le=1.0)
+    # The description weight of a novel instruction's probabilities (None: ``description_weight``):
+    # with no example to go by, the expert's description is the better guide. Scores, which the
+    # abstention thresholds are calibrated on, keep ``description_weight``.
+    novel_description_weight: float | None = Field(default=None, ge=0.0)
     # Inverse L2 strength C of a logistic-regression probe fitted at load on the expert's texts
     # (``examples`` / ``all``; see ``moira.routers.probe``): when set, the probe's posterior picks
     # the expert and the fused score stays the score that calibrated abstention thresholds.
@@ -91,6 +104,8 @@ class EmbeddingRouter(ScoringRouter):
         cache: cache description embeddings on disk, keyed by model and text.
         top: keep only the ``top`` experts in each decision record.
         description_weight, template_weight: fusion weights (see ``EmbeddingOptions``).
+        novelty_threshold, novel_description_weight: the novelty test and the description weight
+            of novel instructions' probabilities (see ``EmbeddingOptions``).
         template_min_df: how many examples must use a word for it to be a template word.
         probe_c, probe_augment, probe_template: the linear probe (``moira.routers.probe``); off
             when ``probe_c`` is None.
@@ -114,6 +129,8 @@ class EmbeddingRouter(ScoringRouter):
         probe_c: float | None = None,
         probe_augment: int = 0,
         probe_template: bool = True,
+        novelty_threshold: float | None = None,
+        novel_description_weight: float | None = None,
     ):
         super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
         if description_weight < 0 or template_weight < 0:
@@ -124,6 +141,12 @@ class EmbeddingRouter(ScoringRouter):
             raise InputError(f"probe_c must be > 0 (or None: no probe), got {probe_c}")
         if not isinstance(probe_augment, int) or probe_augment < 0:
             raise InputError(f"probe_augment must be an integer >= 0, got {probe_augment!r}")
+        if novelty_threshold is not None and not -1.0 < novelty_threshold <= 1.0:
+            raise InputError(f"novelty_threshold is a cosine: it must be in (-1, 1], got {novelty_threshold}")
+        if novel_description_weight is not None and not novel_description_weight >= 0:
+            raise InputError(f"novel_description_weight must be >= 0, got {novel_description_weight}")
+        if novel_description_weight is not None and novelty_threshold is None:
+            raise InputError("novel_description_weight needs novelty_threshold (which instructions are novel)")
         if descriptions not in DESCRIPTION_KINDS:
             raise InputError(f"descriptions must be one of {list(DESCRIPTION_KINDS)}, got {descriptions!r}")
         if temperature <= 0:
@@ -137,12 +160,16 @@ class EmbeddingRouter(ScoringRouter):
         self.description_weight = description_weight if uses_examples else 0.0
         self.template_weight = template_weight if uses_examples else 0.0
         self.template_min_df = template_min_df
+        # The novelty test needs examples to be far from; with none, no instruction is novel.
+        self.novelty_threshold = novelty_threshold if uses_examples else None
+        self.novel_description_weight = novel_description_weight if self.novelty_threshold is not None else None
         # The probe needs several texts per expert: like the fusion weights, it is off without examples.
         self.probe_c = probe_c if uses_examples else None
         self.probe_augment = probe_augment if self.probe_c is not None else 0
         self.probe_template = bool(probe_template)
         self.name = embedding_name(descriptions, self.description_weight, self.template_weight, template_min_df,
-                                   self.probe_c, self.probe_augment, self.probe_template)
+                                   self.probe_c, self.probe_augment, self.probe_template, self.novelty_threshold,
+                                   self.novel_description_weight)
         # One row per text; each row knows its expert (column in pool.ids) and its task (for LOO).
         rows, owner, task, backup = [], [], [], []
         for k, e in enumerate(pool):
@@ -273,12 +300,27 @@ class EmbeddingRouter(ScoringRouter):
             probs = self._probe_probs(list(instructions), list(exclude_tasks), q, probs)
         return scores, probs, raw, flags
 
+    def _novel(self, sim: np.ndarray, exclude_tasks) -> np.ndarray:
+        """(N,) True where an instruction's best cosine to any live example row is below
+        ``novelty_threshold`` (or no example is live): no example of any task comes close."""
+        if self.novelty_threshold is None:
+            return np.zeros(len(sim), dtype=bool)
+        ex_rows = np.asarray([t is not None for t in self._task]) & ~self._backup
+        out = np.ones(len(sim), dtype=bool)
+        for i, ex in enumerate(exclude_tasks):
+            live = ex_rows & (self._task != ex) if ex is not None and self._has_tasks else ex_rows
+            if live.any():
+                out[i] = not float(sim[i][live].max()) >= self.novelty_threshold
+        return out
+
     def _score_batch(self, instructions, exclude_tasks, q):
         sim = q @ self._emb.T  # (N, R)
-        if self.description_weight or self.template_weight:
-            return self._fused(instructions, exclude_tasks, sim)
+        novel = self._novel(sim, exclude_tasks)
+        flags = [["novel"] if n else [] for n in novel]
+        if self.description_weight or self.template_weight or self.novel_description_weight is not None:
+            return self._fused(instructions, exclude_tasks, sim, novel, flags)
         if self._one_per_expert:
-            return sim, softmax(sim, self.temperature), [None] * len(instructions), [[] for _ in instructions]
+            return sim, softmax(sim, self.temperature), [None] * len(instructions), flags
         K = len(self.pool)
         neg = np.float32(-np.inf)
         out = np.full((len(instructions), K), neg, dtype=np.float32)
@@ -293,15 +335,20 @@ class EmbeddingRouter(ScoringRouter):
             if empty.any():
                 b = np.where(self._backup & empty[self._owner], sim[i], neg)
                 np.maximum.at(out[i], self._owner, b)
-        return out, softmax(out, self.temperature), [None] * len(instructions), [[] for _ in instructions]
+        return out, softmax(out, self.temperature), [None] * len(instructions), flags
 
-    def _fused(self, instructions, exclude_tasks, sim):
+    def _fused(self, instructions, exclude_tasks, sim, novel, flags):
         """score_k = best text similarity + description_weight × best description similarity
-        + template_weight × best template similarity over the expert's live examples."""
+        + template_weight × best template similarity over the expert's live examples. A novel
+        instruction's probabilities use ``novel_description_weight`` instead (when set); its
+        scores, which abstention is calibrated on, do not."""
         K = len(self.pool)
         neg = np.float32(-np.inf)
         tsim = self._template_sims(list(instructions), list(exclude_tasks)) if self.template_weight else None
         out = np.zeros((len(instructions), K), dtype=np.float32)
+        # What the probabilities are computed from: the scores, except on novel rows.
+        logits = out.copy()
+        ndw = self.novel_description_weight
         desc = self._is_desc
         for i, ex in enumerate(exclude_tasks):
             live = ~self._backup
@@ -312,13 +359,14 @@ class EmbeddingRouter(ScoringRouter):
             d = np.full(K, neg, dtype=np.float32)
             np.maximum.at(d, self._owner, np.where(desc, sim[i], neg))
             best = np.where(np.isneginf(best), d, best)
-            score = best + self.description_weight * d
+            tmpl = np.zeros(K, dtype=np.float32)
             if tsim is not None:
                 t = np.full(K, neg, dtype=np.float32)
                 np.maximum.at(t, self._owner, np.where(live & ~desc, tsim[i], neg))
-                score = score + self.template_weight * np.where(np.isneginf(t), 0.0, t)
-            out[i] = score
-        return out, softmax(out, self.temperature), [None] * len(instructions), [[] for _ in instructions]
+                tmpl = self.template_weight * np.where(np.isneginf(t), 0.0, t)
+            out[i] = best + self.description_weight * d + tmpl
+            logits[i] = best + ndw * d + tmpl if novel[i] and ndw is not None else out[i]
+        return out, softmax(logits, self.temperature), [None] * len(instructions), flags
 
 
 
