@@ -1,0 +1,140 @@
+"""Unseen-task routing: the embedding router's novelty test, the description weight of novel
+instructions, and the cascade gated on novelty with a product of experts.
+
+The hashing encoder's cosine is word overlap, so which instruction is novel is known exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from moira.encoders import HashingEncoder
+from moira.errors import InputError
+from moira.experts import ExpertPool
+from moira.routers import make_router
+from moira.testing.lm import KeywordLM
+
+from test_prompt_router import POOL
+
+
+@pytest.fixture
+def pool() -> ExpertPool:
+    return ExpertPool.from_dict(POOL)
+
+
+def emb(pool, **kw):
+    return make_router("embedding", pool, encoder=HashingEncoder(512), cache=False, **{"descriptions": "all", **kw})
+
+
+def test_an_instruction_far_from_every_example_is_flagged_novel(pool):
+    r = emb(pool, novelty_threshold=0.8)
+    known = r.route("open the top drawer")  # an example: cosine 1
+    unseen = r.route("rotate the blue knob clockwise")  # no example shares its words
+    assert "novel" not in known.flags
+    assert "novel" in unseen.flags
+    # Without a threshold nothing is ever novel.
+    assert "novel" not in emb(pool).route("rotate the blue knob clockwise").flags
+
+
+def test_leave_one_out_hides_the_task_from_the_novelty_test(pool):
+    r = emb(pool, novelty_threshold=0.8)
+    assert "novel" not in r.route("open the top drawer").flags
+    # With its own task hidden, no other example is within 0.8 of it.
+    assert "novel" in r.route("open the top drawer", exclude_task="open-drawer").flags
+
+
+def test_novel_description_weight_moves_only_novel_probabilities_and_never_scores(pool):
+    plain = emb(pool, description_weight=0.3, novelty_threshold=0.8)
+    heavy = emb(pool, description_weight=0.3, novelty_threshold=0.8, novel_description_weight=5.0)
+    assert heavy.name == "embedding/all+d0.3+n0.8d5" and plain.name == "embedding/all+d0.3+n0.8"
+    texts = ["open the top drawer", "the cabinet drawer closes", "turn on the stove", "switch the stove knob"]
+    s0, p0, _, f0 = plain.score_batch(texts, [None] * len(texts))
+    s1, p1, _, f1 = heavy.score_batch(texts, [None] * len(texts))
+    assert np.array_equal(s0, s1)  # the calibrated quantity is the same
+    assert f0 == f1
+    novel = np.array(["novel" in f for f in f0])
+    assert novel.any() and not novel.all()
+    assert np.allclose(p0[~novel], p1[~novel])
+    assert not np.allclose(p0[novel], p1[novel])
+
+
+def test_a_novel_instruction_follows_the_description_when_the_examples_mislead():
+    # The stove's description ("turns the stove knob on or off") fits; the nearest example is the drawer's.
+    data = {**POOL, "experts": [dict(e) for e in POOL["experts"]]}
+    data["experts"][1] = {**data["experts"][1],
+                          "examples": [{"instruction": "pull the drawer knob", "task": "open-drawer"}]}
+    p = ExpertPool.from_dict(data)
+    q = "pull the knob on or off"
+    light = emb(p, descriptions="examples", description_weight=0.3, novelty_threshold=0.9)
+    heavy = emb(p, descriptions="examples", description_weight=0.3, novelty_threshold=0.9, novel_description_weight=3.0)
+    assert "novel" in light.route(q).flags
+    assert light.route(q).predicted_id == "drawer"
+    assert heavy.route(q).predicted_id == "stove"
+
+
+@pytest.mark.parametrize(("kw", "needle"), [
+    ({"novelty_threshold": 1.5}, "novelty_threshold is a cosine"),
+    ({"novelty_threshold": -1.0}, "novelty_threshold is a cosine"),
+    ({"novel_description_weight": 2.0}, "needs novelty_threshold"),
+    ({"novelty_threshold": 0.8, "novel_description_weight": -1.0}, "novel_description_weight must be >= 0"),
+])
+def test_bad_novelty_options_are_input_errors(pool, kw, needle):
+    with pytest.raises(InputError, match=needle):
+        emb(pool, **kw)
+
+
+def test_without_examples_nothing_is_novel_and_the_name_says_so():
+    data = {**POOL, "experts": [{k: v for k, v in e.items() if k not in ("examples", "tasks")} for e in POOL["experts"]]}
+    r = emb(ExpertPool.from_dict(data), novelty_threshold=0.8, novel_description_weight=2.0)
+    assert r.name == "embedding/all"
+    assert "novel" not in r.route("rotate the blue knob clockwise").flags
+
+
+# -- the cascade, gated on novelty -----------------------------------------------------------------
+STAGE = {"novelty_threshold": 0.8, "description_weight": 0.3}
+
+
+def cascade(pool, lm, **kw):
+    return make_router("cascade", pool, encoder=HashingEncoder(512), backend=lm, mode="channel",
+                       embedding_descriptions="all", embedding_options=STAGE, gate_on="novelty", **kw)
+
+
+def test_only_novel_instructions_reach_the_lm(pool):
+    lm = KeywordLM()
+    r = cascade(pool, lm)
+    calls = lm.calls
+    known = r.route("open the top drawer")
+    assert "embedding-decided" in known.flags and lm.calls == calls
+    stage = r.embedding.route("open the top drawer")
+    assert known.probabilities == pytest.approx(stage.probabilities)
+    unseen = r.route("rotate the blue knob clockwise")
+    assert lm.calls > calls and "novel" in unseen.flags and "embedding-decided" not in unseen.flags
+
+
+def test_lm_weight_is_a_product_of_experts_over_the_shortlist(pool):
+    lm = KeywordLM()
+    q = "rotate the blue knob clockwise"
+    replace = cascade(pool, lm, shortlist=3)
+    product = cascade(pool, lm, shortlist=3, lm_weight=2.0)
+    assert product.name == "cascade/channel/simple/m3/novelty/l2" and replace.name == "cascade/channel/simple/m3/novelty"
+    _, p_emb, _, _ = product.embedding.score_batch([q], [None])
+    p_lm = np.array([replace.route(q).probabilities[e] for e in pool.ids])
+    want = p_emb[0] * p_lm ** 2
+    want /= want.sum()
+    got = product.route(q).probabilities
+    assert [got[e] for e in pool.ids] == pytest.approx(want.tolist())
+    # Weight 0: the LM is asked but changes nothing.
+    zero = cascade(pool, lm, shortlist=3, lm_weight=0.0).route(q).probabilities
+    assert [zero[e] for e in pool.ids] == pytest.approx(p_emb[0].tolist())
+
+
+@pytest.mark.parametrize(("kw", "needle"), [
+    ({"embedding_options": {}}, "needs the embedding stage's novelty_threshold"),
+    ({"embedding_options": {**STAGE, "temprature": 0.1}}, "unknown keys"),
+    ({"lm_weight": -1.0}, "lm_weight must be >= 0"),
+])
+def test_bad_novelty_cascade_options_are_input_errors(pool, kw, needle):
+    with pytest.raises(InputError, match=needle):
+        make_router("cascade", pool, encoder=HashingEncoder(512), backend=KeywordLM(), mode="channel",
+                    embedding_descriptions="all", gate_on="novelty", **{"embedding_options": STAGE, **kw})
