@@ -25,6 +25,7 @@ from moira.benchmarks.routing_eval import evaluate_ood, evaluate_routing  # noqa
 from moira.experts import load_pool  # noqa: E402
 from moira.provenance import git_revision, load_average  # noqa: E402
 from moira.routers import make_router  # noqa: E402
+from moira.routers.cascade import DEFAULT_GATE  # noqa: E402
 from moira.tasks import default_task_set, load_task_set  # noqa: E402
 from moira.tasks.splits import load_out_of_scope, split_items  # noqa: E402
 
@@ -67,28 +68,33 @@ def ood() -> dict:
 
 
 def cascade() -> dict:
-    """The cascade (its default gate) against its embedding stage and the channel router alone
-    (the channel router on the columns without leave-one-out)."""
+    """Each cascade against its two parts, its embedding stage and the SmolLM2 channel router alone,
+    on every column: the gap-gated cascade (the router's defaults: the LM decides near-ties among
+    the best two) on every pool, and the novelty-gated cascade where it is the pool's default."""
     res = {**header(), "cells": {}}
     for pool_name in POOLS:
         pool = load_pool(pool_name)
-        cas = make_router("cascade", pool, mode="channel", descriptions="simple", shortlist=2)
         lm = make_router("prompt", pool, mode="channel", descriptions="simple")
+        cascades = {"gap": make_router("cascade", pool, mode="channel", descriptions="simple", shortlist=2,
+                                       gate_on="probability", gate=DEFAULT_GATE, lm_weight=None)}
+        if pool.manifest.routing.router == "cascade":
+            cascades["novelty"] = make_router(None, pool)
         for key, pert, split, loo in COLUMNS:
             its = items(pool, pert, split)
-            t0 = time.perf_counter()
-            c = evaluate_routing(cas, its, leave_one_out=loo, progress=False)
-            e = evaluate_routing(cas.embedding, its, leave_one_out=loo, progress=False)
-            # The channel router alone on the columns without leave-one-out only (with it, every hidden
-            # task rebuilds every expert's prefix: too slow for this machine).
-            p = None if loo else evaluate_routing(lm, its, progress=False)
-            res["cells"][f"{pool_name}/{key}"] = {
-                "cascade": c.macro_f1, "embedding": e.macro_f1, "channel": None if p is None else p.macro_f1,
-                "lm_decided": sum("embedding-decided" not in r.flags for r in c.rows), "n": c.n,
-                "cascade_name": c.router, "embedding_name": e.router, "channel_name": lm.name,
-                "seconds": time.perf_counter() - t0}
-            print(pool_name, key, json.dumps({k: v for k, v in res["cells"][f"{pool_name}/{key}"].items()
-                                               if k in ("cascade", "embedding", "channel", "lm_decided")}), flush=True)
+            p = evaluate_routing(lm, its, leave_one_out=loo, progress=False)
+            for kind, cas in cascades.items():
+                t0 = time.perf_counter()
+                c = evaluate_routing(cas, its, leave_one_out=loo, progress=False)
+                e = evaluate_routing(cas.embedding, its, leave_one_out=loo, progress=False)
+                cell = {"cascade": c.macro_f1, "embedding": e.macro_f1, "channel": p.macro_f1,
+                        "at_least_both_parts": c.macro_f1 >= max(e.macro_f1, p.macro_f1) - 1e-12,
+                        "lm_decided": sum("embedding-decided" not in r.flags for r in c.rows), "n": c.n,
+                        "cascade_name": c.router, "embedding_name": e.router, "channel_name": lm.name,
+                        "seconds": time.perf_counter() - t0}
+                res["cells"][f"{pool_name}/{kind}/{key}"] = cell
+                print(pool_name, kind, key, json.dumps({k: v for k, v in cell.items()
+                                                        if k in ("cascade", "embedding", "channel", "lm_decided")}),
+                      flush=True)
     return res
 
 

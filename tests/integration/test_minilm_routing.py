@@ -18,9 +18,11 @@ POOLS = ["libero-spatial-goal", "libero-suites", "gr1-embodiments"]
 
 @pytest.mark.parametrize("pool_name", POOLS)
 @pytest.mark.parametrize("perturbed", [False, True], ids=["original", "perturbed"])
-def test_default_embedding_router_reaches_target(pool_name, perturbed):
+def test_default_router_reaches_target(pool_name, perturbed):
+    # The pool's recommended router: the novelty-gated cascade on the LIBERO pools (MiniLM decides
+    # these trained tasks' instructions), MiniLM over simple descriptions on GR1.
     pool = load_pool(pool_name)
-    router = make_router("embedding", pool)
+    router = make_router(None, pool)
     items = load_task_set(default_task_set(pool), pool, perturbed=perturbed)
     res = evaluate_routing(router, items, progress=False)
     assert res.macro_f1 >= 0.95, [r for r in res.rows if r.predicted != r.expert]

@@ -11,6 +11,7 @@ from moira.engine import Engine
 from moira.errors import AbstentionError, InputError
 from moira.experts import ExpertPool, load_pool
 from moira.routers import make_router
+from moira.testing.lm import KeywordLM
 from moira.routers.base import make_decision
 from moira.routers.prompt import prompt_name
 from moira.routers.calibration import (
@@ -174,8 +175,9 @@ def test_in_scope_texts_hide_each_examples_own_task_and_add_the_dev_rephrasings(
 def test_every_builtin_pool_ships_calibrated_for_its_default_and_the_prompt_router(name):
     pool = load_pool(name)
     routers = {r.router for r in pool.manifest.calibration}
-    default = pool.manifest.routing
-    assert any(r.startswith(f"{default.router}/{default.descriptions}") for r in routers), routers
+    # The default router's own name (doubles for the encoder and the LM: names do not depend on them).
+    lm = {"backend": KeywordLM()} if pool.manifest.routing.router == "cascade" else {}
+    assert make_router(None, pool, encoder=hashing_encoder(64), **lm).name in routers, routers
     assert prompt_name(pool, "channel", "simple") in routers  # the prompt router's default name
     for rec in pool.manifest.calibration:
         assert rec.n >= 1 / rec.alpha - 1

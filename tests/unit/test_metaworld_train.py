@@ -88,7 +88,9 @@ def test_training_writes_every_field_of_the_shipped_manifest(pool_dir):
         assert written[key] == shipped[key], key
     assert written["routing"]["router"] == "embedding" and written["routing"]["descriptions"] == "all"
     # The note above the routing default is written too, so the rebuilt file reads like the shipped one.
-    note = next(line for line in SHIPPED.read_text(encoding="utf-8").splitlines() if line.startswith("# Measured"))
+    lines = SHIPPED.read_text(encoding="utf-8").splitlines()
+    note = lines[lines.index("routing:") - 1]
+    assert note.startswith("# ")
     assert f"{note}\nrouting:\n" in text
     assert load_pool(pool_dir).manifest.routing.descriptions == "all"
     calib = next(line for line in SHIPPED.read_text(encoding="utf-8").splitlines() if line.startswith("# Calibrated"))

@@ -70,7 +70,7 @@ DEV_VARIANTS = (Variant("pert dev", True, "dev", False), Variant("pert dev LOO",
 # router would otherwise lend them its manifest options (make_router's defaults rule).
 # Every row names every option (the probe's too), so none is lent by the manifest.
 _PLAIN = {"description_weight": 0.0, "template_weight": 0.0, "template_min_df": 3, "probe_c": None,
-          "probe_augment": 0, "probe_template": True}
+          "probe_augment": 0, "probe_template": True, "novelty_threshold": None, "novel_description_weight": None}
 EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "simple", **_PLAIN}),
     TableRow("embedding", {"descriptions": "abstract", **_PLAIN}),
@@ -78,6 +78,10 @@ EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "all", **_PLAIN}),
     TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
     TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
+    # The LIBERO cascade's embedding stage: novel instructions (no example within 0.85) weigh the
+    # descriptions by 2 (chosen on dev, docs/results/routing-novelty-dev.json).
+    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
+                           "novelty_threshold": 0.85, "novel_description_weight": 2.0}),
     # The linear probe (logistic regression fitted at load on the pool's texts): best dev LOO on the
     # LIBERO pools (1.00 spatial-goal, 0.86 four suites), recorded as an option and not the default,
     # because a fitted classifier is not MoIRA's zero-shot router.
@@ -99,7 +103,8 @@ def key_name(row: TableRow) -> str | None:
     from moira.routers.embedding import embedding_name
 
     c = row.config
-    names = ("description_weight", "template_weight", "template_min_df", "probe_c", "probe_augment", "probe_template")
+    names = ("description_weight", "template_weight", "template_min_df", "probe_c", "probe_augment", "probe_template",
+             "novelty_threshold", "novel_description_weight")
     return embedding_name(c.get("descriptions", "simple"), **{k: c[k] for k in names if k in c})
 
 
@@ -177,6 +182,8 @@ LM_ROWS = [
     TableRow("prompt", {"mode": "score", "descriptions": "abstract"}),
     TableRow("prompt", {"mode": "generate", "descriptions": "simple"}, pools=("libero-spatial-goal",)),
     # The cascade: the pool's recommended embedding router shortlists two, the LM decides only
-    # where the embedding stage's best two probabilities are within the gate (0.1, tuned on dev).
-    TableRow("cascade", {"mode": "channel", "descriptions": "simple", "shortlist": 2}),
+    # where the embedding stage's best two probabilities are within the gate (0.05, tuned on dev).
+    # Every option named, so a pool whose default is the novelty-gated cascade lends it none.
+    TableRow("cascade", {"mode": "channel", "descriptions": "simple", "shortlist": 2, "gate_on": "probability",
+                         "lm_weight": None}),
 ]

@@ -241,6 +241,12 @@ def calibrate(
         r = make_router(name, p, calibrated=False)
         err_console.print(f"calibrating {r.name} on {p.name} (alpha {alpha})")
         records.append(calibrate_router(r, alpha=alpha, rephrasings=rephrasings))
+        stage = getattr(r, "embedding", None)
+        if stage is not None:
+            # A cascade's scores are its embedding stage's: the stage, routing on its own (as the
+            # cascade's comparisons run it), gets its record too.
+            err_console.print(f"calibrating its embedding stage {stage.name}")
+            records.append(calibrate_router(stage, alpha=alpha, rephrasings=rephrasings))
     if not dry_run:
         path = write_calibration(p.source, records)
         err_console.print(f"{len(records)} calibration record(s) → {path}")

@@ -72,13 +72,17 @@ DESCRIPTIONS: dict[str, dict[str, str]] = {
         "abstract": "relocates the end effector or drives an object across the table surface by contact without lifting it",
     },
 }
-# The pool's routing default (``make_router(None, pool)``), measured best in the README's routing
-# table: MiniLM over the specialists' trained instructions, max similarity. Training writes it, so a
+# The pool's routing default (``make_router(None, pool)``), chosen on the dev half: MiniLM over the
+# descriptions and the specialists' trained instructions, max similarity, plus description and template
+# similarity; an instruction no example comes within cosine 0.8 of (novel: a task no specialist was
+# shown) weighs the description by 2 (docs/results/routing-novelty-dev.json). Training writes it, so a
 # rebuild never silently changes the default router; the comment is written above it.
 ROUTING: dict[str, Any] = {"router": "embedding", "descriptions": "all",
-                           "options": {"description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5}}
-ROUTING_COMMENT = ("# Measured best (README): MiniLM over descriptions and trained instructions, plus 1.0 x description "
-                   "and 1.0 x template similarity, template words used by >= 5 examples (dev half, leave-one-task-out).")
+                           "options": {"description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5,
+                                       "novelty_threshold": 0.8, "novel_description_weight": 2.0}}
+ROUTING_COMMENT = ("# Chosen on the dev half (README): MiniLM over descriptions and trained instructions, plus 1.0 x "
+                   "description and 1.0 x template similarity, template words used by >= 5 examples; an instruction "
+                   "no example comes within cosine 0.8 of weighs the description by 2.")
 # Calibrated abstention of the shipped pool, as `moira calibrate --pool metaworld [--router prompt]`
 # computed it. The thresholds depend only on the examples and descriptions training writes (from the
 # catalogue) and on the catalogue's dev rephrasings, so a rebuild keeps them; rerun `moira calibrate`
@@ -88,6 +92,9 @@ CALIBRATION: list[dict[str, Any]] = [
      "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
     {"router": "prompt/channel/simple+x6", "model": "SmolLM2-135M-Instruct", "score_threshold": 0.9105, "alpha": 0.05,
      "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
+    {"router": "embedding/all+d1+t1+m5+n0.8d2", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.6985,
+     "alpha": 0.05, "n": 96,
+     "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
 ]
 # Decisions whose top probability is below this abstain to the generalist; 0: never by default.
 CONFIDENCE_THRESHOLD = 0.0

@@ -6,19 +6,30 @@ name: libero-spatial-goal
 description: 'The paper''s LIBERO setting: one specialist for LIBERO-Spatial, one for LIBERO-Goal (LoRA on pi0-base).'
 backbone:
   kind: pi0-base
-# Default: MiniLM over the descriptions and the trained tasks' instructions, max similarity, plus
-# 0.3 x the best description similarity and 1.0 x the template similarity (rare words masked),
-# chosen on the dev half of the rephrasings with every task's own examples hidden: an unseen task of
-# a suite still matches its suite's instruction shape. Zero-shot: nothing is fitted to the texts.
-# The linear probe (probe_c: 100, template_min_df: 5: logistic regression fitted at load on these
-# texts) reached dev LOO 1.00 against 0.87, but a fitted classifier is not the zero-shot router
-# MoIRA promises, so it is an option (README routing table), not the default.
+# Default: the cascade gated on novelty. MiniLM over the descriptions and the trained tasks'
+# instructions, max similarity, plus 0.3 x the best description similarity and 1.0 x the template
+# similarity (rare words masked), decides every instruction some example comes within cosine 0.85
+# of (a trained task, in milliseconds). An instruction no example comes that close to (most likely
+# a task no expert was shown) weighs the descriptions by 2 instead, and the bundled SmolLM2-135M
+# channel router's posterior multiplies MiniLM's, squared (a product of experts). Both choices were
+# made on the dev half (docs/results/routing-novelty-dev.json). Zero-shot: nothing is fitted to
+# the texts. The linear probe (probe_c: 100, template_min_df: 5: logistic regression fitted at load
+# on these texts) is an option (README routing table), not the default: a fitted classifier is not
+# the zero-shot router MoIRA promises.
 routing:
-  router: embedding
-  descriptions: all
+  router: cascade
+  descriptions: simple
   options:
-    description_weight: 0.3
-    template_weight: 1.0
+    mode: channel
+    shortlist: 4
+    gate_on: novelty
+    lm_weight: 2.0
+    embedding_descriptions: all
+    embedding_options:
+      description_weight: 0.3
+      template_weight: 1.0
+      novelty_threshold: 0.85
+      novel_description_weight: 2.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
 - router: embedding/all+d0.3+t1+m5+p100
@@ -38,6 +49,22 @@ calibration:
   - 20 example instructions, each with its own task hidden
   - 30 libero rephrasings (dev half)
 - router: embedding/all+d0.3+t1
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.4947
+  alpha: 0.05
+  n: 50
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
+- router: cascade/channel/simple/m2/novelty/l2
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.4947
+  alpha: 0.05
+  n: 50
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
+- router: embedding/all+d0.3+t1+n0.85d2
   model: st:all-MiniLM-L6-v2
   score_threshold: 1.4947
   alpha: 0.05

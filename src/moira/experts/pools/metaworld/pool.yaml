@@ -12,7 +12,7 @@ backbone:
     hidden: 256
     horizon: 4
 fallback: mw_generalist
-# Measured best (README): MiniLM over descriptions and trained instructions, plus 1.0 x description and 1.0 x template similarity, template words used by >= 5 examples (dev half, leave-one-task-out).
+# Chosen on the dev half (README): MiniLM over descriptions and trained instructions, plus 1.0 x description and 1.0 x template similarity, template words used by >= 5 examples; an instruction no example comes within cosine 0.8 of weighs the description by 2.
 routing:
   router: embedding
   descriptions: all
@@ -20,6 +20,8 @@ routing:
     description_weight: 1.0
     template_weight: 1.0
     template_min_df: 5
+    novelty_threshold: 0.8
+    novel_description_weight: 2.0
 confidence_threshold: 0.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
@@ -34,6 +36,14 @@ calibration:
 - router: prompt/channel/simple+x6
   model: SmolLM2-135M-Instruct
   score_threshold: 0.9105
+  alpha: 0.05
+  n: 96
+  sources:
+  - 46 example instructions, each with its own task hidden
+  - 50 metaworld rephrasings (dev half)
+- router: embedding/all+d1+t1+m5+n0.8d2
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.6985
   alpha: 0.05
   n: 96
   sources:
