@@ -138,3 +138,37 @@ def test_bad_novelty_cascade_options_are_input_errors(pool, kw, needle):
     with pytest.raises(InputError, match=needle):
         make_router("cascade", pool, encoder=HashingEncoder(512), backend=KeywordLM(), mode="channel",
                     embedding_descriptions="all", gate_on="novelty", **{"embedding_options": STAGE, **kw})
+
+
+# -- regressions found in review -------------------------------------------------------------------
+def test_examples_without_task_ids_are_examples_to_the_novelty_test():
+    # An example may be a bare string (no task id); it is still an example an instruction can be near.
+    data = {**POOL, "experts": [{**e, "examples": [x["instruction"] for x in e["examples"]]} for e in POOL["experts"]]}
+    r = emb(ExpertPool.from_dict(data), novelty_threshold=0.8)
+    assert "novel" not in r.route("open the top drawer").flags
+    assert "novel" not in r.route("open the top drawer", exclude_task="open-drawer").flags  # nothing to hide
+    assert "novel" in r.route("rotate the blue knob clockwise").flags
+
+
+def test_a_cascade_abstains_on_its_stages_calibration_not_on_a_record_of_its_name(pool):
+    # A record under the cascade's name says nothing of the stage it was calibrated on: another
+    # stage (here without the description fusion, so on another score scale) shares the name.
+    name = cascade(pool, KeywordLM()).name
+    model = HashingEncoder(512).name
+    rec = {"router": name, "model": model, "score_threshold": 1.2, "alpha": 0.05, "n": 40}
+    data = {**POOL, "calibration": [rec]}
+    other = make_router("cascade", ExpertPool.from_dict(data), encoder=HashingEncoder(512), backend=KeywordLM(),
+                        mode="channel", embedding_descriptions="all", embedding_options={"novelty_threshold": 0.8},
+                        gate_on="novelty")
+    assert other.name == name and other.score_threshold is None
+    assert not other.route("open the top drawer").abstained
+    # The stage's own record is the one read (its name names every option that shapes the scores).
+    stage_rec = {**rec, "router": other.embedding.name, "score_threshold": 0.99}
+    staged = make_router("cascade", ExpertPool.from_dict({**POOL, "calibration": [rec, stage_rec]}),
+                         encoder=HashingEncoder(512), backend=KeywordLM(), mode="channel", embedding_descriptions="all",
+                         embedding_options={"novelty_threshold": 0.8}, gate_on="novelty")
+    assert staged.score_threshold == 0.99
+    assert make_router("cascade", ExpertPool.from_dict({**POOL, "calibration": [rec, stage_rec]}),
+                       encoder=HashingEncoder(512), backend=KeywordLM(), mode="channel", embedding_descriptions="all",
+                       embedding_options={"novelty_threshold": 0.8}, gate_on="novelty",
+                       score_threshold=0.3).score_threshold == 0.3

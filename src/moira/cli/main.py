@@ -243,8 +243,9 @@ def calibrate(
         records.append(calibrate_router(r, alpha=alpha, rephrasings=rephrasings))
         stage = getattr(r, "embedding", None)
         if stage is not None:
-            # A cascade's scores are its embedding stage's: the stage, routing on its own (as the
-            # cascade's comparisons run it), gets its record too.
+            # A cascade's scores are its embedding stage's: the stage gets its record too, and that
+            # record (keyed by the stage's name, which names every score option) is the one the
+            # cascade abstains on; the cascade's own record documents the run.
             err_console.print(f"calibrating its embedding stage {stage.name}")
             records.append(calibrate_router(stage, alpha=alpha, rephrasings=rephrasings))
     if not dry_run:

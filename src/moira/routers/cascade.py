@@ -186,11 +186,14 @@ class CascadeRouter(ScoringRouter):
 
     @property
     def score_threshold(self) -> float | None:
-        """The cascade's scores are its embedding stage's, so without a calibration of its own the
-        cascade abstains exactly where its embedding stage does."""
-        own = super().score_threshold
-        if own is not None or self._score_threshold is not None or not self.calibrated:
-            return own
+        """The cascade's scores are its embedding stage's, so it abstains exactly where its embedding
+        stage does: the threshold is the stage's calibration, keyed by the stage's own name, which
+        names every option that shapes the scores. A record under the cascade's name is not read:
+        that name does not say which stage it was calibrated on (``embedding_options`` or
+        ``embedding_descriptions`` other than the calibrated ones share it), so it could carry a
+        threshold on another score scale."""
+        if self._score_threshold is not None or not self.calibrated:
+            return self._score_threshold
         return self.embedding.score_threshold
 
     def _sub(self, members: tuple[int, ...]) -> PromptRouter:

@@ -171,7 +171,7 @@ class EmbeddingRouter(ScoringRouter):
                                    self.probe_c, self.probe_augment, self.probe_template, self.novelty_threshold,
                                    self.novel_description_weight)
         # One row per text; each row knows its expert (column in pool.ids) and its task (for LOO).
-        rows, owner, task, backup = [], [], [], []
+        rows, owner, task, backup, example = [], [], [], [], []
         for k, e in enumerate(pool):
             if descriptions in ("examples", "all") and e.examples:
                 if descriptions == "all":
@@ -179,6 +179,7 @@ class EmbeddingRouter(ScoringRouter):
                         rows.append(d), owner.append(k), task.append(None), backup.append(False)
                 for x in e.examples:
                     rows.append(x.instruction), owner.append(k), task.append(x.task), backup.append(False)
+                    example.append(len(rows) - 1)
                 # Used only when leave-one-out hides every other text of this expert.
                 rows.append(e.descriptions.simple), owner.append(k), task.append(None), backup.append(True)
             else:
@@ -196,6 +197,9 @@ class EmbeddingRouter(ScoringRouter):
         self._one_per_expert = len(rows) == len(pool) and not self._backup.any()
         # Description rows of each expert (the simple one is the backup row in examples mode).
         self._is_desc = np.asarray([t is None for t in task])
+        # Example instruction rows, with or without a task id (the novelty test's reference texts).
+        self._is_example = np.zeros(len(rows), dtype=bool)
+        self._is_example[example] = True
         self._templates: dict[str | None, tuple[frozenset[str], np.ndarray]] = {}
         self._probes: dict[str | None, LinearProbe | None] = {}
         if self.probe_c is not None:
@@ -305,7 +309,8 @@ class EmbeddingRouter(ScoringRouter):
         ``novelty_threshold`` (or no example is live): no example of any task comes close."""
         if self.novelty_threshold is None:
             return np.zeros(len(sim), dtype=bool)
-        ex_rows = np.asarray([t is not None for t in self._task]) & ~self._backup
+        # Every example row, with or without a task id (an example with none is never hidden).
+        ex_rows = self._is_example
         out = np.ones(len(sim), dtype=bool)
         for i, ex in enumerate(exclude_tasks):
             live = ex_rows & (self._task != ex) if ex is not None and self._has_tasks else ex_rows
