@@ -172,3 +172,17 @@ def test_a_cascade_abstains_on_its_stages_calibration_not_on_a_record_of_its_nam
                        encoder=HashingEncoder(512), backend=KeywordLM(), mode="channel", embedding_descriptions="all",
                        embedding_options={"novelty_threshold": 0.8}, gate_on="novelty",
                        score_threshold=0.3).score_threshold == 0.3
+
+
+def test_the_embedding_router_of_a_pool_whose_default_is_a_cascade_is_the_cascades_stage():
+    # Before: make_router("embedding", <LIBERO pool>) fell back to plain simple descriptions (no
+    # calibration record, so no abstention), once the LIBERO defaults became a cascade.
+    from moira.experts import load_pool
+
+    pool = load_pool("libero-suites")
+    enc = HashingEncoder(64)
+    r = make_router("embedding", pool, encoder=enc, cache=False)
+    stage = make_router(None, pool, encoder=enc, backend=KeywordLM()).embedding
+    assert r.name == stage.name == "embedding/all+d0.3+t1+n0.85d2"
+    # Other descriptions get the router's own defaults, as for any router.
+    assert make_router("embedding", pool, encoder=enc, cache=False, descriptions="simple").name == "embedding/simple"

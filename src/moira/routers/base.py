@@ -103,6 +103,12 @@ def make_router(name: str | None, pool: ExpertPool, **config: Any) -> Router:
     # not fusion weights tuned for another configuration.
     if name == defaults.router and config.get("descriptions", defaults.descriptions) == defaults.descriptions:
         config = {"descriptions": defaults.descriptions, **defaults.options, **config}
+    elif name == "embedding" and defaults.router == "cascade":
+        # A pool whose default is a cascade: its embedding router is the cascade's MiniLM stage
+        # (its texts and options, calibration record included), under the same rule.
+        stage = defaults.options.get("embedding_descriptions") or defaults.descriptions
+        if config.get("descriptions", stage) == stage:
+            config = {"descriptions": stage, **defaults.options.get("embedding_options", {}), **config}
     return cls(pool, **config)
 
 
