@@ -93,7 +93,9 @@ def make_router(name: str | None, pool: ExpertPool, **config: Any) -> Router:
 
     ``name=None`` builds the pool's recommended router (``routing`` in its manifest). When ``name``
     is that router and ``config`` names no other descriptions, the manifest's descriptions and
-    options are its defaults; ``config`` overrides them.
+    options are its defaults; ``config`` overrides them. Where that router is a cascade, the
+    embedding router's defaults are the cascade's stage (``embedding_descriptions``,
+    ``embedding_options``).
     """
     defaults = pool.manifest.routing
     name = defaults.router if name is None else name
