@@ -125,7 +125,8 @@ LM_WEIGHTS = (None, 1.0, 2.0, 3.0, 5.0)
 
 def novelty() -> dict:
     """Dev-half choice of the novelty gate (issue 9: unseen tasks). For each threshold τ, the
-    embedding router with novel instructions weighing descriptions by 2 (LM weight "none") and the
+    embedding router with novel instructions weighing descriptions by 2 (LM weight "none"; the 2
+    itself came from an earlier exploration on the same dev cells, not from this grid) and the
     novelty-gated cascade (the SmolLM2 channel router's probabilities multiply the stage's, power λ)
     on every dev cell; the choice per pool family (the LIBERO pools together, Meta-World) is the
     highest summed macro-F1 over its cells, ties to the smaller λ, then the smaller τ."""
@@ -143,9 +144,12 @@ def novelty() -> dict:
                 total = 0.0
                 for pool_name in pools:
                     pool = load_pool(pool_name)
-                    r = (make_router("embedding", pool, descriptions="all", **opts) if lam is None else
+                    # calibrated=False: macro-F1 scores the router's own pick, and no grid point should
+                    # abstain on a record shipped for another (records exist for the chosen ones only).
+                    r = (make_router("embedding", pool, descriptions="all", calibrated=False, **opts) if lam is None else
                          make_router("cascade", pool, mode="channel", descriptions="simple", embedding_descriptions="all",
-                                     embedding_options=opts, gate_on="novelty", lm_weight=lam, shortlist=len(pool)))
+                                     embedding_options=opts, gate_on="novelty", lm_weight=lam, shortlist=len(pool),
+                                     calibrated=False))
                     for key, pert, split, loo in DEV_COLUMNS:
                         o = evaluate_routing(r, items(pool, pert, split), leave_one_out=loo, progress=False)
                         total += o.macro_f1

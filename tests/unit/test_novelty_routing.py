@@ -186,3 +186,31 @@ def test_the_embedding_router_of_a_pool_whose_default_is_a_cascade_is_the_cascad
     assert r.name == stage.name == "embedding/all+d0.3+t1+n0.85d2"
     # Other descriptions get the router's own defaults, as for any router.
     assert make_router("embedding", pool, encoder=enc, cache=False, descriptions="simple").name == "embedding/simple"
+
+
+def test_the_product_is_renormalised_over_a_shortlist_smaller_than_the_pool(pool):
+    lm = KeywordLM()
+    q = "rotate the blue knob clockwise"
+    product = cascade(pool, lm, shortlist=2, lm_weight=2.0)
+    _, p_emb, _, _ = product.embedding.score_batch([q], [None])
+    members = sorted(int(k) for k in np.argsort(-p_emb[0])[:2])
+    sub = product._sub(tuple(members))
+    _, p_lm, _, _ = sub.score_batch([q], [None])
+    want = p_emb[0, members] * p_lm[0] ** 2
+    want /= want.sum()
+    got = product.route(q).probabilities
+    assert [got[pool.ids[k]] for k in members] == pytest.approx(want.tolist())
+    outside = set(pool.ids) - {pool.ids[k] for k in members}
+    assert all(got[e] == 0.0 for e in outside)
+
+
+def test_overriding_one_stage_option_of_a_cascade_default_keeps_the_others():
+    data = {**POOL, "routing": {"router": "cascade", "descriptions": "simple",
+                                "options": {"mode": "channel", "gate_on": "novelty", "embedding_descriptions": "all",
+                                            "embedding_options": {"description_weight": 0.3, "novelty_threshold": 0.8}}}}
+    p = ExpertPool.from_dict(data)
+    r = make_router(None, p, encoder=HashingEncoder(512), backend=KeywordLM(),
+                    embedding_options={"novelty_threshold": 0.9})
+    assert r.embedding.name == "embedding/all+d0.3+n0.9"
+    # The pool's embedding router is the cascade's stage.
+    assert make_router("embedding", p, encoder=HashingEncoder(512)).name == "embedding/all+d0.3+n0.8"

@@ -183,7 +183,8 @@ LM_ROWS = [
     TableRow("prompt", {"mode": "generate", "descriptions": "simple"}, pools=("libero-spatial-goal",)),
     # The cascade: the pool's recommended embedding router shortlists two, the LM decides only
     # where the embedding stage's best two probabilities are within the gate (0.05, tuned on dev).
-    # Every option named, so a pool whose default is the novelty-gated cascade lends it none.
+    # gate_on and lm_weight named, so this row is gap-gated even on a pool whose default is the
+    # novelty-gated cascade; its embedding stage is still the pool's (on LIBERO the novelty stage).
     TableRow("cascade", {"mode": "channel", "descriptions": "simple", "shortlist": 2, "gate_on": "probability",
                          "lm_weight": None}),
 ]

@@ -93,7 +93,8 @@ def make_router(name: str | None, pool: ExpertPool, **config: Any) -> Router:
 
     ``name=None`` builds the pool's recommended router (``routing`` in its manifest). When ``name``
     is that router and ``config`` names no other descriptions, the manifest's descriptions and
-    options are its defaults; ``config`` overrides them. Where that router is a cascade, the
+    options are its defaults; ``config`` overrides them (a cascade's ``embedding_options`` key by
+    key). Where that router is a cascade, the
     embedding router's defaults are the cascade's stage (``embedding_descriptions``,
     ``embedding_options``).
     """
@@ -104,6 +105,9 @@ def make_router(name: str | None, pool: ExpertPool, **config: Any) -> Router:
     # same router over other descriptions (e.g. plain "examples") gets that router's own defaults,
     # not fusion weights tuned for another configuration.
     if name == defaults.router and config.get("descriptions", defaults.descriptions) == defaults.descriptions:
+        # One level deeper for a cascade's stage options: overriding one of them keeps the others.
+        if isinstance(config.get("embedding_options"), dict) and isinstance(defaults.options.get("embedding_options"), dict):
+            config = {**config, "embedding_options": {**defaults.options["embedding_options"], **config["embedding_options"]}}
         config = {"descriptions": defaults.descriptions, **defaults.options, **config}
     elif name == "embedding" and defaults.router == "cascade":
         # A pool whose default is a cascade: its embedding router is the cascade's MiniLM stage

@@ -11,8 +11,9 @@ backbone:
 # similarity (rare words masked), decides every instruction some example comes within cosine 0.85
 # of (a trained task, in milliseconds). An instruction no example comes that close to (most likely
 # a task no expert was shown) weighs the descriptions by 2 instead, and the bundled SmolLM2-135M
-# channel router's posterior multiplies MiniLM's, squared (a product of experts). Both choices were
-# made on the dev half (docs/results/routing-novelty-dev.json). Zero-shot: nothing is fitted to
+# channel router's posterior multiplies MiniLM's, squared (a product of experts). The threshold and
+# the LM weight were chosen on the dev half (docs/results/routing-novelty-dev.json), the weight 2 of
+# novel descriptions in an earlier exploration on the same dev cells. Zero-shot: nothing is fitted to
 # the texts. The linear probe (probe_c: 100, template_min_df: 5: logistic regression fitted at load
 # on these texts) is an option (README routing table), not the default: a fitted classifier is not
 # the zero-shot router MoIRA promises.
