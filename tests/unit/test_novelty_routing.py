@@ -150,6 +150,23 @@ def test_examples_without_task_ids_are_examples_to_the_novelty_test():
     assert "novel" in r.route("rotate the blue knob clockwise").flags
 
 
+def test_examples_without_task_ids_are_examples_to_the_fusion_and_the_templates():
+    # Bare-string examples are not descriptions: the description term is the expert's description
+    # only, and the template similarity covers them.
+    data = {**POOL, "experts": [{**e, "examples": [x["instruction"] for x in e["examples"]]} for e in POOL["experts"]]}
+    p = ExpertPool.from_dict(data)
+    enc = HashingEncoder(512)
+    q = "open the top drawer"  # the drawer expert's (bare) example
+    r = emb(p, descriptions="examples", description_weight=1.0)
+    s, _, _, _ = r.score_batch([q], [None])
+    desc = float(enc.encode([q])[0] @ enc.encode([p["drawer"].descriptions.simple])[0])
+    k = p.ids.index("drawer")
+    assert s[0, k] == pytest.approx(1.0 + desc, abs=1e-5)  # not 1 + 1: the example is no description
+    t = emb(p, descriptions="examples", template_weight=1.0, template_min_df=1)
+    st, _, _, _ = t.score_batch([q], [None])
+    assert st[0, k] == pytest.approx(2.0, abs=1e-5)  # best example 1 + its template 1
+
+
 def test_a_cascade_abstains_on_its_stages_calibration_not_on_a_record_of_its_name(pool):
     # A record under the cascade's name says nothing of the stage it was calibrated on: another
     # stage (here without the description fusion, so on another score scale) shares the name.

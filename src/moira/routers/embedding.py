@@ -195,11 +195,12 @@ class EmbeddingRouter(ScoringRouter):
         self._has_tasks = any(t is not None for t in task)
         # One text per expert, in pool order: the similarity row is already the score row.
         self._one_per_expert = len(rows) == len(pool) and not self._backup.any()
-        # Description rows of each expert (the simple one is the backup row in examples mode).
-        self._is_desc = np.asarray([t is None for t in task])
-        # Example instruction rows, with or without a task id (the novelty test's reference texts).
+        # Example instruction rows, with or without a task id (the novelty test's reference texts,
+        # the template rows); every other row is a description (the simple one is also the backup
+        # row in examples mode).
         self._is_example = np.zeros(len(rows), dtype=bool)
         self._is_example[example] = True
+        self._is_desc = ~self._is_example
         self._templates: dict[str | None, tuple[frozenset[str], np.ndarray]] = {}
         self._probes: dict[str | None, LinearProbe | None] = {}
         if self.probe_c is not None:
@@ -219,7 +220,7 @@ class EmbeddingRouter(ScoringRouter):
             return hit
         vocab = self._vocab(exclude)
         emb = np.zeros_like(self._emb)
-        ex_rows = [i for i, t in enumerate(self._task) if t is not None]
+        ex_rows = np.flatnonzero(self._is_example).tolist()
         if ex_rows:
             emb[ex_rows] = self._enc.encode([mask_rare_words(self._rows[i], vocab) for i in ex_rows])
         self._templates[exclude] = (vocab, emb)
@@ -229,7 +230,7 @@ class EmbeddingRouter(ScoringRouter):
         """The template vocabulary: words used by at least ``template_min_df`` live examples."""
         df: dict[str, int] = {}
         for i, t in enumerate(self._task):
-            if t is not None and t != exclude:
+            if self._is_example[i] and (t is None or t != exclude):
                 for w in set(_words(self._rows[i])):
                     df[w] = df.get(w, 0) + 1
         return frozenset(w for w, c in df.items() if c >= self.template_min_df)
@@ -271,7 +272,7 @@ class EmbeddingRouter(ScoringRouter):
         labels = [int(self._owner[i]) for i in live]
         feats = self._probe_features(texts, vocab, emb=self._emb[live])
         if self.probe_augment:
-            ex = [i for i in live if self._task[i] is not None]
+            ex = [i for i in live if self._is_example[i]]
             aug_t, aug_y = slot_augment([self._rows[i] for i in ex], [int(self._owner[i]) for i in ex], vocab,
                                         self.probe_augment)
             if aug_t:
