@@ -169,6 +169,11 @@ def test_in_scope_texts_hide_each_examples_own_task_and_add_the_dev_rephrasings(
     assert "own task hidden" in sources[0]
     rows, sources = in_scope_texts(load_pool("libero-spatial-goal"))
     assert any("dev half" in s for s in sources) and sum(t is None for _, t in rows) == 30
+    # The dev rephrasings come a second time with their task hidden (every LIBERO task has examples).
+    again = rows[50:]
+    assert len(again) == 30 and all(t is not None for _, t in again)
+    assert [x for x, _ in again] == [x for x, t in rows[20:50]]
+    assert sources[-1] == "30 of them again with their own task hidden"
 
 
 @pytest.mark.parametrize("name", ["libero-spatial-goal", "libero-suites", "gr1-embodiments", "metaworld"])

@@ -15,7 +15,10 @@ The in-scope texts (``in_scope_texts``):
 
 - every example instruction of every expert, routed with **its own task hidden** (leave-one-task-out,
   so the text is not compared with itself, and unseen tasks of an expert's family are represented);
-- the **dev half** of the pool's catalogue rephrasings (``moira.tasks.splits``), routed normally;
+- the **dev half** of the pool's catalogue rephrasings (``moira.tasks.splits``), routed normally,
+  and those of them whose task has examples once more with that task hidden (a rephrased request
+  for a task no example shows is in scope too: without these rows a fifth of such requests
+  abstained on the LIBERO dev half, and about a tenth with them, out-of-scope abstention unchanged);
   the test half is never read here.
 
 ``write_calibration`` puts the records into the manifest's ``calibration:`` list, keeping the rest
@@ -79,6 +82,11 @@ def in_scope_texts(pool: ExpertPool, rephrasings: bool = True) -> tuple[list[tup
         if dev:
             rows += [(it.instruction, None) for it in dev]
             sources.append(f"{len(dev)} {name} rephrasings (dev half)")
+            shown = {x.task for e in pool for x in e.examples if x.task}
+            hidden = [(it.instruction, it.task) for it in dev if it.task in shown]
+            if hidden:
+                rows += hidden
+                sources.append(f"{len(hidden)} of them again with their own task hidden")
     if not rows:
         raise InputError(f"pool {pool.name!r} has no in-scope texts to calibrate on (no examples with a task, "
                          "no catalogue rephrasings)")

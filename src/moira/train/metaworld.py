@@ -87,14 +87,15 @@ ROUTING_COMMENT = ("# Chosen on the dev half (README): MiniLM over descriptions 
 # computed it. The thresholds depend only on the examples and descriptions training writes (from the
 # catalogue) and on the catalogue's dev rephrasings, so a rebuild keeps them; rerun `moira calibrate`
 # on the rebuilt pool after changing the catalogue, the descriptions or ROUTING, and copy its records here.
+_CALIBRATION_SOURCES = ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)",
+                        "46 of them again with their own task hidden"]
 CALIBRATION: list[dict[str, Any]] = [
-    {"router": "embedding/all+d1+t1+m5", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.6985, "alpha": 0.05,
-     "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
+    {"router": "embedding/all+d1+t1+m5+n0.8d2", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.6598,
+     "alpha": 0.05, "n": 142, "sources": list(_CALIBRATION_SOURCES)},
     {"router": "prompt/channel/simple+x6", "model": "SmolLM2-135M-Instruct", "score_threshold": 0.9105, "alpha": 0.05,
-     "n": 96, "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
-    {"router": "embedding/all+d1+t1+m5+n0.8d2", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.6985,
-     "alpha": 0.05, "n": 96,
-     "sources": ["46 example instructions, each with its own task hidden", "50 metaworld rephrasings (dev half)"]},
+     "n": 142, "sources": list(_CALIBRATION_SOURCES)},
+    {"router": "embedding/all+d1+t1+m5", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.6598, "alpha": 0.05,
+     "n": 142, "sources": list(_CALIBRATION_SOURCES)},
 ]
 # Decisions whose top probability is below this abstain to the generalist; 0: never by default.
 CONFIDENCE_THRESHOLD = 0.0

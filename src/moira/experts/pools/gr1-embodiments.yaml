@@ -19,18 +19,20 @@ calibration:
   model: st:all-MiniLM-L6-v2
   score_threshold: 0.3292
   alpha: 0.05
-  n: 33
+  n: 37
   sources:
   - 3 example instructions, each with its own task hidden
   - 30 gr1 rephrasings (dev half)
+  - 4 of them again with their own task hidden
 - router: prompt/channel/simple+x6
   model: SmolLM2-135M-Instruct
-  score_threshold: 0.9309
+  score_threshold: 0.8405
   alpha: 0.05
-  n: 33
+  n: 37
   sources:
   - 3 example instructions, each with its own task hidden
   - 30 gr1 rephrasings (dev half)
+  - 4 of them again with their own task hidden
 experts:
 - id: gr1_arms_only
   name: GR1 arms-only specialist

@@ -33,46 +33,51 @@ routing:
       novel_description_weight: 2.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
-- router: embedding/all+d0.3+t1+m5+p100
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.5467
-  alpha: 0.05
-  n: 50
-  sources:
-  - 20 example instructions, each with its own task hidden
-  - 30 libero rephrasings (dev half)
-- router: prompt/channel/simple+x6
-  model: SmolLM2-135M-Instruct
-  score_threshold: 1.5779
-  alpha: 0.05
-  n: 50
-  sources:
-  - 20 example instructions, each with its own task hidden
-  - 30 libero rephrasings (dev half)
-- router: embedding/all+d0.3+t1
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.4947
-  alpha: 0.05
-  n: 50
-  sources:
-  - 20 example instructions, each with its own task hidden
-  - 30 libero rephrasings (dev half)
 - router: cascade/channel/simple/m2/novelty/l2
   model: st:all-MiniLM-L6-v2
-  score_threshold: 1.4947
+  score_threshold: 1.4266
   alpha: 0.05
-  n: 50
+  n: 80
   sources:
   - 20 example instructions, each with its own task hidden
   - 30 libero rephrasings (dev half)
+  - 30 of them again with their own task hidden
 - router: embedding/all+d0.3+t1+n0.85d2
   model: st:all-MiniLM-L6-v2
-  score_threshold: 1.4947
+  score_threshold: 1.4266
   alpha: 0.05
-  n: 50
+  n: 80
   sources:
   - 20 example instructions, each with its own task hidden
   - 30 libero rephrasings (dev half)
+  - 30 of them again with their own task hidden
+- router: prompt/channel/simple+x6
+  model: SmolLM2-135M-Instruct
+  score_threshold: 1.5288
+  alpha: 0.05
+  n: 80
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
+  - 30 of them again with their own task hidden
+- router: embedding/all+d0.3+t1
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.4266
+  alpha: 0.05
+  n: 80
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
+  - 30 of them again with their own task hidden
+- router: embedding/all+d0.3+t1+m5+p100
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.4245
+  alpha: 0.05
+  n: 80
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
+  - 30 of them again with their own task hidden
 experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist

@@ -33,46 +33,51 @@ routing:
       novel_description_weight: 2.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
-- router: embedding/all+d0.3+t1+m5+p100
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.6541
-  alpha: 0.05
-  n: 100
-  sources:
-  - 40 example instructions, each with its own task hidden
-  - 60 libero rephrasings (dev half)
-- router: prompt/channel/simple+x6
-  model: SmolLM2-135M-Instruct
-  score_threshold: 1.5288
-  alpha: 0.05
-  n: 100
-  sources:
-  - 40 example instructions, each with its own task hidden
-  - 60 libero rephrasings (dev half)
-- router: embedding/all+d0.3+t1
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.6127
-  alpha: 0.05
-  n: 100
-  sources:
-  - 40 example instructions, each with its own task hidden
-  - 60 libero rephrasings (dev half)
 - router: cascade/channel/simple/m4/novelty/l2
   model: st:all-MiniLM-L6-v2
-  score_threshold: 1.6127
+  score_threshold: 1.4846
   alpha: 0.05
-  n: 100
+  n: 160
   sources:
   - 40 example instructions, each with its own task hidden
   - 60 libero rephrasings (dev half)
+  - 60 of them again with their own task hidden
 - router: embedding/all+d0.3+t1+n0.85d2
   model: st:all-MiniLM-L6-v2
-  score_threshold: 1.6127
+  score_threshold: 1.4846
   alpha: 0.05
-  n: 100
+  n: 160
   sources:
   - 40 example instructions, each with its own task hidden
   - 60 libero rephrasings (dev half)
+  - 60 of them again with their own task hidden
+- router: prompt/channel/simple+x6
+  model: SmolLM2-135M-Instruct
+  score_threshold: 1.4669
+  alpha: 0.05
+  n: 160
+  sources:
+  - 40 example instructions, each with its own task hidden
+  - 60 libero rephrasings (dev half)
+  - 60 of them again with their own task hidden
+- router: embedding/all+d0.3+t1
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.4846
+  alpha: 0.05
+  n: 160
+  sources:
+  - 40 example instructions, each with its own task hidden
+  - 60 libero rephrasings (dev half)
+  - 60 of them again with their own task hidden
+- router: embedding/all+d0.3+t1+m5+p100
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.529
+  alpha: 0.05
+  n: 160
+  sources:
+  - 40 example instructions, each with its own task hidden
+  - 60 libero rephrasings (dev half)
+  - 60 of them again with their own task hidden
 experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist

@@ -25,30 +25,33 @@ routing:
 confidence_threshold: 0.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
-- router: embedding/all+d1+t1+m5
+- router: embedding/all+d1+t1+m5+n0.8d2
   model: st:all-MiniLM-L6-v2
-  score_threshold: 1.6985
+  score_threshold: 1.6598
   alpha: 0.05
-  n: 96
+  n: 142
   sources:
   - 46 example instructions, each with its own task hidden
   - 50 metaworld rephrasings (dev half)
+  - 46 of them again with their own task hidden
 - router: prompt/channel/simple+x6
   model: SmolLM2-135M-Instruct
   score_threshold: 0.9105
   alpha: 0.05
-  n: 96
+  n: 142
   sources:
   - 46 example instructions, each with its own task hidden
   - 50 metaworld rephrasings (dev half)
-- router: embedding/all+d1+t1+m5+n0.8d2
+  - 46 of them again with their own task hidden
+- router: embedding/all+d1+t1+m5
   model: st:all-MiniLM-L6-v2
-  score_threshold: 1.6985
+  score_threshold: 1.6598
   alpha: 0.05
-  n: 96
+  n: 142
   sources:
   - 46 example instructions, each with its own task hidden
   - 50 metaworld rephrasings (dev half)
+  - 46 of them again with their own task hidden
 experts:
 - id: mw_articulate
   name: Articulated open/close specialist
