@@ -176,6 +176,37 @@ def test_in_scope_texts_hide_each_examples_own_task_and_add_the_dev_rephrasings(
     assert sources[-1] == "30 of them again with their own task hidden"
 
 
+@pytest.mark.parametrize("name", ["libero-spatial-goal", "metaworld"])
+def test_in_scope_texts_read_no_test_half_rephrasing(name):
+    from moira.tasks import default_task_set, load_task_set
+    from moira.tasks.splits import split_items
+
+    pool = load_pool(name)
+    items = load_task_set(default_task_set(pool), pool, perturbed=True)
+    dev = {(it.instruction, it.task) for it in split_items(items, "dev")}
+    test = {it.instruction for it in split_items(items, "test")} - {it.instruction for it in split_items(items, "dev")}
+    examples = {(x.instruction, x.task) for e in pool for x in e.examples if x.task}
+    rows, _ = in_scope_texts(pool)
+    assert not {x for x, _ in rows} & test
+    # Every row is an example (its task hidden) or a dev rephrasing (routed normally, or its task hidden).
+    assert all((x, t) in examples or (t is None and x in {d for d, _ in dev}) or (x, t) in dev for x, t in rows)
+
+
+def test_the_docs_call_alpha_a_target_not_a_guarantee():
+    # The calibration texts are not exchangeable with a new request (three kinds of row, each dev
+    # rephrasing of a task with examples twice), so split-conformal's bound must not be claimed.
+    from pathlib import Path
+
+    import moira.routers.calibration as calibration
+
+    assert "not a guarantee" in (calibration.__doc__ or "")
+    readme = Path(__file__).resolve().parents[2] / "README.md"
+    if readme.exists():
+        text = " ".join(readme.read_text(encoding="utf-8").split())
+        assert "at most α of in-scope instructions abstain" not in text
+        assert "That is a target, not a guarantee" in text
+
+
 @pytest.mark.parametrize("name", ["libero-spatial-goal", "libero-suites", "gr1-embodiments", "metaworld"])
 def test_every_builtin_pool_ships_calibrated_for_its_default_and_the_prompt_router(name):
     pool = load_pool(name)

@@ -3,6 +3,7 @@ with plain PEFT. No simulator; the text encoder is the hashing test double."""
 
 import hashlib
 import json
+import re
 from importlib import resources
 
 import numpy as np
@@ -95,6 +96,13 @@ def test_training_writes_every_field_of_the_shipped_manifest(pool_dir):
     assert load_pool(pool_dir).manifest.routing.descriptions == "all"
     calib = next(line for line in SHIPPED.read_text(encoding="utf-8").splitlines() if line.startswith("# Calibrated"))
     assert f"{calib}\ncalibration:\n" in text
+    # The calibration block is the shipped one byte for byte, with no YAML anchors or aliases (records
+    # sharing one sources list would be dumped as &id001 / *id001).
+    def block(s: str) -> str:
+        return s[s.index("\n# Calibrated"):s.index("\nexperts:")]
+
+    assert block(text) == block(SHIPPED.read_text(encoding="utf-8"))
+    assert not re.search(r"[&*]id\d", text), "the written manifest has YAML anchors or aliases"
 
 
 def test_adapter_configs_are_written_in_a_stable_order(pool_dir):

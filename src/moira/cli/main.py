@@ -218,7 +218,7 @@ def _eval_ood(p, r, cfg, items, label, ood, split, plot, json) -> None:
 @handle_errors
 def calibrate(
     pool: PoolOpt = "libero-suites",
-    alpha: Annotated[float, typer.Option(help="At most this share of in-scope instructions may abstain.")] = 0.05,
+    alpha: Annotated[float, typer.Option(help="Target share of in-scope instructions that abstain (not a guarantee).")] = 0.05,
     router: Annotated[
         list[str] | None,
         typer.Option("--router", "-r", help="Router(s) to calibrate (repeatable; default: the pool's recommended router)."),

@@ -175,8 +175,10 @@ class Calibration(_Strict):
     A decision abstains when the router's best score (``max`` over experts of the decision's
     ``scores``: a cosine for the embedding router, a per-token log-likelihood ratio for the channel
     LM) is below ``score_threshold``. The threshold is the split-conformal quantile of the scores of
-    ``n`` in-scope texts of the pool (its examples with their own task hidden, and the dev half of its
-    rephrasings), so that at most a fraction ``alpha`` of in-scope instructions abstain.
+    ``n`` in-scope texts of the pool (its examples with their own task hidden, the dev half of its
+    rephrasings, and those again with their own task hidden), aiming at no more than a fraction
+    ``alpha`` of in-scope instructions abstaining: a target, not a guarantee, since those texts are
+    not exchangeable with a new request (``moira.routers.calibration``).
     """
 
     # The router's name (``RouteDecision.router``: "embedding/all", "prompt/channel/simple", ...).

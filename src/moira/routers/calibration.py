@@ -1,5 +1,5 @@
-"""Calibrated abstention: score thresholds that mean "at most a fraction alpha of in-scope
-instructions abstain", computed from the pool's own in-scope texts.
+"""Calibrated abstention: score thresholds that aim at "at most a fraction alpha of in-scope
+instructions abstain" (a target, not a guarantee: see below), computed from the pool's own in-scope texts.
 
 Why the best expert's absolute score and not the softmax confidence: a softmax over experts is
 confident about the least bad choice ("make me a sandwich" → ``mw_grasp`` at 0.51), while the best
@@ -11,6 +11,13 @@ Prediction"): with in-scope calibration scores s_1 ≤ … ≤ s_n and k = ⌊α
 s_k. For a new in-scope instruction exchangeable with the calibration texts, P(score < s_k) ≤ α.
 With n < 1/α − 1 there is no such k: calibration refuses, naming how many texts it needs.
 
+The texts below are not such a sample, so here α is a target, not a guarantee: they mix three kinds
+of row, and each dev rephrasing of a task with examples appears twice (routed normally and with its
+task hidden, the second score usually the lower), so the rows are exchangeable neither with each
+other nor with any one new request. The threshold is the rule's rank over the pooled scores; the
+in-scope abstention it gives is measured, per kind of request (README, ``docs/results/``), and can
+be above α for rephrasings of tasks no example shows (10% on the LIBERO test halves).
+
 The in-scope texts (``in_scope_texts``):
 
 - every example instruction of every expert, routed with **its own task hidden** (leave-one-task-out,
@@ -18,7 +25,8 @@ The in-scope texts (``in_scope_texts``):
 - the **dev half** of the pool's catalogue rephrasings (``moira.tasks.splits``), routed normally,
   and those of them whose task has examples once more with that task hidden (a rephrased request
   for a task no example shows is in scope too: without these rows a fifth of such requests
-  abstained on the LIBERO dev half, and about a tenth with them, out-of-scope abstention unchanged);
+  abstained on the LIBERO dev half, and about a tenth with them, out-of-scope abstention unchanged;
+  in-sample, since those dev requests are the rows added: the test half is the held-out check);
   the test half is never read here.
 
 ``write_calibration`` puts the records into the manifest's ``calibration:`` list, keeping the rest
