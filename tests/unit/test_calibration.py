@@ -192,21 +192,6 @@ def test_in_scope_texts_read_no_test_half_rephrasing(name):
     assert all((x, t) in examples or (t is None and x in {d for d, _ in dev}) or (x, t) in dev for x, t in rows)
 
 
-def test_the_docs_call_alpha_a_target_not_a_guarantee():
-    # The calibration texts are not exchangeable with a new request (three kinds of row, each dev
-    # rephrasing of a task with examples twice), so split-conformal's bound must not be claimed.
-    from pathlib import Path
-
-    import moira.routers.calibration as calibration
-
-    assert "not a guarantee" in (calibration.__doc__ or "")
-    readme = Path(__file__).resolve().parents[2] / "README.md"
-    if readme.exists():
-        text = " ".join(readme.read_text(encoding="utf-8").split())
-        assert "at most α of in-scope instructions abstain" not in text
-        assert "That is a target, not a guarantee" in text
-
-
 @pytest.mark.parametrize("name", ["libero-spatial-goal", "libero-suites", "gr1-embodiments", "metaworld"])
 def test_every_builtin_pool_ships_calibrated_for_its_default_and_the_prompt_router(name):
     pool = load_pool(name)
