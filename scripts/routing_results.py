@@ -136,6 +136,10 @@ def novelty() -> dict:
            "cells": [], "chosen": {}}
     base = {"libero": {"description_weight": 0.3, "template_weight": 1.0},
             "metaworld": {"description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5}}
+    # Each pool and each cell's rows are read once, not once per grid point.
+    loaded = {name: load_pool(name) for names in res["families"].values() for name in names}
+    cells = {name: [(key, loo, items(pool, pert, split)) for key, pert, split, loo in DEV_COLUMNS]
+             for name, pool in loaded.items()}
     for family, pools in res["families"].items():
         best = None
         for tau in NOVELTY_GRID:
@@ -143,15 +147,15 @@ def novelty() -> dict:
                 opts = {**base[family], "novelty_threshold": tau, "novel_description_weight": 2.0}
                 total = 0.0
                 for pool_name in pools:
-                    pool = load_pool(pool_name)
+                    pool = loaded[pool_name]
                     # calibrated=False: macro-F1 scores the router's own pick, and no grid point should
                     # abstain on a record shipped for another (records exist for the chosen ones only).
                     r = (make_router("embedding", pool, descriptions="all", calibrated=False, **opts) if lam is None else
                          make_router("cascade", pool, mode="channel", descriptions="simple", embedding_descriptions="all",
                                      embedding_options=opts, gate_on="novelty", lm_weight=lam, shortlist=len(pool),
                                      calibrated=False))
-                    for key, pert, split, loo in DEV_COLUMNS:
-                        o = evaluate_routing(r, items(pool, pert, split), leave_one_out=loo, progress=False)
+                    for key, loo, its in cells[pool_name]:
+                        o = evaluate_routing(r, its, leave_one_out=loo, progress=False)
                         total += o.macro_f1
                         res["cells"].append({"family": family, "pool": pool_name, "novelty_threshold": tau,
                                              "lm_weight": lam, "variant": key, "router": o.router, "n": o.n,

@@ -200,7 +200,7 @@ class EmbeddingRouter(ScoringRouter):
         # row in examples mode).
         self._is_example = np.zeros(len(rows), dtype=bool)
         self._is_example[example] = True
-        self._is_desc = ~self._is_example
+        self._live: dict[str | None, np.ndarray] = {}
         self._templates: dict[str | None, tuple[frozenset[str], np.ndarray]] = {}
         self._probes: dict[str | None, LinearProbe | None] = {}
         if self.probe_c is not None:
@@ -310,14 +310,23 @@ class EmbeddingRouter(ScoringRouter):
         ``novelty_threshold`` (or no example is live): no example of any task comes close."""
         if self.novelty_threshold is None:
             return np.zeros(len(sim), dtype=bool)
-        # Every example row, with or without a task id (an example with none is never hidden).
-        ex_rows = self._is_example
         out = np.ones(len(sim), dtype=bool)
         for i, ex in enumerate(exclude_tasks):
-            live = ex_rows & (self._task != ex) if ex is not None and self._has_tasks else ex_rows
+            # Every live example row, with or without a task id (an example with none is never hidden).
+            live = self._live_rows(ex) & self._is_example
             if live.any():
                 out[i] = not float(sim[i][live].max()) >= self.novelty_threshold
         return out
+
+    def _live_rows(self, exclude: str | None) -> np.ndarray:
+        """(R,) the rows a query may match: every row but the backup descriptions and, under
+        leave-one-out, ``exclude``'s examples (cached per excluded task)."""
+        key = exclude if self._has_tasks else None
+        hit = self._live.get(key)
+        if hit is None:
+            hit = ~self._backup if key is None else ~self._backup & (self._task != key)
+            self._live[key] = hit
+        return hit
 
     def _score_batch(self, instructions, exclude_tasks, q):
         sim = q @ self._emb.T  # (N, R)
@@ -331,10 +340,7 @@ class EmbeddingRouter(ScoringRouter):
         neg = np.float32(-np.inf)
         out = np.full((len(instructions), K), neg, dtype=np.float32)
         for i, ex in enumerate(exclude_tasks):
-            live = ~self._backup
-            if ex is not None and self._has_tasks:
-                live &= self._task != ex
-            s = np.where(live, sim[i], neg)
+            s = np.where(self._live_rows(ex), sim[i], neg)
             np.maximum.at(out[i], self._owner, s)
             # Experts left with no live text fall back to their simple description.
             empty = np.isneginf(out[i])
@@ -355,11 +361,9 @@ class EmbeddingRouter(ScoringRouter):
         # What the probabilities are computed from: the scores, except on novel rows.
         logits = out.copy()
         ndw = self.novel_description_weight
-        desc = self._is_desc
+        desc = ~self._is_example
         for i, ex in enumerate(exclude_tasks):
-            live = ~self._backup
-            if ex is not None and self._has_tasks:
-                live &= self._task != ex
+            live = self._live_rows(ex)
             best = np.full(K, neg, dtype=np.float32)
             np.maximum.at(best, self._owner, np.where(live, sim[i], neg))
             d = np.full(K, neg, dtype=np.float32)
