@@ -35,6 +35,7 @@ from moira.routers.base import ScoringRouter, register_router, softmax
 from moira.routers.embedding import EmbeddingRouter
 from moira.routers.lm import make_backend
 from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptOptions, PromptRouter
+from moira.schemas import unknown_key_message
 
 
 #: The default gate, tuned on the dev half (rephrasings of every built-in pool, with and without
@@ -143,7 +144,8 @@ class CascadeRouter(ScoringRouter):
             raise InputError(f"lm_weight must be >= 0 (or None: the LM's probabilities replace the stage's), got {lm_weight}")
         unknown = sorted(set(embedding_options or {}) - set(EMBEDDING_STAGE_OPTIONS))
         if unknown:
-            raise InputError(f"embedding_options has unknown keys {unknown}; known: {list(EMBEDDING_STAGE_OPTIONS)}")
+            raise InputError(f"embedding_options has unknown keys {unknown}: "
+                             + unknown_key_message(unknown[0], list(EMBEDDING_STAGE_OPTIONS), "option", "of the embedding stage"))
         self.gate = gate
         self.gate_on = gate_on
         self.lm_weight = lm_weight
