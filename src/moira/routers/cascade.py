@@ -31,8 +31,8 @@ from pydantic import Field
 from moira.encoders import TextEncoder
 from moira.errors import InputError
 from moira.experts import ExpertPool
-from moira.routers.base import ScoringRouter, register_router, softmax
-from moira.routers.embedding import EmbeddingRouter
+from moira.routers.base import ScoringRouter, ThresholdOptions, register_router, softmax
+from moira.routers.embedding import EmbeddingOptions, EmbeddingRouter
 from moira.routers.lm import make_backend
 from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptOptions, PromptRouter
 from moira.schemas import unknown_key_message
@@ -74,9 +74,10 @@ class CascadeOptions(PromptOptions):
 #: What ``gate`` can measure (``gate_on``).
 GATE_KINDS = ("score", "probability", "novelty")
 
-#: The pool's embedding options that shape the shortlist stage (the rest, e.g. thresholds, are the cascade's own).
-EMBEDDING_STAGE_OPTIONS = ("temperature", "description_weight", "template_weight", "template_min_df", "probe_c",
-                           "probe_augment", "probe_template", "novelty_threshold", "novel_description_weight")
+#: The pool's embedding options that shape the shortlist stage, derived from EmbeddingOptions so a new
+#: scoring option is never left out (thresholds are the cascade's own; texts, model and cache are set apart).
+EMBEDDING_STAGE_OPTIONS = tuple(f for f in EmbeddingOptions.model_fields
+                                if f not in ThresholdOptions.model_fields and f not in ("descriptions", "model", "cache"))
 
 
 @register_router("cascade", options=CascadeOptions)
