@@ -120,7 +120,8 @@ def channel() -> dict:
 DEV_COLUMNS = (("pert dev LOO", True, "dev", True), ("pert dev", True, "dev", False),
                ("orig LOO", False, "all", True), ("orig", False, "all", False))
 NOVELTY_GRID = (0.8, 0.85, 0.9)
-LM_WEIGHTS = (None, 1.0, 2.0, 3.0, 5.0)
+# λ up to 20: the stage's softmax (temperature 0.05) is so peaked that at λ ≤ 5 the LM rarely outweighs it.
+LM_WEIGHTS = (None, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0)
 
 
 def novelty() -> dict:
@@ -143,7 +144,7 @@ def novelty() -> dict:
     for family, pools in res["families"].items():
         best = None
         for tau in NOVELTY_GRID:
-            for lam in LM_WEIGHTS if family == "libero" else (None, 1.0, 2.0):
+            for lam in LM_WEIGHTS:
                 opts = {**base[family], "novelty_threshold": tau, "novel_description_weight": 2.0}
                 total = 0.0
                 for pool_name in pools:
