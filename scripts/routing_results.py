@@ -26,6 +26,7 @@ from moira.experts import load_pool  # noqa: E402
 from moira.provenance import git_revision, load_average  # noqa: E402
 from moira.routers import make_router  # noqa: E402
 from moira.routers.cascade import DEFAULT_GATE  # noqa: E402
+from moira.routers.lm import make_backend  # noqa: E402
 from moira.tasks import default_task_set, load_task_set  # noqa: E402
 from moira.tasks.splits import load_out_of_scope, split_items  # noqa: E402
 
@@ -124,6 +125,24 @@ NOVELTY_GRID = (0.8, 0.85, 0.9)
 LM_WEIGHTS = (None, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0)
 
 
+class MemoLM:
+    """The bundled LM with its channel scores memoised: a grid point's LM posterior depends on the
+    instruction, the hidden task and the shortlist, never on τ or λ, so each is computed once for
+    the whole grid (the same numbers, about 20× fewer LM passes)."""
+
+    def __init__(self, lm):
+        self._lm, self._memo = lm, {}
+
+    def continuation_logprobs(self, prefixes, continuation):
+        key = (tuple(prefixes), continuation)
+        if key not in self._memo:
+            self._memo[key] = self._lm.continuation_logprobs(prefixes, continuation)
+        return self._memo[key]
+
+    def __getattr__(self, name):
+        return getattr(self._lm, name)
+
+
 def novelty() -> dict:
     """Dev-half choice of the novelty gate (issue 9: unseen tasks). For each threshold τ, the
     embedding router with novel instructions weighing descriptions by 2 (LM weight "none"; the 2
@@ -139,6 +158,7 @@ def novelty() -> dict:
             "metaworld": {"description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5}}
     # Each pool and each cell's rows are read once, not once per grid point.
     loaded = {name: load_pool(name) for names in res["families"].values() for name in names}
+    lm = MemoLM(make_backend(None))
     cells = {name: [(key, loo, items(pool, pert, split)) for key, pert, split, loo in DEV_COLUMNS]
              for name, pool in loaded.items()}
     for family, pools in res["families"].items():
@@ -154,7 +174,7 @@ def novelty() -> dict:
                     r = (make_router("embedding", pool, descriptions="all", calibrated=False, **opts) if lam is None else
                          make_router("cascade", pool, mode="channel", descriptions="simple", embedding_descriptions="all",
                                      embedding_options=opts, gate_on="novelty", lm_weight=lam, shortlist=len(pool),
-                                     calibrated=False))
+                                     calibrated=False, backend=lm))
                     for key, loo, its in cells[pool_name]:
                         o = evaluate_routing(r, its, leave_one_out=loo, progress=False)
                         total += o.macro_f1
