@@ -63,6 +63,11 @@ class LRU(Generic[K, V]):
                                    or (self.max_weight is not None and self._total > self.max_weight)):
                 self._total -= self._weight(self._items.popitem(last=False)[1])
 
+    def values(self) -> list[V]:
+        """The held values, least recent first (a snapshot)."""
+        with self._lock:
+            return list(self._items.values())
+
     def clear(self) -> None:
         with self._lock:
             self._items.clear()

@@ -184,3 +184,42 @@ def test_the_shortlist_follows_the_stage_ranking_and_a_probe_disagreement_goes_t
 def test_bad_gate_on_is_an_input_error(pool):
     with pytest.raises(InputError, match="gate_on must be one of"):
         cascade(pool, gate_on="margin")
+
+
+def test_threads_routing_through_one_cascade_with_a_tiny_sub_router_cache(pool):
+    """An Engine used from several threads routes outside its lock: sub-routers built and evicted
+    concurrently (a one-entry cache, every query its own shortlist) must give every thread the
+    decision it would get alone, with no error."""
+    import threading
+
+    r = cascade(pool, lm=KeywordLM(), shortlist=2, mode="score", max_subrouters=1, calibrate=False)
+    queries = list(QUERIES) + ["water plant number 3", "water plant number 1 in the garden"]
+    alone = {q: r.route(q).predicted_id for q in queries}
+    errors: list[BaseException] = []
+    wrong: list[str] = []
+    start = threading.Barrier(8)
+
+    def work(k: int) -> None:
+        start.wait()
+        try:
+            for i in range(60):
+                q = queries[(i + k) % len(queries)]
+                if r.route(q).predicted_id != alone[q]:
+                    wrong.append(q)
+        except BaseException as e:  # noqa: BLE001 - the test reports any failure
+            errors.append(e)
+
+    import sys
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(8)]
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as CPython allows: races show up here
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert not errors and not wrong
+    assert len(r._subs) == 1

@@ -21,7 +21,6 @@ cosine).
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Literal
 
@@ -31,6 +30,7 @@ from pydantic import Field
 from moira.encoders import TextEncoder
 from moira.errors import InputError
 from moira.experts import ExpertPool
+from moira.lru import LRU
 from moira.routers.base import ScoringRouter, ThresholdOptions, register_router, softmax
 from moira.routers.embedding import EmbeddingOptions, EmbeddingRouter
 from moira.routers.lm import make_backend
@@ -174,7 +174,8 @@ class CascadeRouter(ScoringRouter):
                                timeout=timeout)
         self.prompt_options = {"descriptions": descriptions, **prompt_options}
         self.max_subrouters = max_subrouters
-        self._subs: OrderedDict[tuple[int, ...], PromptRouter] = OrderedDict()
+        # Thread-safe: an Engine used from several threads routes outside its own lock.
+        self._subs: LRU[tuple[int, ...], PromptRouter] = LRU(max_subrouters)
         mode = prompt_options.get("mode", "channel")
         self.name = (f"cascade/{mode}/{descriptions}/m{self.shortlist}"
                      + (f"/g{gate:g}" if gate != DEFAULT_GATE and gate_on != "novelty" else "")
@@ -201,16 +202,13 @@ class CascadeRouter(ScoringRouter):
 
     def _sub(self, members: tuple[int, ...]) -> PromptRouter:
         """The prompt router over the experts at ``members`` (indices into pool.ids, pool order)."""
-        hit = self._subs.get(members)
+        hit = self._subs.take([members]).get(members)
         if hit is not None:
-            self._subs.move_to_end(members)
             return hit
         experts = self.pool.experts
         sub_pool = self.pool.with_experts([experts[k] for k in members], name=f"{self.pool.name}-shortlist")
         router = PromptRouter(sub_pool, backend=self.lm, threshold=0.0, **self.prompt_options)
-        self._subs[members] = router
-        while len(self._subs) > self.max_subrouters:
-            self._subs.popitem(last=False)
+        self._subs.put({members: router})
         return router
 
     def score_batch(self, instructions, exclude_tasks):
