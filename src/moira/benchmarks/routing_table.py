@@ -78,10 +78,10 @@ EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "all", **_PLAIN}),
     TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
     TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
-    # The LIBERO cascade's embedding stage: novel instructions (no example within 0.85) weigh the
+    # The LIBERO cascade's embedding stage: novel instructions (no example within 0.9) weigh the
     # descriptions by 2 (chosen on dev, docs/results/routing-novelty-dev.json).
     TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
-                           "novelty_threshold": 0.85, "novel_description_weight": 2.0}),
+                           "novelty_threshold": 0.9, "novel_description_weight": 2.0}),
     # The linear probe (logistic regression fitted at load on the pool's texts): best dev LOO on the
     # LIBERO pools (1.00 spatial-goal, 0.86 four suites), recorded as an option and not the default,
     # because a fitted classifier is not MoIRA's zero-shot router.
