@@ -162,7 +162,8 @@ def plot_confusion(result: RoutingResult, path: str | Path) -> Path:
     for i in range(m.shape[0]):
         for j in range(m.shape[1]):
             ax.text(j, i, str(m[i, j]), ha="center", va="center", color="white" if m[i, j] > top / 2 else "black")
-    ax.set_title(f"{result.router} on {result.pool} ({result.tasks}{', LOO' if result.leave_one_out else ''})\n"
+    # Router and task set on lines of their own: a cascade's name alone is wider than a small matrix.
+    ax.set_title(f"{result.router}\non {result.pool} ({result.tasks}{', LOO' if result.leave_one_out else ''})\n"
                  f"macro-F1 {result.macro_f1:.3f}, n={result.n}", fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path, dpi=120)
