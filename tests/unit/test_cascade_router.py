@@ -97,6 +97,7 @@ def test_runs_on_a_real_tiny_transformer_in_channel_mode(pool):
 
 
 @pytest.mark.parametrize("kw, match", [({"shortlist": 0}, "shortlist must be >= 1"),
+                                       ({"max_subrouters": 0}, "max_subrouters must be >= 1"),
                                        ({"descriptions": "examples"}, "embedding_descriptions"),
                                        ({"mode": "nope"}, "mode must be one of")])
 def test_bad_options_are_input_errors(pool, kw, match):

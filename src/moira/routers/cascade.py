@@ -152,6 +152,8 @@ class CascadeRouter(ScoringRouter):
         self.lm_weight = lm_weight
         if shortlist < 1:
             raise InputError(f"shortlist must be >= 1, got {shortlist}")
+        if max_subrouters < 1:
+            raise InputError(f"max_subrouters must be >= 1, got {max_subrouters}")
         if descriptions not in PROMPT_DESCRIPTIONS:
             raise InputError(f"descriptions must be one of {list(PROMPT_DESCRIPTIONS)} for the cascade router, "
                              f"got {descriptions!r} (embedding_descriptions= sets the shortlist stage's kind)")
