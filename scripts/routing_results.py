@@ -121,7 +121,7 @@ def channel() -> dict:
 DEV_COLUMNS = (("pert dev LOO", True, "dev", True), ("pert dev", True, "dev", False),
                ("orig LOO", False, "all", True), ("orig", False, "all", False))
 NOVELTY_GRID = (0.8, 0.85, 0.9)
-# λ up to 20: the stage's softmax (temperature 0.05) is so peaked that at λ ≤ 5 the LM rarely outweighs it.
+# λ up to 20: the stage's softmax (temperature 0.05) is peaked; the larger λ, the more often the LM overrules it.
 LM_WEIGHTS = (None, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 20.0)
 
 

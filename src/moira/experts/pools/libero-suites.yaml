@@ -11,8 +11,9 @@ backbone:
 # similarity (rare words masked), decides every instruction some example comes within cosine 0.9
 # of (a trained task, in milliseconds). An instruction no example comes that close to (most likely
 # a task no expert was shown) weighs the descriptions by 2 instead, and the bundled SmolLM2-135M
-# channel router's posterior, raised to the power 8, multiplies MiniLM's (a product of experts: at
-# MiniLM's temperature 0.05 a smaller power rarely lets the LM outvote it). The threshold and the LM
+# channel router's posterior, raised to the power 8, multiplies MiniLM's (a product of experts:
+# MiniLM's softmax at temperature 0.05 is peaked, and a larger power lets the LM overrule it more
+# often; from λ 1 on it already overrules some). The threshold and the LM
 # weight were chosen on the dev half (docs/results/routing-novelty-dev.json; the grid was widened
 # from λ ≤ 5 to λ ≤ 20 after the test half of the λ = 2 default had been read), the weight 2 of
 # novel descriptions in an earlier exploration on the same dev cells. Zero-shot: nothing is fitted to
