@@ -190,7 +190,10 @@ def test_bad_gate_on_is_an_input_error(pool):
 def test_threads_routing_through_one_cascade_with_a_tiny_sub_router_cache(pool):
     """An Engine used from several threads routes outside its lock: sub-routers built and evicted
     concurrently (a one-entry cache, every query its own shortlist) must give every thread the
-    decision it would get alone, with no error."""
+    decision it would get alone, with no error. The race is a few bytecodes wide, so the threaded
+    phase runs 20 times with the switch interval at its minimum; the OrderedDict cache this replaced
+    failed it in 6 of 6 runs (KeyError from move_to_end after a concurrent eviction)."""
+    import sys
     import threading
 
     r = cascade(pool, lm=KeywordLM(), shortlist=2, mode="score", max_subrouters=1, calibrate=False)
@@ -198,9 +201,8 @@ def test_threads_routing_through_one_cascade_with_a_tiny_sub_router_cache(pool):
     alone = {q: r.route(q).predicted_id for q in queries}
     errors: list[BaseException] = []
     wrong: list[str] = []
-    start = threading.Barrier(8)
 
-    def work(k: int) -> None:
+    def work(k: int, start: threading.Barrier) -> None:
         start.wait()
         try:
             for i in range(60):
@@ -210,17 +212,19 @@ def test_threads_routing_through_one_cascade_with_a_tiny_sub_router_cache(pool):
         except BaseException as e:  # noqa: BLE001 - the test reports any failure
             errors.append(e)
 
-    import sys
-
-    threads = [threading.Thread(target=work, args=(k,)) for k in range(8)]
     interval = sys.getswitchinterval()
     sys.setswitchinterval(1e-6)  # switch threads as often as CPython allows: races show up here
     try:
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        for _ in range(20):
+            start = threading.Barrier(8)
+            threads = [threading.Thread(target=work, args=(k, start)) for k in range(8)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            if errors or wrong:
+                break
     finally:
         sys.setswitchinterval(interval)
-    assert not errors and not wrong
+    assert not errors and not wrong, (errors[:1], wrong[:3])
     assert len(r._subs) == 1
