@@ -4,6 +4,7 @@
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py cascade  # docs/results/routing-cascade.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py channel  # docs/results/routing-channel-suites.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py novelty  # docs/results/routing-novelty-dev.json
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py strict   # docs/results/routing-strict-loo.json
 
 Every cell is what ``moira eval routing`` computes (``evaluate_routing`` / ``evaluate_ood``); each
 file records the git revision, the machine and the load average. The routing table itself is
@@ -21,11 +22,12 @@ from pathlib import Path
 
 os.environ.setdefault("MOIRA_NUM_THREADS", "1")
 
-from moira.benchmarks.routing_eval import evaluate_ood, evaluate_routing  # noqa: E402
+from moira.benchmarks.routing_eval import evaluate_ood, evaluate_routing, metrics  # noqa: E402
 from moira.experts import load_pool  # noqa: E402
 from moira.provenance import git_revision, load_average  # noqa: E402
 from moira.routers import make_router  # noqa: E402
 from moira.routers.cascade import DEFAULT_GATE  # noqa: E402
+from moira.routers.describe import describe_pool  # noqa: E402
 from moira.routers.lm import make_backend  # noqa: E402
 from moira.tasks import default_task_set, load_task_set  # noqa: E402
 from moira.tasks.splits import load_out_of_scope, split_items  # noqa: E402
@@ -189,7 +191,50 @@ def novelty() -> dict:
     return res
 
 
-FILES = {"novelty": ("routing-novelty-dev.json", novelty), "ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
+def _with_auto_descriptions(pool, hidden: str | None):
+    """``pool`` with ``hidden``'s examples removed (none when None) and every expert's *simple*
+    description replaced by ``moira describe``'s, written from the examples left (the abstract ones,
+    which name no objects, are kept)."""
+    experts = [e.model_copy(update={"examples": [x for x in e.examples if hidden is None or x.task != hidden]})
+               for e in pool.experts]
+    cut = pool.with_experts(experts, name=pool.name)
+    auto = describe_pool(cut)
+    return cut.with_experts([e.model_copy(update={"descriptions": e.descriptions.model_copy(
+        update={"simple": auto.get(e.id, e.descriptions.simple)})}) for e in cut.experts], name=pool.name)
+
+
+def strict() -> dict:
+    """How much of leave-one-out routing comes from descriptions written with the hidden task in view.
+    For every pool with examples, the default router (uncalibrated: macro-F1 scores its own pick) on
+    the LOO cells three ways: the hand-written descriptions; automatic simple descriptions written
+    from all examples ("auto"); and, per hidden task, automatic ones written without that task's
+    examples ("auto strict": no text the router reads was written with the task in view, bar the
+    object-free abstract descriptions)."""
+    res = {**header(), "note": "default router, calibrated=False; LOO cells of the routing table", "cells": {}}
+    for pool_name in ("libero-spatial-goal", "libero-suites", "metaworld"):
+        pool = load_pool(pool_name)
+        auto_pool = _with_auto_descriptions(pool, None)
+        for key, pert, split, loo in COLUMNS:
+            if not loo:
+                continue
+            its = items(pool, pert, split)
+            cell = {"n": len(its)}
+            for kind, p in (("hand-written", pool), ("auto", auto_pool)):
+                cell[kind] = evaluate_routing(make_router(None, p, calibrated=False), its, leave_one_out=True,
+                                              progress=False).macro_f1
+            pred = {}
+            for task in sorted({it.task for it in its}):
+                r = make_router(None, _with_auto_descriptions(pool, task), calibrated=False)
+                for i, it in enumerate(its):
+                    if it.task == task:
+                        pred[i] = r.route(it.instruction, exclude_task=task).predicted_id
+            cell["auto strict"] = metrics([it.expert for it in its], [pred[i] for i in range(len(its))], pool.ids)[0]
+            res["cells"][f"{pool_name}/{key}"] = cell
+            print(pool_name, key, json.dumps(cell), flush=True)
+    return res
+
+
+FILES = {"strict": ("routing-strict-loo.json", strict), "novelty": ("routing-novelty-dev.json", novelty), "ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
          "channel": ("routing-channel-suites.json", channel)}
 
 if __name__ == "__main__":
