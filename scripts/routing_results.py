@@ -192,11 +192,17 @@ def novelty() -> dict:
 
 
 def _with_auto_descriptions(pool, hidden: str | None):
-    """``pool`` with ``hidden``'s examples removed (none when None) and every expert's *simple*
-    description replaced by ``moira describe``'s, written from the examples left (the abstract ones,
-    which name no objects, are kept)."""
+    """``pool`` with ``hidden``'s examples removed (none when None) and the *simple* description of
+    every expert with examples replaced by ``moira describe``'s, written from the examples left (the
+    abstract ones, which name no objects, are kept; so is the simple one of an expert that never had
+    examples, such as Meta-World's generalist)."""
     experts = [e.model_copy(update={"examples": [x for x in e.examples if hidden is None or x.task != hidden]})
                for e in pool.experts]
+    # An expert whose only examples are the hidden task's would keep its hand-written description,
+    # written with that task in view: refuse rather than report a "strict" cell that is not.
+    emptied = [e.id for e, c in zip(pool.experts, experts, strict=True) if e.examples and not c.examples]
+    if emptied:
+        raise ValueError(f"hiding {hidden!r} leaves {emptied} with no example to describe them from")
     cut = pool.with_experts(experts, name=pool.name)
     auto = describe_pool(cut)
     return cut.with_experts([e.model_copy(update={"descriptions": e.descriptions.model_copy(
