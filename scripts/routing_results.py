@@ -6,8 +6,9 @@
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py novelty  # docs/results/routing-novelty-dev.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py strict   # docs/results/routing-strict-loo.json
 
-Every cell is what ``moira eval routing`` computes (``evaluate_routing`` / ``evaluate_ood``); each
-file records the git revision, the machine and the load average. The routing table itself is
+Every cell is what ``moira eval routing`` computes (``evaluate_routing`` / ``evaluate_ood``), except
+``strict``'s, which route each hidden task with its own router and score all rows with the same
+``metrics``; each file records the git revision, the machine and the load average. The routing table itself is
 ``moira bench routing-table`` (docs/results/routing-table.json and .md).
 """
 

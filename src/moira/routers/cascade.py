@@ -171,11 +171,10 @@ class CascadeRouter(ScoringRouter):
                                          encoder=encoder, model=embedding_model, **emb_kw)
         if gate_on == "novelty" and self.embedding.novelty_threshold is None:
             raise InputError("gate_on='novelty' needs the embedding stage's novelty_threshold (embedding_options="
-                             "{'novelty_threshold': 0.85}) and example instructions in the pool")
+                             "{'novelty_threshold': 0.9}) and example instructions in the pool")
         self.lm = make_backend(backend, model=model, endpoint=endpoint, api_model=api_model, api_key=api_key,
                                timeout=timeout)
         self.prompt_options = {"descriptions": descriptions, **prompt_options}
-        self.max_subrouters = max_subrouters
         # Thread-safe: an Engine used from several threads routes outside its own lock.
         self._subs: LRU[tuple[int, ...], PromptRouter] = LRU(max_subrouters)
         mode = prompt_options.get("mode", "channel")
@@ -189,6 +188,11 @@ class CascadeRouter(ScoringRouter):
     @property
     def model_name(self) -> str:
         return self.embedding.model_name
+
+    @property
+    def max_subrouters(self) -> int:
+        """How many shortlists keep a built prompt router (the cache's bound)."""
+        return self._subs.capacity
 
     @property
     def score_threshold(self) -> float | None:
