@@ -231,3 +231,20 @@ def test_overriding_one_stage_option_of_a_cascade_default_keeps_the_others():
     assert r.embedding.name == "embedding/all+d0.3+n0.9"
     # The pool's embedding router is the cascade's stage.
     assert make_router("embedding", p, encoder=HashingEncoder(512)).name == "embedding/all+d0.3+n0.8"
+
+
+@pytest.mark.parametrize("stage, needle", [
+    ({"novel_descripton_weight": 2.0}, "Did you mean 'novel_description_weight'"),
+    ({"novelty_threshold": 1.5}, "novelty_threshold"),
+])
+def test_a_bad_cascade_stage_option_fails_when_the_manifest_loads(stage, needle):
+    """A manifest is validated whole: a typo or a bad value inside routing.options.embedding_options
+    is a PoolError at load naming the field, not an error when the router is first built."""
+    from moira.errors import PoolError
+
+    data = {"name": "p", "routing": {"router": "cascade", "options": {"gate_on": "novelty", "embedding_options": stage}},
+            "experts": [{"id": "a", "name": "A", "descriptions": {"simple": "opens the drawer", "abstract": "opens"}},
+                        {"id": "b", "name": "B", "descriptions": {"simple": "closes the door", "abstract": "closes"}}]}
+    with pytest.raises(PoolError, match="routing.options.embedding_options") as err:
+        ExpertPool.from_dict(data)
+    assert needle in str(err.value)

@@ -21,11 +21,12 @@ cosine).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from moira.encoders import TextEncoder
 from moira.errors import InputError
@@ -35,7 +36,7 @@ from moira.routers.base import ScoringRouter, ThresholdOptions, register_router,
 from moira.routers.embedding import EmbeddingOptions, EmbeddingRouter
 from moira.routers.lm import make_backend
 from moira.routers.prompt import PROMPT_DESCRIPTIONS, PromptOptions, PromptRouter
-from moira.schemas import unknown_key_message
+from moira.schemas import check_schema, unknown_key_message
 
 
 #: The default gate, tuned on the dev half (rephrasings of every built-in pool, with and without
@@ -46,6 +47,23 @@ from moira.schemas import unknown_key_message
 #: many, so only the nearest ties reach it. (With the fitted probe as the LIBERO stage it had been 0.1.)
 DEFAULT_GATE = 0.05
 DEFAULT_GATE_ON = "probability"
+
+
+#: The pool's embedding options that shape the shortlist stage, derived from EmbeddingOptions so a new
+#: scoring option is never left out (thresholds are the cascade's own; texts, model and cache are set apart).
+EMBEDDING_STAGE_OPTIONS = tuple(f for f in EmbeddingOptions.model_fields
+                                if f not in ThresholdOptions.model_fields and f not in ("descriptions", "model", "cache"))
+
+
+def embedding_stage_problem(options: Mapping[str, Any], check_values: bool = True) -> str | None:
+    """What is wrong with a cascade's ``embedding_options`` (None: nothing): unknown keys, with
+    did-you-mean, or (``check_values``) values ``EmbeddingOptions`` refuses."""
+    unknown = sorted(set(options) - set(EMBEDDING_STAGE_OPTIONS))
+    if unknown:
+        return (f"unknown keys {unknown}: "
+                + unknown_key_message(unknown[0], list(EMBEDDING_STAGE_OPTIONS), "option", "of the embedding stage"))
+    bad = check_schema(EmbeddingOptions, options, "option", "of the embedding stage") if check_values else []
+    return "; ".join(f"{p.loc}: {p.message}" + (f" (got {p.value!r})" if p.has_value else "") for p in bad) or None
 
 
 class CascadeOptions(PromptOptions):
@@ -70,15 +88,19 @@ class CascadeOptions(PromptOptions):
     embedding_model: str | None = None
     max_subrouters: int = Field(default=256, ge=1)
 
+    @field_validator("embedding_options")
+    @classmethod
+    def _known_stage_options(cls, v: dict[str, Any]) -> dict[str, Any]:
+        # A manifest is validated whole at load: a typo inside embedding_options is caught there,
+        # not when the router is first built.
+        problem = embedding_stage_problem(v)
+        if problem:
+            raise ValueError(problem)
+        return v
+
 
 #: What ``gate`` can measure (``gate_on``).
 GATE_KINDS = ("score", "probability", "novelty")
-
-#: The pool's embedding options that shape the shortlist stage, derived from EmbeddingOptions so a new
-#: scoring option is never left out (thresholds are the cascade's own; texts, model and cache are set apart).
-EMBEDDING_STAGE_OPTIONS = tuple(f for f in EmbeddingOptions.model_fields
-                                if f not in ThresholdOptions.model_fields and f not in ("descriptions", "model", "cache"))
-
 
 @register_router("cascade", options=CascadeOptions)
 class CascadeRouter(ScoringRouter):
@@ -143,10 +165,10 @@ class CascadeRouter(ScoringRouter):
             raise InputError(f"gate_on must be one of {list(GATE_KINDS)}, got {gate_on!r}")
         if lm_weight is not None and not lm_weight >= 0:
             raise InputError(f"lm_weight must be >= 0 (or None: the LM's probabilities replace the stage's), got {lm_weight}")
-        unknown = sorted(set(embedding_options or {}) - set(EMBEDDING_STAGE_OPTIONS))
-        if unknown:
-            raise InputError(f"embedding_options has unknown keys {unknown}: "
-                             + unknown_key_message(unknown[0], list(EMBEDDING_STAGE_OPTIONS), "option", "of the embedding stage"))
+        # Values are the stage's to check (EmbeddingRouter), as for any caller in Python.
+        problem = embedding_stage_problem(embedding_options or {}, check_values=False)
+        if problem:
+            raise InputError(f"embedding_options has {problem}")
         self.gate = gate
         self.gate_on = gate_on
         self.lm_weight = lm_weight
