@@ -55,3 +55,27 @@ def test_empty_and_taskless_sets_are_refused():
         evaluate_routing(r, [], progress=False)
     with pytest.raises(InputError, match="needs task ids"):
         evaluate_routing(r, [TaskItem("open the drawer", "drawer", None, "original")], leave_one_out=True, progress=False)
+
+
+def test_macro_f1_interval_is_reported_and_can_be_turned_off():
+    r = make_router("embedding", tiny_pool(), encoder=HashingEncoder(512), descriptions="examples", cache=False)
+    res = evaluate_routing(r, _items(), progress=False)
+    assert res.macro_f1_ci is not None and res.macro_f1_ci[0] <= res.macro_f1 <= res.macro_f1_ci[1]
+    assert evaluate_routing(r, _items(), progress=False, bootstrap=0).macro_f1_ci is None
+    with pytest.raises(InputError, match="bootstrap"):
+        evaluate_routing(r, _items(), progress=False, bootstrap=-1)
+
+
+def test_interval_table_shows_each_default_cell_with_its_interval():
+    from moira.benchmarks.routing_table import interval_table
+
+    cells = [{"row": "default", "pool": "p", "variant": "orig", "macro_f1": 1.0, "macro_f1_ci": [1.0, 1.0]},
+             {"row": "default", "pool": "p", "variant": "pert test LOO", "macro_f1": 0.8333, "macro_f1_ci": [0.7, 0.93]},
+             {"row": "other", "pool": "p", "variant": "orig LOO", "macro_f1": 0.5, "macro_f1_ci": [0.1, 0.9]},
+             {"row": "default", "pool": "q", "variant": "orig", "macro_f1": 0.9, "macro_f1_ci": None}]
+    md = interval_table({"pools": ["p", "q"], "variants": ["orig", "orig LOO", "pert test", "pert test LOO"],
+                         "cells": cells})
+    lines = md.splitlines()
+    assert lines[0].endswith("| orig | orig LOO | pert test | pert test LOO |")
+    assert lines[2] == "| p | 1.00 [1.00, 1.00] | – | – | 0.83 [0.70, 0.93] |"  # "other" rows never leak in
+    assert lines[3] == "| q | 0.90 | – | – | – |"

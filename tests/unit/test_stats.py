@@ -101,3 +101,65 @@ def test_cluster_bootstrap_matches_scipy_over_one_seed_and_ignores_episodes_with
     w_all = np.diff(cluster_bootstrap_ci(spread, n_boot=2000))[0]
     w_one = np.diff(cluster_bootstrap_ci(one, n_boot=2000))[0]
     assert w_all > 5 * w_one
+
+
+# -- macro-F1 intervals over tasks (routing) --------------------------------------------------------
+from moira.benchmarks.routing_eval import metrics  # noqa: E402
+from moira.benchmarks.stats import macro_f1_from_confusion, macro_f1_task_bootstrap  # noqa: E402
+
+LABELS = ["a", "b", "c"]
+
+
+def _routing_set(repeat: int = 1):
+    """Four tasks per expert, each routed all right or all wrong, ``repeat`` rows per task."""
+    y_true, y_pred, tasks = [], [], []
+    wrong = {"a1": "b", "b2": "c", "c0": "a", "c3": "b"}
+    for e in LABELS:
+        for j in range(4):
+            task = f"{e}{j}"
+            for _ in range(repeat):
+                y_true.append(e), tasks.append(task), y_pred.append(wrong.get(task, e))
+    return y_true, y_pred, tasks
+
+
+def test_macro_f1_from_confusion_matches_the_routing_metrics():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        y_true = rng.choice(LABELS[:2], 30).tolist()  # "c" never true: it only costs precision
+        y_pred = rng.choice(LABELS, 30).tolist()
+        macro, _, _, conf = metrics(y_true, y_pred, LABELS)
+        assert macro_f1_from_confusion(np.asarray(conf.matrix)) == pytest.approx(macro)
+
+
+def test_task_bootstrap_brackets_the_estimate_and_is_reproducible():
+    y_true, y_pred, tasks = _routing_set()
+    macro = metrics(y_true, y_pred, LABELS)[0]
+    lo, hi = macro_f1_task_bootstrap(y_true, y_pred, tasks, LABELS, n_boot=4000, seed=1)
+    assert lo < macro < hi and 0 <= lo and hi <= 1
+    assert (lo, hi) == macro_f1_task_bootstrap(y_true, y_pred, tasks, LABELS, n_boot=4000, seed=1)
+    # All right: every replicate is 1.
+    assert macro_f1_task_bootstrap(y_true, y_true, tasks, LABELS, n_boot=200) == (1.0, 1.0)
+
+
+def test_task_bootstrap_resamples_tasks_not_rows():
+    # More rephrasings of the same tasks are not more evidence: the interval does not narrow
+    # (a row-level bootstrap would shrink it by about sqrt(10)).
+    one = macro_f1_task_bootstrap(*_routing_set(1), LABELS, n_boot=2000, seed=0)
+    ten = macro_f1_task_bootstrap(*_routing_set(10), LABELS, n_boot=2000, seed=0)
+    assert ten == pytest.approx(one)
+    assert one[1] - one[0] > 0.2
+    # Rows without a task are their own clusters: ten of them per wrong task do narrow it.
+    y_true, y_pred, _ = _routing_set(10)
+    rows = macro_f1_task_bootstrap(y_true, y_pred, [None] * len(y_true), LABELS, n_boot=2000, seed=0)
+    assert rows[1] - rows[0] < (one[1] - one[0]) / 2
+
+
+def test_task_bootstrap_refuses_bad_input():
+    y_true, y_pred, tasks = _routing_set()
+    with pytest.raises(InputError, match="task ids"):
+        macro_f1_task_bootstrap(y_true, y_pred, tasks[:-1], LABELS)
+    with pytest.raises(InputError, match=r"\['z'\]"):
+        macro_f1_task_bootstrap(y_true, [*y_pred[:-1], "z"], tasks, LABELS)
+    with pytest.raises(InputError, match="n_boot"):
+        macro_f1_task_bootstrap(y_true, y_pred, tasks, LABELS, n_boot=0)
+    assert np.isnan(macro_f1_task_bootstrap([], [], [], LABELS)).all()

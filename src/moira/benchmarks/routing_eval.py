@@ -20,6 +20,7 @@ from moira.errors import InputError
 from moira.routers.base import Router
 from moira.types import RouteDecision
 from moira.benchmarks.plotting import pyplot, save_figure
+from moira.benchmarks.stats import macro_f1_task_bootstrap
 
 
 class ExpertScore(BaseModel):
@@ -61,6 +62,9 @@ class RoutingResult(BaseModel):
     leave_one_out: bool
     n: int
     macro_f1: float
+    # 95% percentile bootstrap interval of macro_f1, tasks resampled within each expert
+    # (``moira.benchmarks.stats.macro_f1_task_bootstrap``); None when not computed.
+    macro_f1_ci: tuple[float, float] | None = None
     accuracy: float
     abstained: int
     per_expert: dict[str, ExpertScore]
@@ -101,6 +105,7 @@ def evaluate_routing(
     leave_one_out: bool = False,
     tasks_name: str = "",
     progress: bool = True,
+    bootstrap: int = 2000,
 ) -> RoutingResult:
     """Route every item and score the decisions.
 
@@ -110,7 +115,10 @@ def evaluate_routing(
         leave_one_out: hide each item's own task from the router's examples (an unseen task).
         tasks_name: the task set's name, for the record.
         progress: draw a progress bar (on stderr).
+        bootstrap: replicates of the macro-F1 interval, tasks resampled within each expert (0: none).
     """
+    if bootstrap < 0:
+        raise InputError(f"bootstrap must be >= 0 replicates, got {bootstrap}")
     if not items:
         raise InputError("the task set is empty: nothing to evaluate")
     if leave_one_out and all(it.task is None for it in items):
@@ -128,6 +136,8 @@ def evaluate_routing(
     # the router made; abstentions are counted separately.
     y_pred = [d.predicted_id for d in decisions]
     macro, acc, per, conf = metrics(y_true, y_pred, router.pool.ids)
+    ci = (macro_f1_task_bootstrap(y_true, y_pred, [it.task for it in items], router.pool.ids, n_boot=bootstrap)
+          if bootstrap else None)
     lat = np.asarray([d.latency_ms for d in decisions])
     rows = [
         RoutingRow(
@@ -138,7 +148,7 @@ def evaluate_routing(
     ]
     return RoutingResult(
         router=router.name, pool=router.pool.name, tasks=tasks_name, leave_one_out=leave_one_out,
-        n=len(items), macro_f1=macro, accuracy=acc, abstained=sum(d.abstained for d in decisions),
+        n=len(items), macro_f1=macro, macro_f1_ci=ci, accuracy=acc, abstained=sum(d.abstained for d in decisions),
         per_expert=per, confusion=conf,
         latency_ms=Latency(p50=float(np.percentile(lat, 50)), p95=float(np.percentile(lat, 95)), mean=float(lat.mean())),
         rows=rows,

@@ -143,7 +143,7 @@ def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | 
             cells.append({"row": label, "router": res.router, "config": None if row is None else row.config,
                           "variant": v.key, "leave_one_out": v.leave_one_out, "pool": pool_name,
                           "perturbed": v.perturbed, "split": v.split, "n": res.n,
-                          "macro_f1": res.macro_f1, "accuracy": res.accuracy, "abstained": res.abstained,
+                          "macro_f1": res.macro_f1, "macro_f1_ci": res.macro_f1_ci, "accuracy": res.accuracy, "abstained": res.abstained,
                           "latency_p50_ms": res.latency_ms.p50, "seconds": time.perf_counter() - t0})
             bar.advance(job)
     result = {"git_revision": git_revision(), "machine": platform.platform(), "pools": list(pools),
@@ -151,7 +151,7 @@ def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | 
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(result, indent=2))
-        (out / "table.md").write_text(markdown_table(result))
+        (out / "table.md").write_text(markdown_table(result) + "\n" + interval_table(result))
     return result
 
 
@@ -172,6 +172,23 @@ def markdown_table(result: dict[str, Any], variants: tuple[str, ...] | None = No
                 vals.append(f"{c['macro_f1']:.2f}" if c else "–")
         lines.append(f"| {lab} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
+def interval_table(result: dict[str, Any], row: str = "default") -> str:
+    """One row per pool, ``row``'s macro-F1 with its 95% interval (tasks resampled within each expert)
+    in every column of ``VARIANTS``; cells without an interval show the estimate alone."""
+    keys = [v.key for v in VARIANTS if v.key in result.get("variants", [v.key])]
+    by = {(c["pool"], c.get("variant")): c for c in result["cells"] if c["row"] == row}
+    lines = [f"| {row} router, macro-F1 [95% interval, tasks resampled] | " + " | ".join(keys) + " |",
+             "|---|" + "---:|" * len(keys)]
+    for p in result["pools"]:
+        vals = []
+        for k in keys:
+            c = by.get((p, k))
+            ci = c.get("macro_f1_ci") if c else None
+            vals.append("–" if c is None else f"{c['macro_f1']:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""))
+        lines.append(f"| {p} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
 # SmolLM2-135M rows: channel is the prompt router's default (see routers/prompt.py); score mode
 # with its default debiasing (calibration, two orderings); generate (the paper's form) is slow on
 # CPU, so it runs on the paper's LIBERO pool only.

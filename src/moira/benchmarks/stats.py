@@ -15,6 +15,7 @@ Usage::
     p = cmh_p([[[5, 3], [2, 6]], [[4, 4], [1, 7]]])    # 2x2 tables, one per task
     adjusted = holm([0.01, 0.04, 0.03])
     lo, hi = cluster_bootstrap_ci({(seed, task): per_episode_values, ...})
+    lo, hi = macro_f1_task_bootstrap(y_true, y_pred, tasks, labels)  # routing: tasks resampled per expert
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ import numpy as np
 
 from moira.errors import InputError
 
-__all__ = ["cluster_bootstrap_ci", "cmh_p", "fisher_exact_p", "holm", "mcnemar_exact_p", "paired_signed_rank_p",
-           "wilson_interval", "welch_t_p"]
+__all__ = ["cluster_bootstrap_ci", "cmh_p", "fisher_exact_p", "holm", "macro_f1_from_confusion", "macro_f1_task_bootstrap",
+           "mcnemar_exact_p", "paired_signed_rank_p", "wilson_interval", "welch_t_p"]
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -165,5 +166,66 @@ def cluster_bootstrap_ci(
         total += np.where(hit, sums, 0.0).sum(axis=1)
         count += hit.sum(axis=1) * len(m)
     stats = total / count
+    alpha = (1 - confidence) / 2
+    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def macro_f1_from_confusion(cm: np.ndarray) -> np.ndarray:
+    """Macro-F1 of (..., K, K) confusion counts (row = true, column = predicted), averaged over the
+    classes that occur as ground truth; an undefined F1 (no prediction and no support) counts as 0,
+    as in ``moira.benchmarks.routing_eval.metrics``."""
+    cm = np.asarray(cm, dtype=np.float64)
+    tp = np.diagonal(cm, axis1=-2, axis2=-1)
+    support = cm.sum(axis=-1)
+    predicted = cm.sum(axis=-2)
+    denom = support + predicted
+    f1 = np.divide(2 * tp, denom, out=np.zeros_like(tp), where=denom > 0)
+    present = support > 0
+    n = present.sum(axis=-1)
+    return np.divide((f1 * present).sum(axis=-1), n, out=np.zeros(n.shape), where=n > 0)
+
+
+def macro_f1_task_bootstrap(
+    y_true: Sequence[str], y_pred: Sequence[str], tasks: Sequence[object | None], labels: Sequence[str],
+    n_boot: int = 2000, confidence: float = 0.95, seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of routing macro-F1, resampling *tasks*, not rows.
+
+    The rephrasings of one task are routed alike (under leave-one-out they share the hidden task),
+    so rows are not independent: each replicate draws, for every true expert, as many of its tasks
+    as it has, with replacement, and scores all their rows (a row without a task is its own
+    cluster). Each replicate keeps the set's design (every expert, its number of tasks), so the
+    interval covers which tasks a set happened to contain.
+
+    Raises:
+        InputError: inputs of different lengths, a label outside ``labels``, or bad settings.
+    """
+    if not (len(y_true) == len(y_pred) == len(tasks)):
+        raise InputError(f"got {len(y_true)} true labels, {len(y_pred)} predictions and {len(tasks)} task ids")
+    if not 0 < confidence < 1 or n_boot < 1:
+        raise InputError(f"need 0 < confidence < 1 and n_boot >= 1, got {confidence}, {n_boot}")
+    if not y_true:
+        return float("nan"), float("nan")
+    index = {lab: i for i, lab in enumerate(labels)}
+    unknown = sorted({y for y in [*y_true, *y_pred] if y not in index})
+    if unknown:
+        raise InputError(f"labels {unknown} are not among {list(labels)}")
+    K = len(labels)
+    # One confusion matrix per cluster (task), grouped by the cluster's true expert.
+    clusters: dict[tuple[str, object], np.ndarray] = {}
+    for r, (t, p, task) in enumerate(zip(y_true, y_pred, tasks, strict=True)):
+        key = (t, ("row", r) if task is None else ("task", task))
+        cm = clusters.setdefault(key, np.zeros((K, K)))
+        cm[index[t], index[p]] += 1
+    by_expert: dict[str, list[np.ndarray]] = {}
+    for (t, _), cm in clusters.items():
+        by_expert.setdefault(t, []).append(cm)
+    rng = np.random.default_rng(seed)
+    total = np.zeros((n_boot, K, K))
+    for t in sorted(by_expert):
+        stack = np.stack(by_expert[t])  # (C, K, K)
+        draws = rng.integers(0, len(stack), (n_boot, len(stack)))
+        total += stack[draws].sum(axis=1)
+    stats = macro_f1_from_confusion(total)
     alpha = (1 - confidence) / 2
     return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))

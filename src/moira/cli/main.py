@@ -176,8 +176,9 @@ def eval_routing(
     for eid, s in res.per_expert.items():
         t.add_row(eid, f"{s.precision:.3f}", f"{s.recall:.3f}", f"{s.f1:.3f}", str(s.support))
     con.print(t)
+    ci = "" if res.macro_f1_ci is None else f" [95% {res.macro_f1_ci[0]:.2f}–{res.macro_f1_ci[1]:.2f}, tasks resampled]"
     con.print(
-        f"macro-F1 [bold]{res.macro_f1:.3f}[/]  accuracy {res.accuracy:.3f}  n {res.n}  abstained {res.abstained}  "
+        f"macro-F1 [bold]{res.macro_f1:.3f}[/]{ci}  accuracy {res.accuracy:.3f}  n {res.n}  abstained {res.abstained}  "
         f"latency p50 {res.latency_ms.p50:.1f} ms  p95 {res.latency_ms.p95:.1f} ms"
     )
     wrong = [row for row in res.rows if row.predicted != row.expert]
