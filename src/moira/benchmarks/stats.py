@@ -211,21 +211,22 @@ def macro_f1_task_bootstrap(
     if unknown:
         raise InputError(f"labels {unknown} are not among {list(labels)}")
     K = len(labels)
-    # One confusion matrix per cluster (task), grouped by the cluster's true expert.
-    clusters: dict[tuple[str, object], np.ndarray] = {}
+    # A cluster (task) fills one row of the confusion matrix, its true expert's: keep each cluster's
+    # prediction counts (K), grouped by that expert.
+    by_expert: dict[str, dict[object, np.ndarray]] = {}
     for r, (t, p, task) in enumerate(zip(y_true, y_pred, tasks, strict=True)):
-        key = (t, ("row", r) if task is None else ("task", task))
-        cm = clusters.setdefault(key, np.zeros((K, K)))
-        cm[index[t], index[p]] += 1
-    by_expert: dict[str, list[np.ndarray]] = {}
-    for (t, _), cm in clusters.items():
-        by_expert.setdefault(t, []).append(cm)
+        key = ("row", r) if task is None else ("task", task)
+        by_expert.setdefault(t, {}).setdefault(key, np.zeros(K))[index[p]] += 1
     rng = np.random.default_rng(seed)
     total = np.zeros((n_boot, K, K))
     for t in sorted(by_expert):
-        stack = np.stack(by_expert[t])  # (C, K, K)
-        draws = rng.integers(0, len(stack), (n_boot, len(stack)))
-        total += stack[draws].sum(axis=1)
+        stack = np.stack(list(by_expert[t].values()))  # (C, K)
+        C = len(stack)
+        draws = rng.integers(0, C, (n_boot, C))
+        # How often each replicate drew each cluster, times the cluster's counts: O(n_boot * (C + K))
+        # memory, where indexing stack[draws] would hold (n_boot, C, K, K) for a large taskless set.
+        times = np.bincount((draws + C * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * C)
+        total[:, index[t], :] += times.reshape(n_boot, C) @ stack
     stats = macro_f1_from_confusion(total)
     alpha = (1 - confidence) / 2
     return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
