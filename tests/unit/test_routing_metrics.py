@@ -1,6 +1,7 @@
 import pytest
 
-from moira.benchmarks.routing_eval import evaluate_routing, metrics, plot_confusion
+from moira.benchmarks.routing_eval import RoutingResult, evaluate_routing, metrics, plot_confusion
+from moira.benchmarks.stats import macro_f1_task_bootstrap
 from moira.tasks import TaskItem
 from moira.encoders import HashingEncoder
 from moira.errors import InputError
@@ -62,8 +63,29 @@ def test_macro_f1_interval_is_reported_and_can_be_turned_off():
     res = evaluate_routing(r, _items(), progress=False)
     assert res.macro_f1_ci is not None and res.macro_f1_ci[0] <= res.macro_f1 <= res.macro_f1_ci[1]
     assert evaluate_routing(r, _items(), progress=False, bootstrap=0).macro_f1_ci is None
+    assert RoutingResult.model_validate_json(res.model_dump_json()).macro_f1_ci == res.macro_f1_ci
     with pytest.raises(InputError, match="bootstrap"):
         evaluate_routing(r, _items(), progress=False, bootstrap=-1)
+
+
+def test_macro_f1_interval_resamples_the_routed_rows_by_task():
+    # Two rows per task, some misrouted: the interval is the task bootstrap of these very rows
+    # (their predictions, their task ids, the pool's experts, ``bootstrap`` replicates).
+    r = make_router("embedding", tiny_pool(), encoder=HashingEncoder(512), descriptions="examples", cache=False)
+    items = [TaskItem(text, expert, task, variant) for expert, task, pair in (
+        ("drawer", "open-drawer", ("open the top drawer", "pull the top drawer open")),
+        ("drawer", "close-drawer", ("close the bottom drawer", "push the bottom drawer shut")),
+        ("bowl", "bowl-plate", ("put the black bowl on the plate", "place the black bowl onto the plate")),
+        ("bowl", "bowl-drawer", ("put the black bowl in the drawer", "put the bowl in the top drawer")),
+        ("drawer", "bowl-on-drawer", ("put the black bowl on the drawer", "set the black bowl on top of the drawer")),
+    ) for text, variant in zip(pair, ("original", "perturbed"), strict=True)]
+    res = evaluate_routing(r, items, progress=False, bootstrap=500)
+    assert res.macro_f1 < 1
+    y_true, y_pred = [row.expert for row in res.rows], [row.predicted for row in res.rows]
+    by_task = macro_f1_task_bootstrap(y_true, y_pred, [it.task for it in items], r.pool.ids, n_boot=500)
+    assert res.macro_f1_ci == pytest.approx(by_task)
+    assert by_task != macro_f1_task_bootstrap(y_true, y_pred, [None] * len(items), r.pool.ids, n_boot=500)
+    assert by_task != macro_f1_task_bootstrap(y_true, y_pred, [it.task for it in items], r.pool.ids, n_boot=2000)
 
 
 def test_interval_table_shows_each_default_cell_with_its_interval():

@@ -163,3 +163,59 @@ def test_task_bootstrap_refuses_bad_input():
     with pytest.raises(InputError, match="n_boot"):
         macro_f1_task_bootstrap(y_true, y_pred, tasks, LABELS, n_boot=0)
     assert np.isnan(macro_f1_task_bootstrap([], [], [], LABELS)).all()
+
+
+def _reference_task_bootstrap(y_true, y_pred, tasks, labels, n_boot, confidence, seed):
+    """A plain loop: per replicate, gather the rows of the tasks drawn for each true expert and score
+    them with ``metrics``. It draws as the implementation does (experts in sorted order, an expert's
+    tasks in first-seen order, one ``integers(0, C, (n_boot, C))`` per expert), so the two must agree
+    to rounding; everything after the draws is independent of it."""
+    rng = np.random.default_rng(seed)
+    groups: dict[str, dict[object, list[int]]] = {}
+    for r, (t, task) in enumerate(zip(y_true, tasks, strict=True)):
+        groups.setdefault(t, {}).setdefault(("row", r) if task is None else ("task", task), []).append(r)
+    picks: list[list[int]] = [[] for _ in range(n_boot)]
+    for t in sorted(groups):
+        members = list(groups[t].values())
+        draws = rng.integers(0, len(members), (n_boot, len(members)))
+        for b in range(n_boot):
+            for g in draws[b]:
+                picks[b].extend(members[g])
+    stats = [metrics([y_true[i] for i in p], [y_pred[i] for i in p], labels)[0] for p in picks]
+    alpha = (1 - confidence) / 2
+    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def test_task_bootstrap_matches_a_plain_loop_scored_with_the_routing_metrics():
+    # Uneven tasks, rows without a task, and "d" predicted but never true (it is not averaged).
+    rng = np.random.default_rng(7)
+    labels = ["a", "b", "c", "d"]
+    y_true, y_pred, tasks = [], [], []
+    for e in labels[:3]:
+        for j in range(5):
+            for _ in range(int(rng.integers(1, 4))):
+                y_true.append(e), tasks.append(None if j == 4 else f"{e}{j}")
+                y_pred.append(e if rng.random() < 0.7 else str(rng.choice(labels)))
+    for confidence in (0.95, 0.8):
+        got = macro_f1_task_bootstrap(y_true, y_pred, tasks, labels, n_boot=300, confidence=confidence, seed=4)
+        want = _reference_task_bootstrap(y_true, y_pred, tasks, labels, 300, confidence, 4)
+        assert got == pytest.approx(want, abs=1e-12)
+        assert got[0] < got[1]
+
+
+def test_task_bootstrap_keeps_every_expert_and_its_number_of_tasks():
+    # One task per true expert: a stratified replicate redraws that task, so every replicate is the
+    # set itself and the interval collapses onto the estimate (pooling the tasks across experts would
+    # drop and double experts). "d" is predicted but never true: it costs recall, it is not averaged.
+    y_true = ["a", "a", "a", "b", "b", "c", "c"]
+    y_pred = ["a", "a", "a", "b", "d", "a", "c"]
+    tasks = ["a0", "a0", "a0", "b0", "b0", "c0", "c0"]
+    macro = metrics(y_true, y_pred, ["a", "b", "c", "d"])[0]
+    assert macro_f1_task_bootstrap(y_true, y_pred, tasks, ["a", "b", "c", "d"], n_boot=500) == pytest.approx((macro, macro))
+
+
+def test_task_bootstrap_treats_a_row_without_a_task_as_its_own_task():
+    y_true, y_pred, _ = _routing_set(3)
+    none = macro_f1_task_bootstrap(y_true, y_pred, [None] * len(y_true), LABELS, n_boot=500, seed=2)
+    own = macro_f1_task_bootstrap(y_true, y_pred, [f"row{i}" for i in range(len(y_true))], LABELS, n_boot=500, seed=2)
+    assert none == own and none[0] < none[1]
