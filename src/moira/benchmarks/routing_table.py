@@ -172,6 +172,8 @@ def markdown_table(result: dict[str, Any], variants: tuple[str, ...] | None = No
                 vals.append(f"{c['macro_f1']:.2f}" if c else "–")
         lines.append(f"| {lab} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
+
+
 def interval_table(result: dict[str, Any], row: str = "default") -> str:
     """One row per pool, ``row``'s macro-F1 with its 95% interval (tasks resampled within each expert)
     in every column of ``VARIANTS``; cells without an interval show the estimate alone."""
