@@ -195,7 +195,9 @@ def macro_f1_task_bootstrap(
     so rows are not independent: each replicate draws, for every true expert, as many of its tasks
     as it has, with replacement, and scores all their rows (a row without a task is its own
     cluster). Each replicate keeps the set's design (every expert, its number of tasks), so the
-    interval covers which tasks a set happened to contain.
+    interval covers which tasks a set happened to contain. With few tasks per expert (10-15 in the
+    routing test halves) the percentile interval is somewhat narrow, and an expert whose tasks were
+    all routed right contributes no spread at all (a set with no error gets (1, 1)).
 
     Raises:
         InputError: inputs of different lengths, a label outside ``labels``, or bad settings.
