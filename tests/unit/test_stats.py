@@ -219,3 +219,33 @@ def test_task_bootstrap_treats_a_row_without_a_task_as_its_own_task():
     none = macro_f1_task_bootstrap(y_true, y_pred, [None] * len(y_true), LABELS, n_boot=500, seed=2)
     own = macro_f1_task_bootstrap(y_true, y_pred, [f"row{i}" for i in range(len(y_true))], LABELS, n_boot=500, seed=2)
     assert none == own and none[0] < none[1]
+
+
+def test_difference_bootstrap_is_paired_over_the_same_tasks():
+    from moira.benchmarks.stats import macro_f1_difference_bootstrap
+
+    y_true, pred_b, tasks = _routing_set(2)
+    # A fixes one of B's wrong tasks and is otherwise B: a better router on every replicate.
+    pred_a = [t if task == "a1" else p for t, p, task in zip(y_true, pred_b, tasks)]
+    delta, lo, hi = macro_f1_difference_bootstrap(y_true, pred_a, pred_b, tasks, LABELS, n_boot=2000)
+    assert delta == pytest.approx(metrics(y_true, pred_a, LABELS)[0] - metrics(y_true, pred_b, LABELS)[0])
+    assert delta > 0 and 0 <= lo <= delta <= hi
+    # Drawn independently, the two intervals overlap widely: pairing is what makes the gain visible.
+    ia = macro_f1_task_bootstrap(y_true, pred_a, tasks, LABELS, n_boot=2000)
+    ib = macro_f1_task_bootstrap(y_true, pred_b, tasks, LABELS, n_boot=2000)
+    assert ia[0] < ib[1]
+    # B better: the sign flips; the same router twice: exactly zero.
+    assert macro_f1_difference_bootstrap(y_true, pred_b, pred_a, tasks, LABELS)[0] == pytest.approx(-delta)
+    assert macro_f1_difference_bootstrap(y_true, pred_b, pred_b, tasks, LABELS) == (0.0, 0.0, 0.0)
+
+
+def test_difference_bootstrap_refuses_bad_input():
+    from moira.benchmarks.stats import macro_f1_difference_bootstrap
+
+    y_true, y_pred, tasks = _routing_set()
+    with pytest.raises(InputError, match="at least one row"):
+        macro_f1_difference_bootstrap([], [], [], [], LABELS)
+    with pytest.raises(InputError, match="predictions"):
+        macro_f1_difference_bootstrap(y_true, y_pred, y_pred[:-1], tasks, LABELS)
+    with pytest.raises(InputError, match=r"\['z'\]"):
+        macro_f1_difference_bootstrap(y_true, y_pred, [*y_pred[:-1], "z"], tasks, LABELS)

@@ -27,8 +27,9 @@ import numpy as np
 
 from moira.errors import InputError
 
-__all__ = ["cluster_bootstrap_ci", "cmh_p", "fisher_exact_p", "holm", "macro_f1_from_confusion", "macro_f1_task_bootstrap",
-           "mcnemar_exact_p", "paired_signed_rank_p", "wilson_interval", "welch_t_p"]
+__all__ = ["cluster_bootstrap_ci", "cmh_p", "fisher_exact_p", "holm", "macro_f1_difference_bootstrap",
+           "macro_f1_from_confusion", "macro_f1_task_bootstrap", "mcnemar_exact_p", "paired_signed_rank_p",
+           "wilson_interval", "welch_t_p"]
 
 
 def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -202,33 +203,71 @@ def macro_f1_task_bootstrap(
     Raises:
         InputError: inputs of different lengths, a label outside ``labels``, or bad settings.
     """
-    if not (len(y_true) == len(y_pred) == len(tasks)):
-        raise InputError(f"got {len(y_true)} true labels, {len(y_pred)} predictions and {len(tasks)} task ids")
+    if not y_true and len(y_pred) == len(tasks) == 0:
+        return float("nan"), float("nan")
+    stats = macro_f1_from_confusion(_replicate_confusions(y_true, [y_pred], tasks, labels, n_boot, confidence, seed)[0])
+    alpha = (1 - confidence) / 2
+    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def macro_f1_difference_bootstrap(
+    y_true: Sequence[str], pred_a: Sequence[str], pred_b: Sequence[str], tasks: Sequence[object | None],
+    labels: Sequence[str], n_boot: int = 2000, confidence: float = 0.95, seed: int = 0,
+) -> tuple[float, float, float]:
+    """(Δ, lo, hi): macro-F1 of router A minus router B on the same rows, with a paired percentile
+    interval: every replicate draws the same tasks (within each expert, as ``macro_f1_task_bootstrap``)
+    for both routers, so what the two share (which tasks the set holds) cancels out of Δ.
+
+    Raises:
+        InputError: inputs of different lengths, no rows, a label outside ``labels``, or bad settings.
+    """
+    if not y_true:
+        raise InputError("a macro-F1 difference needs at least one row")
+    conf = _replicate_confusions(y_true, [pred_a, pred_b], tasks, labels, n_boot, confidence, seed)
+    stats = macro_f1_from_confusion(conf[0]) - macro_f1_from_confusion(conf[1])
+    index = {lab: i for i, lab in enumerate(labels)}
+    point = [np.zeros((len(labels), len(labels))) for _ in range(2)]
+    for t, a, b in zip(y_true, pred_a, pred_b, strict=True):
+        point[0][index[t], index[a]] += 1
+        point[1][index[t], index[b]] += 1
+    delta = float(macro_f1_from_confusion(point[0]) - macro_f1_from_confusion(point[1]))
+    alpha = (1 - confidence) / 2
+    return delta, float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def _replicate_confusions(
+    y_true: Sequence[str], preds: Sequence[Sequence[str]], tasks: Sequence[object | None], labels: Sequence[str],
+    n_boot: int, confidence: float, seed: int,
+) -> np.ndarray:
+    """(P, n_boot, K, K) confusion counts of each prediction list in ``preds`` over the same
+    task-resampled replicates (tasks drawn with replacement within each true expert)."""
+    if any(len(p) != len(y_true) for p in preds) or len(tasks) != len(y_true):
+        raise InputError(f"got {len(y_true)} true labels, {[len(p) for p in preds]} predictions and {len(tasks)} task ids")
     if not 0 < confidence < 1 or n_boot < 1:
         raise InputError(f"need 0 < confidence < 1 and n_boot >= 1, got {confidence}, {n_boot}")
-    if not y_true:
-        return float("nan"), float("nan")
     index = {lab: i for i, lab in enumerate(labels)}
-    unknown = sorted({y for y in [*y_true, *y_pred] if y not in index})
+    unknown = sorted({y for y in [*y_true, *(q for p in preds for q in p)] if y not in index})
     if unknown:
         raise InputError(f"labels {unknown} are not among {list(labels)}")
-    K = len(labels)
+    K, P = len(labels), len(preds)
     # A cluster (task) fills one row of the confusion matrix, its true expert's: keep each cluster's
-    # prediction counts (K), grouped by that expert.
+    # prediction counts (P, K), grouped by that expert.
     by_expert: dict[str, dict[object, np.ndarray]] = {}
-    for r, (t, p, task) in enumerate(zip(y_true, y_pred, tasks, strict=True)):
+    for r, (t, task) in enumerate(zip(y_true, tasks, strict=True)):
         key = ("row", r) if task is None else ("task", task)
-        by_expert.setdefault(t, {}).setdefault(key, np.zeros(K))[index[p]] += 1
+        counts = by_expert.setdefault(t, {}).setdefault(key, np.zeros((P, K)))
+        for j, p in enumerate(preds):
+            counts[j, index[p[r]]] += 1
     rng = np.random.default_rng(seed)
-    total = np.zeros((n_boot, K, K))
+    total = np.zeros((P, n_boot, K, K))
     for t in sorted(by_expert):
-        stack = np.stack(list(by_expert[t].values()))  # (C, K)
+        stack = np.stack(list(by_expert[t].values()))  # (C, P, K)
         C = len(stack)
         draws = rng.integers(0, C, (n_boot, C))
         # How often each replicate drew each cluster, times the cluster's counts: O(n_boot * (C + K))
         # memory, where indexing stack[draws] would hold (n_boot, C, K, K) for a large taskless set.
-        times = np.bincount((draws + C * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * C)
-        total[:, index[t], :] += times.reshape(n_boot, C) @ stack
-    stats = macro_f1_from_confusion(total)
-    alpha = (1 - confidence) / 2
-    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+        times = np.bincount((draws + C * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * C).reshape(n_boot, C)
+        for j in range(P):
+            total[j, :, index[t], :] += times @ stack[:, j, :]
+    return total
+
