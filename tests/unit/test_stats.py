@@ -163,6 +163,13 @@ def test_task_bootstrap_refuses_bad_input():
     with pytest.raises(InputError, match="n_boot"):
         macro_f1_task_bootstrap(y_true, y_pred, tasks, LABELS, n_boot=0)
     assert np.isnan(macro_f1_task_bootstrap([], [], [], LABELS)).all()
+    # Bad settings are refused even with no rows (they are the caller's error, not the data's).
+    with pytest.raises(InputError, match="n_boot"):
+        macro_f1_task_bootstrap([], [], [], LABELS, n_boot=0)
+    with pytest.raises(InputError, match="confidence"):
+        macro_f1_task_bootstrap([], [], [], LABELS, confidence=1.5)
+    with pytest.raises(InputError, match="got 12 true labels, 11 predictions and 12 task ids"):
+        macro_f1_task_bootstrap(y_true, y_pred[:-1], tasks, LABELS)
 
 
 def _reference_task_bootstrap(y_true, y_pred, tasks, labels, n_boot, confidence, seed):

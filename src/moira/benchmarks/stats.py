@@ -203,6 +203,7 @@ def macro_f1_task_bootstrap(
     Raises:
         InputError: inputs of different lengths, a label outside ``labels``, or bad settings.
     """
+    _check_settings(n_boot, confidence)
     if not y_true and len(y_pred) == len(tasks) == 0:
         return float("nan"), float("nan")
     stats = macro_f1_from_confusion(_replicate_confusions(y_true, [y_pred], tasks, labels, n_boot, confidence, seed)[0])
@@ -235,6 +236,11 @@ def macro_f1_difference_bootstrap(
     return delta, float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
 
 
+def _check_settings(n_boot: int, confidence: float) -> None:
+    if not 0 < confidence < 1 or n_boot < 1:
+        raise InputError(f"need 0 < confidence < 1 and n_boot >= 1, got {confidence}, {n_boot}")
+
+
 def _replicate_confusions(
     y_true: Sequence[str], preds: Sequence[Sequence[str]], tasks: Sequence[object | None], labels: Sequence[str],
     n_boot: int, confidence: float, seed: int,
@@ -242,9 +248,9 @@ def _replicate_confusions(
     """(P, n_boot, K, K) confusion counts of each prediction list in ``preds`` over the same
     task-resampled replicates (tasks drawn with replacement within each true expert)."""
     if any(len(p) != len(y_true) for p in preds) or len(tasks) != len(y_true):
-        raise InputError(f"got {len(y_true)} true labels, {[len(p) for p in preds]} predictions and {len(tasks)} task ids")
-    if not 0 < confidence < 1 or n_boot < 1:
-        raise InputError(f"need 0 < confidence < 1 and n_boot >= 1, got {confidence}, {n_boot}")
+        got = " and ".join(str(len(p)) for p in preds)
+        raise InputError(f"got {len(y_true)} true labels, {got} predictions and {len(tasks)} task ids")
+    _check_settings(n_boot, confidence)
     index = {lab: i for i, lab in enumerate(labels)}
     unknown = sorted({y for y in [*y_true, *(q for p in preds for q in p)] if y not in index})
     if unknown:
