@@ -177,6 +177,14 @@ def _reference_task_bootstrap(y_true, y_pred, tasks, labels, n_boot, confidence,
     them with ``metrics``. It draws as the implementation does (experts in sorted order, an expert's
     tasks in first-seen order, one ``integers(0, C, (n_boot, C))`` per expert), so the two must agree
     to rounding; everything after the draws is independent of it."""
+    stats = [metrics([y_true[i] for i in p], [y_pred[i] for i in p], labels)[0]
+             for p in _reference_picks(y_true, tasks, n_boot, seed)]
+    alpha = (1 - confidence) / 2
+    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+def _reference_picks(y_true, tasks, n_boot, seed):
+    """The rows of each replicate: every true expert's tasks drawn with replacement, as many as it has."""
     rng = np.random.default_rng(seed)
     groups: dict[str, dict[object, list[int]]] = {}
     for r, (t, task) in enumerate(zip(y_true, tasks, strict=True)):
@@ -188,14 +196,12 @@ def _reference_task_bootstrap(y_true, y_pred, tasks, labels, n_boot, confidence,
         for b in range(n_boot):
             for g in draws[b]:
                 picks[b].extend(members[g])
-    stats = [metrics([y_true[i] for i in p], [y_pred[i] for i in p], labels)[0] for p in picks]
-    alpha = (1 - confidence) / 2
-    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+    return picks
 
 
-def test_task_bootstrap_matches_a_plain_loop_scored_with_the_routing_metrics():
-    # Uneven tasks, rows without a task, and "d" predicted but never true (it is not averaged).
-    rng = np.random.default_rng(7)
+def _uneven_set(seed=7):
+    """Uneven tasks, rows without a task, and "d" predicted but never true (it is not averaged)."""
+    rng = np.random.default_rng(seed)
     labels = ["a", "b", "c", "d"]
     y_true, y_pred, tasks = [], [], []
     for e in labels[:3]:
@@ -203,6 +209,11 @@ def test_task_bootstrap_matches_a_plain_loop_scored_with_the_routing_metrics():
             for _ in range(int(rng.integers(1, 4))):
                 y_true.append(e), tasks.append(None if j == 4 else f"{e}{j}")
                 y_pred.append(e if rng.random() < 0.7 else str(rng.choice(labels)))
+    return y_true, y_pred, tasks, labels
+
+
+def test_task_bootstrap_matches_a_plain_loop_scored_with_the_routing_metrics():
+    y_true, y_pred, tasks, labels = _uneven_set()
     for confidence in (0.95, 0.8):
         got = macro_f1_task_bootstrap(y_true, y_pred, tasks, labels, n_boot=300, confidence=confidence, seed=4)
         want = _reference_task_bootstrap(y_true, y_pred, tasks, labels, 300, confidence, 4)
@@ -256,3 +267,24 @@ def test_difference_bootstrap_refuses_bad_input():
         macro_f1_difference_bootstrap(y_true, y_pred, y_pred[:-1], tasks, LABELS)
     with pytest.raises(InputError, match=r"\['z'\]"):
         macro_f1_difference_bootstrap(y_true, y_pred, [*y_pred[:-1], "z"], tasks, LABELS)
+
+
+def test_difference_bootstrap_matches_a_plain_loop_over_the_same_task_draws():
+    # Both routers scored with ``metrics`` on the rows of the same replicate (tasks drawn within each
+    # true expert); an implementation that drew A and B apart, resampled rows or pooled the experts,
+    # or ignored seed or confidence, would not agree with it.
+    from moira.benchmarks.stats import macro_f1_difference_bootstrap
+
+    y_true, pred_a, tasks, labels = _uneven_set()
+    rng = np.random.default_rng(8)
+    pred_b = [t if rng.random() < 0.6 else str(rng.choice(labels)) for t in y_true]
+    for confidence, seed in ((0.95, 4), (0.8, 5)):
+        picks = _reference_picks(y_true, tasks, 300, seed)
+        stats = [metrics([y_true[i] for i in p], [pred_a[i] for i in p], labels)[0]
+                 - metrics([y_true[i] for i in p], [pred_b[i] for i in p], labels)[0] for p in picks]
+        alpha = (1 - confidence) / 2
+        want = (metrics(y_true, pred_a, labels)[0] - metrics(y_true, pred_b, labels)[0],
+                float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha)))
+        got = macro_f1_difference_bootstrap(y_true, pred_a, pred_b, tasks, labels, n_boot=300, confidence=confidence, seed=seed)
+        assert got == pytest.approx(want, abs=1e-12)
+        assert got[1] < got[2]
