@@ -242,52 +242,64 @@ def strict() -> dict:
     return res
 
 
-#: The issue-9 reference router: max-similarity over the example instructions alone (the routing
-#: table's ``embedding/examples`` row; "0.80 / 0.62 today" in the issue, on all rephrasings).
-BASELINE = {"descriptions": "examples", "description_weight": 0.0, "template_weight": 0.0, "template_min_df": 3,
-            "probe_c": None, "probe_augment": 0, "probe_template": True, "novelty_threshold": None,
-            "novel_description_weight": None}
+_PLAIN = {"description_weight": 0.0, "template_weight": 0.0, "template_min_df": 3, "probe_c": None, "probe_augment": 0,
+          "probe_template": True, "novelty_threshold": None, "novel_description_weight": None}
+#: What the default router is compared with, per pool family (every option named, so none is lent by
+#: the manifest): "baseline", the issue's reference, max-similarity over the example instructions alone
+#: (the routing table's ``embedding/examples`` row); "previous default", the default router before issue 9's
+#: novelty gate (LIBERO ``embedding/all+d0.3+t1``, Meta-World ``embedding/all+d1+t1+m5``).
+COMPARATORS = {
+    "baseline": {"libero": {**_PLAIN, "descriptions": "examples"}, "metaworld": {**_PLAIN, "descriptions": "examples"}},
+    "previous default": {
+        "libero": {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0},
+        "metaworld": {**_PLAIN, "descriptions": "all", "description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5},
+    },
+}
 
 
 def paired() -> dict:
-    """Does the default router route unseen tasks better than plain max-similarity over examples, on
+    """Does the default router route unseen tasks better than each comparator (``COMPARATORS``), on
     the same rows? Every LOO cell of the test half (and the originals) of the pools with examples:
-    exact McNemar on the rows only one of the two routed right, Holm's correction over the cells,
-    and a 95% interval of the macro-F1 difference drawing the same tasks for both routers."""
+    exact McNemar on the rows only one of the two routed right, Holm's correction over the cells of
+    each comparator, and a 95% interval of the macro-F1 difference drawing the same tasks for both."""
     from moira.benchmarks.stats import holm, macro_f1_difference_bootstrap, mcnemar_exact_p
 
-    res = {**header(), "baseline": "embedding/examples (max similarity over example instructions)",
-           "test": "exact McNemar on discordant rows; Holm over the cells; interval: tasks resampled within each expert, "
-                   "the same draws for both routers", "cells": []}
+    res = {**header(), "comparators": {k: {f: dict(v) for f, v in c.items()} for k, c in COMPARATORS.items()},
+           "test": "exact McNemar on discordant rows; Holm over the six cells of each comparator; interval: tasks "
+                   "resampled within each expert, the same draws for both routers", "cells": []}
     for pool_name in ("libero-spatial-goal", "libero-suites", "metaworld"):
         pool = load_pool(pool_name)
+        family = "metaworld" if pool_name == "metaworld" else "libero"
         default = make_router(None, pool, calibrated=False)
-        base = make_router("embedding", pool, calibrated=False, **BASELINE)
+        others = {k: make_router("embedding", pool, calibrated=False, **c[family]) for k, c in COMPARATORS.items()}
         for key, pert, split, loo in COLUMNS:
             if not loo:
                 continue
             its = items(pool, pert, split)
-            a = evaluate_routing(default, its, leave_one_out=True, progress=False, bootstrap=0)
-            b = evaluate_routing(base, its, leave_one_out=True, progress=False, bootstrap=0)
             truth = [it.expert for it in its]
+            a = evaluate_routing(default, its, leave_one_out=True, progress=False, bootstrap=0)
             ra = [r.predicted == t for r, t in zip(a.rows, truth, strict=True)]
-            rb = [r.predicted == t for r, t in zip(b.rows, truth, strict=True)]
-            only_a = sum(x and not y for x, y in zip(ra, rb))
-            only_b = sum(y and not x for x, y in zip(ra, rb))
-            delta, lo, hi = macro_f1_difference_bootstrap(truth, [r.predicted for r in a.rows], [r.predicted for r in b.rows],
-                                                          [it.task for it in its], pool.ids)
-            cell = {"pool": pool_name, "variant": key, "n": len(its), "tasks": len({it.task for it in its}),
-                    "router": a.router, "macro_f1": a.macro_f1, "baseline": b.router, "baseline_macro_f1": b.macro_f1,
-                    "delta": delta, "delta_ci": [lo, hi], "only_default_right": only_a, "only_baseline_right": only_b,
-                    "mcnemar_p": mcnemar_exact_p(only_a, only_b)}
-            res["cells"].append(cell)
-            print(pool_name, key, json.dumps({k: cell[k] for k in ("macro_f1", "baseline_macro_f1", "delta", "delta_ci",
-                                                                   "only_default_right", "only_baseline_right", "mcnemar_p")}),
-                  flush=True)
-    for cell, p in zip(res["cells"], holm([c["mcnemar_p"] for c in res["cells"]]), strict=True):
-        cell["mcnemar_p_holm"] = p
+            for name, other in others.items():
+                b = evaluate_routing(other, its, leave_one_out=True, progress=False, bootstrap=0)
+                rb = [r.predicted == t for r, t in zip(b.rows, truth, strict=True)]
+                only_a = sum(x and not y for x, y in zip(ra, rb))
+                only_b = sum(y and not x for x, y in zip(ra, rb))
+                delta, lo, hi = macro_f1_difference_bootstrap(truth, [r.predicted for r in a.rows],
+                                                              [r.predicted for r in b.rows], [it.task for it in its], pool.ids)
+                cell = {"comparator": name, "pool": pool_name, "variant": key, "n": len(its),
+                        "tasks": len({it.task for it in its}), "router": a.router, "macro_f1": a.macro_f1,
+                        "comparator_router": b.router, "comparator_macro_f1": b.macro_f1, "delta": delta,
+                        "delta_ci": [lo, hi], "only_default_right": only_a, "only_comparator_right": only_b,
+                        "mcnemar_p": mcnemar_exact_p(only_a, only_b)}
+                res["cells"].append(cell)
+                print(name, pool_name, key, json.dumps({k: cell[k] for k in (
+                    "macro_f1", "comparator_macro_f1", "delta", "delta_ci", "only_default_right", "only_comparator_right",
+                    "mcnemar_p")}), flush=True)
+    for name in COMPARATORS:
+        cells = [c for c in res["cells"] if c["comparator"] == name]
+        for cell, p in zip(cells, holm([c["mcnemar_p"] for c in cells]), strict=True):
+            cell["mcnemar_p_holm"] = p
     return res
-
 
 FILES = {"strict": ("routing-strict-loo.json", strict), "novelty": ("routing-novelty-dev.json", novelty), "ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
          "channel": ("routing-channel-suites.json", channel), "paired": ("routing-paired.json", paired)}
