@@ -25,6 +25,7 @@ from pathlib import Path
 os.environ.setdefault("MOIRA_NUM_THREADS", "1")
 
 from moira.benchmarks.routing_eval import evaluate_ood, evaluate_routing, metrics  # noqa: E402
+from moira.benchmarks.routing_table import PLAIN_OPTIONS  # noqa: E402
 from moira.experts import load_pool  # noqa: E402
 from moira.provenance import git_revision, load_average  # noqa: E402
 from moira.routers import make_router  # noqa: E402
@@ -242,17 +243,15 @@ def strict() -> dict:
     return res
 
 
-_PLAIN = {"description_weight": 0.0, "template_weight": 0.0, "template_min_df": 3, "probe_c": None, "probe_augment": 0,
-          "probe_template": True, "novelty_threshold": None, "novel_description_weight": None}
 #: What the default router is compared with, per pool family (every option named, so none is lent by
 #: the manifest): "baseline", the issue's reference, max-similarity over the example instructions alone
 #: (the routing table's ``embedding/examples`` row); "previous default", the default router before issue 9's
 #: novelty gate (LIBERO ``embedding/all+d0.3+t1``, Meta-World ``embedding/all+d1+t1+m5``).
 COMPARATORS = {
-    "baseline": {"libero": {**_PLAIN, "descriptions": "examples"}, "metaworld": {**_PLAIN, "descriptions": "examples"}},
+    "baseline": {family: {**PLAIN_OPTIONS, "descriptions": "examples"} for family in ("libero", "metaworld")},
     "previous default": {
-        "libero": {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0},
-        "metaworld": {**_PLAIN, "descriptions": "all", "description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5},
+        "libero": {**PLAIN_OPTIONS, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0},
+        "metaworld": {**PLAIN_OPTIONS, "descriptions": "all", "description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5},
     },
 }
 
@@ -300,6 +299,7 @@ def paired() -> dict:
         for cell, p in zip(cells, holm([c["mcnemar_p"] for c in cells]), strict=True):
             cell["mcnemar_p_holm"] = p
     return res
+
 
 FILES = {"strict": ("routing-strict-loo.json", strict), "novelty": ("routing-novelty-dev.json", novelty), "ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
          "channel": ("routing-channel-suites.json", channel), "paired": ("routing-paired.json", paired)}

@@ -69,28 +69,28 @@ DEV_VARIANTS = (Variant("pert dev", True, "dev", False), Variant("pert dev LOO",
 # Plain rows set the fusion weights to 0 explicitly: a pool whose default router is the embedding
 # router would otherwise lend them its manifest options (make_router's defaults rule).
 # Every row names every option (the probe's too), so none is lent by the manifest.
-_PLAIN = {"description_weight": 0.0, "template_weight": 0.0, "template_min_df": 3, "probe_c": None,
-          "probe_augment": 0, "probe_template": True, "novelty_threshold": None, "novel_description_weight": None}
+PLAIN_OPTIONS = {"description_weight": 0.0, "template_weight": 0.0, "template_min_df": 3, "probe_c": None,
+                 "probe_augment": 0, "probe_template": True, "novelty_threshold": None, "novel_description_weight": None}
 EMBEDDING_ROWS = [
-    TableRow("embedding", {"descriptions": "simple", **_PLAIN}),
-    TableRow("embedding", {"descriptions": "abstract", **_PLAIN}),
-    TableRow("embedding", {"descriptions": "examples", **_PLAIN}),
-    TableRow("embedding", {"descriptions": "all", **_PLAIN}),
-    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
-    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
+    TableRow("embedding", {"descriptions": "simple", **PLAIN_OPTIONS}),
+    TableRow("embedding", {"descriptions": "abstract", **PLAIN_OPTIONS}),
+    TableRow("embedding", {"descriptions": "examples", **PLAIN_OPTIONS}),
+    TableRow("embedding", {"descriptions": "all", **PLAIN_OPTIONS}),
+    TableRow("embedding", {**PLAIN_OPTIONS, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0}),
+    TableRow("embedding", {**PLAIN_OPTIONS, "descriptions": "all", "description_weight": 0.6, "template_weight": 1.0}),
     # The LIBERO cascade's embedding stage: novel instructions (no example within 0.9) weigh the
     # descriptions by 2 (chosen on dev, docs/results/routing-novelty-dev.json).
-    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
+    TableRow("embedding", {**PLAIN_OPTIONS, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
                            "novelty_threshold": 0.9, "novel_description_weight": 2.0}),
     # The linear probe (logistic regression fitted at load on the pool's texts): best dev LOO on the
     # LIBERO pools (1.00 spatial-goal, 0.86 four suites), recorded as an option and not the default,
     # because a fitted classifier is not MoIRA's zero-shot router.
-    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
+    TableRow("embedding", {**PLAIN_OPTIONS, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
                            "template_min_df": 5, "probe_c": 100.0},
              pools=("libero-spatial-goal", "libero-suites")),
     # The linear probe with slot substitution: best dev LOO on four suites (0.92), but it fell below
     # the routing tests' 0.95 floor on rephrasings of trained tasks, so it is recorded, not shipped.
-    TableRow("embedding", {**_PLAIN, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
+    TableRow("embedding", {**PLAIN_OPTIONS, "descriptions": "all", "description_weight": 0.3, "template_weight": 1.0,
                            "template_min_df": 5, "probe_c": 10.0, "probe_augment": 20, "probe_template": False},
              pools=("libero-suites",)),
 ]

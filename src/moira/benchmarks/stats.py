@@ -206,9 +206,8 @@ def macro_f1_task_bootstrap(
     _check_settings(n_boot, confidence)
     if not y_true and len(y_pred) == len(tasks) == 0:
         return float("nan"), float("nan")
-    stats = macro_f1_from_confusion(_replicate_confusions(y_true, [y_pred], tasks, labels, n_boot, confidence, seed)[0])
-    alpha = (1 - confidence) / 2
-    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+    stats = macro_f1_from_confusion(_replicate_confusions(_cluster_counts(y_true, [y_pred], tasks, labels), n_boot, seed)[0])
+    return _percentiles(stats, confidence)
 
 
 def macro_f1_difference_bootstrap(
@@ -222,18 +221,14 @@ def macro_f1_difference_bootstrap(
     Raises:
         InputError: inputs of different lengths, no rows, a label outside ``labels``, or bad settings.
     """
+    _check_settings(n_boot, confidence)
     if not y_true:
         raise InputError("a macro-F1 difference needs at least one row")
-    conf = _replicate_confusions(y_true, [pred_a, pred_b], tasks, labels, n_boot, confidence, seed)
+    clusters = _cluster_counts(y_true, [pred_a, pred_b], tasks, labels)
+    observed = macro_f1_from_confusion(_observed_confusions(clusters))
+    conf = _replicate_confusions(clusters, n_boot, seed)
     stats = macro_f1_from_confusion(conf[0]) - macro_f1_from_confusion(conf[1])
-    index = {lab: i for i, lab in enumerate(labels)}
-    point = [np.zeros((len(labels), len(labels))) for _ in range(2)]
-    for t, a, b in zip(y_true, pred_a, pred_b, strict=True):
-        point[0][index[t], index[a]] += 1
-        point[1][index[t], index[b]] += 1
-    delta = float(macro_f1_from_confusion(point[0]) - macro_f1_from_confusion(point[1]))
-    alpha = (1 - confidence) / 2
-    return delta, float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+    return (float(observed[0] - observed[1]), *_percentiles(stats, confidence))
 
 
 def _check_settings(n_boot: int, confidence: float) -> None:
@@ -241,39 +236,58 @@ def _check_settings(n_boot: int, confidence: float) -> None:
         raise InputError(f"need 0 < confidence < 1 and n_boot >= 1, got {confidence}, {n_boot}")
 
 
-def _replicate_confusions(
+def _percentiles(stats: np.ndarray, confidence: float) -> tuple[float, float]:
+    alpha = (1 - confidence) / 2
+    return float(np.quantile(stats, alpha)), float(np.quantile(stats, 1 - alpha))
+
+
+#: Each true expert's (row index in the confusion matrix, (C, P, K) prediction counts of its C
+#: clusters under each of P prediction lists), experts in sorted order (the order draws are made in).
+_Clusters = list[tuple[int, np.ndarray]]
+
+
+def _cluster_counts(
     y_true: Sequence[str], preds: Sequence[Sequence[str]], tasks: Sequence[object | None], labels: Sequence[str],
-    n_boot: int, confidence: float, seed: int,
-) -> np.ndarray:
-    """(P, n_boot, K, K) confusion counts of each prediction list in ``preds`` over the same
-    task-resampled replicates (tasks drawn with replacement within each true expert)."""
+) -> _Clusters:
+    """The rows grouped into clusters (a task, or a row without one), per true expert."""
     if any(len(p) != len(y_true) for p in preds) or len(tasks) != len(y_true):
         got = " and ".join(str(len(p)) for p in preds)
         raise InputError(f"got {len(y_true)} true labels, {got} predictions and {len(tasks)} task ids")
-    _check_settings(n_boot, confidence)
     index = {lab: i for i, lab in enumerate(labels)}
     unknown = sorted({y for y in [*y_true, *(q for p in preds for q in p)] if y not in index})
     if unknown:
         raise InputError(f"labels {unknown} are not among {list(labels)}")
     K, P = len(labels), len(preds)
-    # A cluster (task) fills one row of the confusion matrix, its true expert's: keep each cluster's
-    # prediction counts (P, K), grouped by that expert.
+    # A cluster fills one row of the confusion matrix, its true expert's: its counts are (P, K).
     by_expert: dict[str, dict[object, np.ndarray]] = {}
     for r, (t, task) in enumerate(zip(y_true, tasks, strict=True)):
         key = ("row", r) if task is None else ("task", task)
         counts = by_expert.setdefault(t, {}).setdefault(key, np.zeros((P, K)))
         for j, p in enumerate(preds):
             counts[j, index[p[r]]] += 1
+    return [(index[t], np.stack(list(by_expert[t].values()))) for t in sorted(by_expert)]
+
+
+def _observed_confusions(clusters: _Clusters) -> np.ndarray:
+    """(P, K, K) confusion counts of the rows as they are."""
+    _, P, K = clusters[0][1].shape
+    total = np.zeros((P, K, K))
+    for row, stack in clusters:
+        total[:, row, :] += stack.sum(axis=0)
+    return total
+
+
+def _replicate_confusions(clusters: _Clusters, n_boot: int, seed: int) -> np.ndarray:
+    """(P, n_boot, K, K) confusion counts of each prediction list over the same task-resampled
+    replicates (clusters drawn with replacement within each true expert)."""
+    _, P, K = clusters[0][1].shape
     rng = np.random.default_rng(seed)
     total = np.zeros((P, n_boot, K, K))
-    for t in sorted(by_expert):
-        stack = np.stack(list(by_expert[t].values()))  # (C, P, K)
+    for row, stack in clusters:
         C = len(stack)
         draws = rng.integers(0, C, (n_boot, C))
         # How often each replicate drew each cluster, times the cluster's counts: O(n_boot * (C + K))
         # memory, where indexing stack[draws] would hold (n_boot, C, K, K) for a large taskless set.
         times = np.bincount((draws + C * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * C).reshape(n_boot, C)
-        for j in range(P):
-            total[j, :, index[t], :] += times @ stack[:, j, :]
+        total[:, :, row, :] += np.einsum("bc,cpk->pbk", times, stack)
     return total
-
