@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import copy
-
 import pytest
 import torch
 
@@ -36,6 +34,8 @@ def test_smollm2_regimes_match_peft(lm, name):
     model, adapters, inputs, refs, base = lm
     # logits are O(10) after 30 layers: fp32 rounding of merged vs unmerged weights is ~1e-5 relative
     tol = {"atol": 1e-4, "rtol": 1e-5}
+    saved = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    modules = {n: type(m) for n, m in model.named_modules()}
     regime = make_regime(name, model, dict(adapters))
     try:
         for eid in ("p", "q", "p"):
@@ -49,6 +49,12 @@ def test_smollm2_regimes_match_peft(lm, name):
                 torch.testing.assert_close(mixed[row], refs[eid][row], **tol)
     finally:
         regime.close()
-    # closing restored the backbone for the next regime
-    with torch.inference_mode():
-        torch.testing.assert_close(copy.deepcopy(model)(**inputs).logits, base)
+    # Closing restored the backbone for the next regime: the same modules and, bit for bit, the
+    # weights saved before. Bitwise is the property here (restoring copies no arithmetic, so it
+    # holds on every CPU); logits recomputed after closing would differ in the last bits wherever
+    # the kernels pick another summation order, which says nothing about the restore.
+    assert {n: type(m) for n, m in model.named_modules()} == modules
+    after = model.state_dict()
+    assert after.keys() == saved.keys()
+    changed = [k for k, v in saved.items() if not torch.equal(after[k], v)]
+    assert not changed, f"closing {name} left weights changed: {changed[:5]}"

@@ -15,6 +15,7 @@ import pytest
 
 from moira.errors import InputError
 from moira.routers import Router, router_names
+from moira.routers.embedding import EmbeddingRouter
 from moira.schemas import ROUTER_OPTIONS
 from moira.testing import tiny_pool
 from moira.testing.routers import make_test_router
@@ -41,11 +42,43 @@ def _configs(name: str) -> list[dict[str, str]]:
             for d in _choices(name, "descriptions") for m in _choices(name, "mode")]
 
 
-def _same(a: RouteDecision, b: RouteDecision) -> None:
+def _tolerances(router: Router) -> tuple[float, float]:
+    """(score, probability) tolerances within which ``route_batch`` and ``route`` may differ on any CPU.
+
+    An embedding stage's cosines are rows of one float32 matrix product, (B, D) queries against the
+    expert texts. BLAS sums each row's D products in an order that depends on B (a matrix-vector
+    kernel for one instruction, a blocked matrix-matrix kernel for several) and on the CPU's kernels
+    (AVX2, AVX-512, NEON, scalar), so the last bits differ between the two calls. For unit vectors,
+    any summation order is within gamma_D = D*u / (1 - D*u) of the exact dot product (u = 2**-24;
+    Higham, *Accuracy and Stability of Numerical Algorithms*, 2nd ed., eq. 3.5, with
+    sum |x_i y_i| <= 1), so two orders differ by at most 2 * gamma_D per cosine; a fused score adds
+    up to 1 + description_weight + template_weight of them. The probabilities are a softmax of
+    score / T: to first order dp_i = p_i (dz_i - sum_j p_j dz_j), so |dp_i| <= 2 p_i (1 - p_i) max|dz|
+    <= max|dz| / 2 with max|dz| = score tolerance / T; we allow twice that for the second-order terms.
+
+    LM stages score one instruction at a time with the same tensor shapes in both calls (batches run
+    over experts, never over instructions), so they add nothing: the same kernels on the same shapes
+    give the same bits. (A cascade's product p_emb * p_lm ** lambda, renormalised, moves each
+    probability by at most what p_emb's error moves it.)
+    """
+    stage = router if isinstance(router, EmbeddingRouter) else getattr(router, "embedding", None)
+    if stage is None:
+        return 0.0, 0.0
+    d = stage.encoder.dim
+    u = 2.0 ** -24
+    gamma = d * u / (1 - d * u)
+    score = 2 * gamma * (1 + stage.description_weight + stage.template_weight)
+    return score, score / stage.temperature
+
+
+def _same(a: RouteDecision, b: RouteDecision, tol: tuple[float, float] = (0.0, 0.0)) -> None:
+    score_tol, prob_tol = tol
     assert (a.expert_id, a.predicted_id, a.abstained, a.flags) == (b.expert_id, b.predicted_id, b.abstained, b.flags)
     assert list(a.probabilities) == list(b.probabilities)
-    assert list(a.probabilities.values()) == pytest.approx(list(b.probabilities.values()), abs=1e-9)
-    assert a.confidence == pytest.approx(b.confidence, abs=1e-9)
+    assert list(a.scores) == list(b.scores)
+    assert list(a.scores.values()) == pytest.approx(list(b.scores.values()), abs=score_tol, rel=0)
+    assert list(a.probabilities.values()) == pytest.approx(list(b.probabilities.values()), abs=prob_tol, rel=0)
+    assert a.confidence == pytest.approx(b.confidence, abs=prob_tol, rel=0)
 
 
 @pytest.fixture(scope="module")
@@ -79,11 +112,12 @@ def test_route_batch_equals_route_one_by_one(pool, name):
     router = make_test_router(name, pool)
     batch = router.route_batch(INSTRUCTIONS)
     assert len(batch) == len(INSTRUCTIONS)
+    tol = _tolerances(router)
     for text, d in zip(INSTRUCTIONS, batch, strict=True):
-        _same(d, router.route(text))
+        _same(d, router.route(text), tol)
     excl = ["open-drawer", None, "close-drawer", "bowl-plate", "bowl-plate"]
     for text, task, d in zip(INSTRUCTIONS, excl, router.route_batch(INSTRUCTIONS, excl), strict=True):
-        _same(d, router.route(text, exclude_task=task))
+        _same(d, router.route(text, exclude_task=task), tol)
     assert router.route_batch([]) == []
 
 
@@ -112,7 +146,8 @@ def test_exclude_task_routes_as_if_the_task_had_no_examples(pool, name):
         for task, text in [("open-drawer", "open the top drawer"), ("bowl-plate", "put the black bowl on the plate")]:
             experts = [e.model_copy(update={"examples": [x for x in e.examples if x.task != task]}) for e in pool]
             without = make_test_router(name, pool.with_experts(experts, name="tiny"), **config)
-            _same(router.route(text, exclude_task=task), without.route(text))
+            # the two routers' text matrices differ in size: another product shape, other last bits
+            _same(router.route(text, exclude_task=task), without.route(text), _tolerances(router))
 
 
 @pytest.mark.parametrize("name", router_names())
