@@ -62,7 +62,8 @@ def main() -> int:
 
     from peft import PeftModel
 
-    from moira.policies.lerobot import import_lerobot, lerobot_backend
+    from moira.engine.lerobot_backend import lerobot_backend
+    from moira.policies.lerobot import import_lerobot
     from moira.serving import regime_names
     from moira.testing.lerobot import METAWORLD_INPUTS, tiny_act_policy, train_lora_adapter
 

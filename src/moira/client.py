@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 
 from moira.errors import MoiraError
-from moira.server import wire
+from moira import wire
 
-__all__ = ["HttpClient", "ServerError", "WebsocketClient"]
+__all__ = ["HttpClient", "RefusedError", "ServerError", "WebsocketClient"]
 
 
 class ServerError(MoiraError, RuntimeError):
@@ -43,18 +43,28 @@ def _auth(token: str | None) -> dict[str, str]:
     return {"Authorization": f"Api-Key {token}"} if token else {}
 
 
+class RefusedError(ServerError):
+    """The server's router found no expert for the instruction and the pool has no fallback: the
+    robot should tell its user it cannot do that. The connection stays open for the next prompt."""
+
+
 class WebsocketClient:
-    """One robot's connection (one episode at a time) to ``moira serve``'s websocket.
+    """One robot's connection to ``moira serve``'s websocket (one episode per prompt).
+
+    Every wait is bounded: connecting and the metadata frame by ``open_timeout``, each reply by
+    ``timeout``; replies above ``max_frame_bytes`` are refused.
 
     Args:
         host: a host name, or a full ``ws://`` URI.
         port: the server's port (ignored when ``host`` is a URI that has one).
         token: sent as ``Authorization: Api-Key <token>``.
         open_timeout: seconds to wait for the connection and the metadata frame.
+        timeout: seconds to wait for each reply.
+        max_frame_bytes: the largest frame the server may send.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int | None = 8000, token: str | None = None,
-                 open_timeout: float = 30.0):
+                 open_timeout: float = 30.0, timeout: float = 30.0, max_frame_bytes: int = 16 * 1024 * 1024):
         import inspect
 
         from websockets.exceptions import InvalidStatus
@@ -63,35 +73,48 @@ class WebsocketClient:
         uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}"
         if port is not None and not host.startswith(("ws://", "wss://")):
             uri += f":{port}"
-        self.uri = uri
+        self.uri, self.timeout, self.max_frame_bytes = uri, float(timeout), int(max_frame_bytes)
         # websockets >= 17 asks long-lived connections (not a `with` block) to say so.
         legacy = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
         try:
-            self._ws = connect(uri, compression=None, max_size=None, additional_headers=_auth(token) or None,
+            self._ws = connect(uri, compression=None, max_size=self.max_frame_bytes, additional_headers=_auth(token) or None,
                                open_timeout=open_timeout, **legacy)
         except InvalidStatus as err:
             body = (err.response.body or b"").decode("utf-8", "replace").strip()
             raise ServerError(f"{uri} refused the connection (HTTP {err.response.status_code}): {body}",
                               err.response.status_code) from None
-        except OSError as err:
+        except (OSError, TimeoutError) as err:
             raise ServerError(f"cannot connect to {uri}: {err}") from None
-        first = self._ws.recv(timeout=open_timeout)
+        first = self._recv(open_timeout, "the metadata frame")
         if isinstance(first, str):
             self._ws.close()
             raise ServerError(first)
-        self.metadata: dict[str, Any] = wire.unpackb(first, max_bytes=None)
+        self.metadata: dict[str, Any] = wire.unpackb(first, max_bytes=self.max_frame_bytes)
+
+    def _recv(self, timeout: float, what: str) -> Any:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            return self._ws.recv(timeout=timeout)
+        except TimeoutError:
+            raise ServerError(f"{self.uri}: no {what} within {timeout:g} s") from None
+        except ConnectionClosed as err:
+            raise ServerError(f"{self.uri} closed the connection ({err})") from None
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
-        """Send one observation; the reply (``actions`` (H, A) float32, ``expert``, timings).
+        """Send one observation; the reply (``actions`` (H, A) float32, ``episode_id``, ``expert``,
+        ``out_of_scope``, timings).
 
         Raises:
-            ServerError: the server answered with an error (and closed the connection).
+            RefusedError: no expert fits the instruction (the connection stays open).
+            ServerError: the server answered with another error (and closed the connection), or no
+                reply came within ``timeout``.
         """
         self._ws.send(wire.packb(obs))
-        reply = self._ws.recv()
+        reply = self._recv(self.timeout, "reply")
         if isinstance(reply, str):
-            raise ServerError(reply)
-        return wire.unpackb(reply, max_bytes=None)
+            raise (RefusedError if reply.startswith("AbstentionError:") else ServerError)(reply)
+        return wire.unpackb(reply, max_bytes=self.max_frame_bytes)
 
     def reset(self) -> None:
         """Nothing to send: a changed ``prompt`` is the next episode's boundary (as in openpi)."""
@@ -164,6 +187,10 @@ class HttpClient:
     def end(self, episode_id: str) -> dict[str, Any]:
         """End the episode; its record (decisions, steps)."""
         return self._call("DELETE", f"/v1/episodes/{episode_id}")
+
+    def record(self, episode_id: str) -> dict[str, Any]:
+        """The record of a live or recently ended episode (websocket episodes too: their replies name them)."""
+        return self._call("GET", f"/v1/episodes/{episode_id}")
 
     def close(self) -> None:
         self._http.close()

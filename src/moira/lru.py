@@ -39,6 +39,12 @@ class LRU(Generic[K, V]):
     def __len__(self) -> int:
         return len(self._items)
 
+    @property
+    def weight(self) -> int:
+        """The total weight of the held entries."""
+        with self._lock:
+            return self._total
+
     def take(self, keys: Iterable[K]) -> dict[K, V]:
         """The held values of ``keys`` (each marked most recently used); absent keys are left out."""
         out: dict[K, V] = {}

@@ -43,7 +43,7 @@ def _reference(base, adapter, obs):
 
 @pytest.mark.parametrize("regime", regime_names())
 def test_diffusion_adapters_equal_lerobot_inference_under_the_same_noise(lerobot_experts, diffusion_experts, inputs, regime):
-    from moira.policies.lerobot import lerobot_backend
+    from moira.engine.lerobot_backend import lerobot_backend
 
     *_, by_task = lerobot_experts
     base, adapters = diffusion_experts

@@ -50,7 +50,7 @@ def _pool(base, adapters, by_task, inputs):
 
 @pytest.mark.parametrize("regime", regime_names())
 def test_actions_equal_lerobot_peft_inference_in_every_regime(lerobot_experts, inputs, regime):
-    from moira.policies.lerobot import lerobot_backend
+    from moira.engine.lerobot_backend import lerobot_backend
 
     _, base, adapters, by_task = lerobot_experts
     backend = lerobot_backend(base, {"push": adapters["push-v3"], "reach": adapters["reach-v3"], "bare": None},
@@ -87,7 +87,7 @@ def test_lerobot_policy_select_action_queue_and_reset(lerobot_experts, inputs):
 
 def test_missing_input_is_a_clear_error(lerobot_experts):
     from moira.errors import InputError
-    from moira.policies.lerobot import lerobot_backend
+    from moira.engine.lerobot_backend import lerobot_backend
 
     _, base, adapters, _ = lerobot_experts
     backend = lerobot_backend(base, {"push": adapters["push-v3"]})  # no inputs mapping for the env state

@@ -69,8 +69,15 @@ def test_composite_splits_one_batch_per_sub_backend_and_keeps_row_order():
         np.testing.assert_array_equal(out[i], owner[e].expected(e, obs[i]))
     assert a.batches == [["drawer", "pusher"]] and b.batches == [["generalist", "generalist"]]
     comp.prepare("generalist")
-    comp.reset("pusher")
-    assert b.prepared == ["generalist"] and a.resets == ["pusher"]
+    assert b.prepared == ["generalist"]
+    # each part is its own lane; an episode's state lives on the part of its expert, and a switch
+    # to another part ends it on the old one
+    assert comp.lane("drawer") == comp.lane("pusher") != comp.lane("generalist")
+    comp.begin("ep", "pusher")
+    comp.begin("ep", "generalist")
+    comp.end("ep")
+    assert a.begins == [("ep", "pusher")] and b.begins == [("ep", "generalist")]
+    assert a.ends == b.ends == ["ep", "ep"]  # ended on the others at each begin, then on all
 
 
 def test_composite_refusals():
@@ -86,7 +93,7 @@ def test_a_failing_sub_backend_fails_with_its_own_error_and_the_others_still_ser
     from moira.policies.remote import RemoteExpertError
 
     class Down(EchoBackend):
-        def infer_batch(self, observations, expert_ids):
+        def infer_batch(self, observations, expert_ids, episode_ids=None):
             raise RemoteExpertError(expert_ids[0], "ws://127.0.0.1:1", "unreachable")
 
     comp = CompositeBackend([EchoBackend(["drawer", "pusher", "bowl"]), Down(["generalist"])])
@@ -129,7 +136,7 @@ def test_remote_that_is_slow_times_out_then_recovers():
     from websockets.sync.server import serve
 
     from moira.policies.remote import RemoteExpertError, RemotePolicy
-    from moira.server import wire
+    from moira import wire
 
     calls = []
 
@@ -186,7 +193,7 @@ def test_a_remote_that_answers_garbage_fails_as_that_expert():
     from websockets.sync.server import serve
 
     from moira.policies.remote import RemoteExpertError, RemotePolicy
-    from moira.server import wire
+    from moira import wire
 
     replies = [b"\xc1 not msgpack", wire.packb({"actions": np.full((4, 2), np.nan, np.float32)}),
                wire.packb({"actions": [["a", "b"]]}), wire.packb({"actions": np.ones((4, 2), np.float32)})]
@@ -207,3 +214,109 @@ def test_a_remote_that_answers_garbage_fails_as_that_expert():
         np.testing.assert_array_equal(p.infer(fake_observation(prompt="x"))["actions"], np.ones((4, 2), np.float32))
     finally:
         server.shutdown()
+
+
+class StubRemote:
+    """An openpi-protocol server on loopback: metadata, then one reply per request, held until
+    ``release`` is set (never, for a hung server); records each connection's requests."""
+
+    def __init__(self, hold: bool = False):
+        pytest.importorskip("websockets")
+        from websockets.sync.server import serve
+
+        from moira import wire
+
+        self.release = threading.Event()
+        if not hold:
+            self.release.set()
+        self.received = threading.Event()
+        self.connections: list[list[str]] = []
+        self.closed = 0
+
+        def handler(ws):
+            mine: list[str] = []
+            self.connections.append(mine)
+            ws.send(wire.packb({"action_horizon": 4}))
+            try:
+                for msg in ws:
+                    mine.append(wire.unpackb(msg)["prompt"])
+                    self.received.set()
+                    if not self.release.wait(30):
+                        return
+                    ws.send(wire.packb({"actions": np.full((4, 2), len(mine), np.float32)}))
+            finally:
+                self.closed += 1
+
+        self.server = serve(handler, "127.0.0.1", 0)
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+        self.url = f"ws://127.0.0.1:{self.server.socket.getsockname()[1]}"
+
+    def stop(self):
+        self.release.set()
+        self.server.shutdown()
+
+
+def _wait_for(cond, timeout=10.0):
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < timeout, "condition not reached in time"
+        time.sleep(0.01)
+
+
+def test_a_remote_expert_keeps_one_connection_per_episode():
+    from moira.engine import PolicyBackend
+    from moira.policies.remote import RemotePolicy
+
+    stub = StubRemote()
+    try:
+        backend = CompositeBackend([EchoBackend(["drawer", "bowl"]),
+                                    PolicyBackend({"generalist": RemotePolicy(stub.url, timeout_s=5, expert_id="generalist")})])
+        engine = Engine(_router(), backend)
+        for eid in ("r1", "r2"):
+            engine.start("anything", episode_id=eid, expert_id="generalist")
+        for _ in range(2):
+            out = engine.infer({"r1": fake_observation(), "r2": fake_observation()})
+        assert out["r1"].chunk[0, 0] == out["r2"].chunk[0, 0] == 2  # each connection saw its own 2 requests
+        assert sorted(map(len, stub.connections)) == [2, 2]
+        engine.end("r1")
+        _wait_for(lambda: stub.closed == 1)  # the episode's connection closes with it
+        # a new prompt is a new episode for the remote too: a connection of its own
+        again = "does every household task reasonably well"  # routed to the generalist again
+        assert engine.infer({"r2": fake_observation(prompt=again)})["r2"].expert == "generalist"
+        _wait_for(lambda: len(stub.connections) == 3)
+        assert stub.connections[-1] == [again]
+        backend.close()
+    finally:
+        stub.stop()
+
+
+@pytest.mark.parametrize("hung", [False, True], ids=["slow", "hung"])
+def test_a_slow_or_hung_remote_delays_only_its_own_robots(hung):
+    from moira.engine import PolicyBackend
+    from moira.policies.remote import RemoteExpertError, RemotePolicy
+    from moira.server.scheduler import Scheduler
+
+    stub = StubRemote(hold=True)
+    local = EchoBackend(["drawer", "bowl"])
+    remote = RemotePolicy(stub.url, timeout_s=0.5 if hung else 30, expert_id="generalist")
+    engine = Engine(_router(), CompositeBackend([local, PolicyBackend({"generalist": remote})]))
+    engine.start("anything", episode_id="far", expert_id="generalist")
+    engine.start("open the top drawer", episode_id="near", expert_id="drawer")
+    sch = Scheduler(engine)
+    try:
+        held = sch.infer("far", fake_observation(prompt="anything"))
+        assert stub.received.wait(10)  # the remote has the request and sits on it
+        for k in range(5):  # the local robot is served meanwhile, with its own actions
+            r = sch.infer("near", fake_observation(float(k))).result(timeout=10)
+            np.testing.assert_array_equal(r.chunk, local.expected("drawer", fake_observation(float(k))))
+        if hung:
+            with pytest.raises(RemoteExpertError, match=r"remote expert 'generalist' .*no reply within 0.5 s"):
+                held.result(timeout=10)
+        else:
+            assert not held.done()
+            stub.release.set()
+            assert held.result(timeout=10).chunk[0, 0] == 1
+    finally:
+        sch.close()
+        stub.stop()
+        engine.backend.close()

@@ -7,6 +7,7 @@ import threading
 import pytest
 
 from moira.engine import Engine, RouteCache
+from moira.engine.route_cache import decision_bytes
 from moira.errors import AbstentionError, InputError
 from moira.routers import make_router
 from moira.testing import EchoBackend, fake_observation, hashing_encoder, tiny_pool
@@ -19,6 +20,7 @@ class CountingRouter:
 
     def __init__(self, router):
         self.inner, self.pool, self.name = router, router.pool, router.name
+        self.threshold = router.threshold
         self.asked: list[str] = []
 
     def route(self, text, exclude_task=None):
@@ -44,7 +46,9 @@ def test_lru_keeps_capacity_and_evicts_the_least_recently_used():
     r.asked.clear()
     cache.route([DRAWER, BOWL], r.route_batch)
     assert r.asked == [BOWL]
-    assert cache.stats() == {"hits": 2, "misses": 4, "size": 2, "capacity": 2}
+    stats = cache.stats()
+    assert {k: stats[k] for k in ("hits", "misses", "size", "capacity")} == {"hits": 2, "misses": 4, "size": 2, "capacity": 2}
+    assert 0 < stats["bytes"] == cache.nbytes <= stats["max_bytes"]
 
 
 def test_a_hit_is_the_same_decision_flagged_cached_with_its_own_lookup_time():
@@ -75,17 +79,46 @@ def test_a_failing_router_stores_nothing():
     assert len(cache) == 0
 
 
-def test_decisions_of_a_large_pool_are_bounded_by_their_scores_too():
-    r = _router()  # three experts: each decision holds 3 scores and 3 probabilities
-    cache = RouteCache(100, max_scores=13)
-    cache.route([DRAWER, BOWL, "go to the kitchen"], r.route_batch)
-    assert len(cache) == 2  # 3 x 6 scores > 13: the least recent went
+def test_the_cache_is_bounded_in_bytes_not_only_in_entries():
+    """Long prompts (or a large pool's scores) weigh more: the cache keeps fewer, never more memory."""
+    r = _router()
+    long = [f"{DRAWER} {'please ' * 400}{i}" for i in range(3)]  # ~2.8 kB texts
+    one = decision_bytes(r.inner.route(long[0]))
+    cache = RouteCache(100, max_bytes=int(2.5 * one))
+    cache.route(long, r.route_batch)
+    assert len(cache) == 2 and cache.nbytes <= 2.5 * one  # the least recent went
     r.asked.clear()
-    cache.route([BOWL, "go to the kitchen"], r.route_batch)
+    cache.route(long[1:], r.route_batch)
     assert r.asked == []
-    cache.clear()
-    cache.route([BOWL], r.route_batch)
-    assert r.asked == [BOWL] and len(cache) == 1
+    cache.route(long[:1], r.route_batch)
+    assert r.asked == long[:1] and len(cache) == 2
+    # a decision weighs its text: the same decision of a short text weighs much less
+    assert decision_bytes(r.inner.route(DRAWER)) < one / 3
+
+
+def test_a_hit_is_a_copy_no_episode_shares_a_score_map_with_another():
+    r = _router()
+    cache = RouteCache(8)
+    first = cache.route([DRAWER], r.route_batch)[0]
+    hit = cache.route([DRAWER], r.route_batch)[0]
+    hit.scores["drawer"] = -99.0
+    hit.probabilities.clear()
+    again = cache.route([DRAWER], r.route_batch)[0]
+    assert again.scores == first.scores and again.probabilities == first.probabilities
+
+
+def test_a_changed_router_or_threshold_never_answers_from_old_decisions():
+    pool = tiny_pool()
+    eng = Engine(_router(pool), EchoBackend(pool.ids), route_cache=8)
+    assert not eng.route([DRAWER])[0].abstained
+    eng.router.inner.threshold = 1.0  # the same router object, a stricter threshold
+    eng.router.threshold = 1.0
+    d = eng.route([DRAWER])[0]
+    assert d.abstained and "cached" not in d.flags
+    eng.router = _router(pool)  # another router: the old one's decisions are gone
+    d = eng.route([DRAWER])[0]
+    assert not d.abstained and "cached" not in d.flags
+    assert eng.router.asked == [DRAWER]
 
 
 def test_capacity_must_be_positive():

@@ -1,6 +1,7 @@
-"""The server over test doubles: HTTP and websocket paths, every bad input, isolation, reaping, metrics,
-dynamic batching across connections. No real model: tiny policies whose actions depend on the
-expert and the observation, so a reply from the wrong expert or the wrong robot shows."""
+"""The server over test doubles: HTTP and websocket paths, every bad input, limits, isolation,
+reaping, metrics, episodes and their records, continuous batching across connections. No real
+model: tiny policies whose actions depend on the expert and the observation, so a reply from the
+wrong expert or the wrong robot shows."""
 
 import threading
 import time
@@ -15,11 +16,11 @@ from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
 from moira.engine import Engine, PolicyBackend, check_state
-from moira.errors import AdapterError, InputError
+from moira.errors import AdapterError, BackendError, InputError
 from moira.routers import make_router
-from moira.server import wire
+from moira import wire
 from moira.server.app import ServerConfig, build_app
-from moira.server.batching import Batcher
+from moira.server.scheduler import Scheduler
 from moira.testing import hashing_encoder, tiny_pool
 from moira.testing.processes import serve_in_thread
 
@@ -29,6 +30,8 @@ DRAWER, BOWL = "open the top drawer", "put the black bowl on the plate"
 
 class LinearPolicy:
     """actions (4, 2) = W_expert @ state: depends on both the expert and the observation."""
+
+    stateless = True
 
     def __init__(self, seed: int):
         self.w = np.random.default_rng(seed).normal(size=(8, 3)).astype(np.float32)
@@ -44,6 +47,9 @@ class LinearPolicy:
 
 
 class Backend(PolicyBackend):
+    def lane(self, expert_id):
+        return "local"  # one lane, as adapters on one backbone: a batch mixes experts
+
     def check_observation(self, obs):
         check_state(obs, STATE, 3)
 
@@ -195,7 +201,9 @@ def test_route_cache_counts_in_metrics_and_healthz():
         assert "moira_route_cache_hits_total 1.0" in text and "moira_route_cache_misses_total 1.0" in text
         # the cached decision's microsecond lookup is not counted as routing time
         assert 'moira_route_seconds_count{expert="drawer"} 1.0' in text
-        assert c.get("/healthz").json()["route_cache"] == {"hits": 1, "misses": 1, "size": 1, "capacity": 8}
+        rc = c.get("/healthz").json()["route_cache"]
+        assert {k: rc[k] for k in ("hits", "misses", "size", "capacity")} == {"hits": 1, "misses": 1, "size": 1, "capacity": 8}
+        assert 0 < rc["bytes"] <= rc["max_bytes"]
 
 
 def test_openapi_schema_is_served(server):
@@ -292,20 +300,50 @@ def test_websocket_token():
             assert wire.unpackb(ws.receive_bytes())["token_required"] is True
 
 
-def test_abstention_without_fallback_is_refused_for_that_robot_only():
+def test_a_refusal_is_said_and_the_connection_stays_open_for_the_next_instruction():
     pool = tiny_pool(fallback=None)
     policies = {eid: LinearPolicy(i) for i, eid in enumerate(pool.ids)}
     router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False,
-                         threshold=0.99)  # every decision abstains
+                         threshold=0.9)  # "juggle three oranges" (confidence 1/3) abstains; the examples do not
     engine = Engine(router, Backend(policies, horizon=4, action_dim=2))
     with TestClient(build_app(engine)) as c:
         with c.websocket_connect("/") as ws:
             ws.receive_bytes()
             ws.send_bytes(wire.packb(obs((1, 2, 3), "juggle three oranges")))
+            text = ws.receive_text()
+            assert text.startswith("AbstentionError:") and "no fallback" in text and "\n" not in text
+            assert engine.live == []
+            # the same connection takes the next instruction (an episode of its own)
+            ws.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))
+            r = wire.unpackb(ws.receive_bytes())
+            assert r["expert"] == "drawer" and r["out_of_scope"] is False and r["episode_id"] in engine.live
+            np.testing.assert_allclose(r["actions"], expected(policies, "drawer", np.float32([1, 2, 3])), rtol=1e-6)
+            # a refused new prompt ends the running episode: the next observation needs a prompt again
+            ws.send_bytes(wire.packb(obs((1, 2, 3), "juggle three oranges")))
+            assert ws.receive_text().startswith("AbstentionError:")
+            ws.send_bytes(wire.packb(obs((1, 2, 3))))
             text, code = _refusal(ws)
-            assert text.startswith("AbstentionError:") and "no fallback" in text and code == 1008
+            assert "must carry a 'prompt'" in text and code == 1008
         r = c.post("/v1/episodes", json={"instruction": "juggle three oranges"})
         assert r.status_code == 422 and "no fallback" in r.json()["detail"]
+
+
+def test_out_of_scope_instructions_are_flagged_in_every_reply():
+    pool = tiny_pool()  # with its generalist as fallback
+    policies = {eid: LinearPolicy(i) for i, eid in enumerate(pool.ids)}
+    router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False,
+                         threshold=0.9)
+    with TestClient(build_app(Engine(router, Backend(policies, horizon=4, action_dim=2)))) as c:
+        with c.websocket_connect("/") as ws:
+            ws.receive_bytes()
+            ws.send_bytes(wire.packb(obs((1, 2, 3), "juggle three oranges")))
+            r = wire.unpackb(ws.receive_bytes())
+            assert r["out_of_scope"] is True and r["expert"] == "generalist" and r["predicted"] != "generalist"
+            ws.send_bytes(wire.packb(obs((1, 2, 3))))
+            assert wire.unpackb(ws.receive_bytes())["out_of_scope"] is True  # every reply of the episode
+        c.post("/v1/episodes", json={"instruction": "juggle three oranges", "episode_id": "h"})
+        a = c.post("/v1/episodes/h/act", json={"observation": {STATE: [1, 2, 3]}}).json()
+        assert a["out_of_scope"] is True and a["expert"] == "generalist"
 
 
 def test_an_adapter_that_goes_bad_fails_only_its_experts_requests(server):
@@ -325,18 +363,109 @@ def test_an_adapter_that_goes_bad_fails_only_its_experts_requests(server):
     assert c.post("/v1/episodes/b/act", json={"observation": {STATE: [1, 2, 3]}}).status_code == 503
 
 
-def test_disconnect_mid_request_ends_its_episode_and_harms_no_one(server):
+def test_a_robot_that_disconnects_mid_request_ends_its_episode_and_harms_no_one(server):
     c, engine, policies, app = server
     with c.websocket_connect("/") as other:
         other.receive_bytes()
-        for _ in range(3):
+        gone = []
+        for k in range(3):
             with c.websocket_connect("/") as ws:
                 ws.receive_bytes()
-                ws.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))
+                ws.send_bytes(wire.packb(obs((k, 2, 3), DRAWER)))
+                r = wire.unpackb(ws.receive_bytes())
+                assert r["episode_id"] in engine.live  # the episode runs
+                gone.append(r["episode_id"])
+                ws.send_bytes(wire.packb(obs((k, 2, 3))))
             # closed without reading the reply
         other.send_bytes(wire.packb(obs((1, 2, 3), BOWL)))
-        assert wire.unpackb(other.receive_bytes())["expert"] == "bowl"
-        _wait(lambda: len(engine.live) == 1)
+        mine = wire.unpackb(other.receive_bytes())
+        assert mine["expert"] == "bowl"
+        _wait(lambda: engine.live == [mine["episode_id"]])
+    for eid in gone:  # their records are kept, ended
+        rec = c.get(f"/v1/episodes/{eid}").json()
+        assert rec["ended_s"] is not None and rec["steps"] >= 1 and rec["decisions"][0]["expert"] == "drawer"
+
+
+def test_each_new_prompt_on_a_connection_is_an_episode_of_its_own_with_its_record(server):
+    c, engine, policies, _ = server
+    with c.websocket_connect("/") as ws:
+        ws.receive_bytes()
+        ws.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))
+        first = wire.unpackb(ws.receive_bytes())
+        ws.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))  # the same prompt again: the same episode
+        same = wire.unpackb(ws.receive_bytes())
+        ws.send_bytes(wire.packb(obs((1, 2, 3), BOWL)))
+        second = wire.unpackb(ws.receive_bytes())
+        assert first["episode_id"] == same["episode_id"] != second["episode_id"]
+        assert first["routed"] and not same["routed"] and second["routed"] and second["expert"] == "bowl"
+        assert engine.live == [second["episode_id"]]
+        rec = c.get(f"/v1/episodes/{first['episode_id']}").json()
+        assert rec["steps"] == 2 and rec["ended_s"] is not None and [d["expert"] for d in rec["decisions"]] == ["drawer"]
+        live = c.get(f"/v1/episodes/{second['episode_id']}").json()
+        assert live["ended_s"] is None and live["steps"] == 1
+    assert c.get("/v1/episodes/ghost").status_code == 404
+
+
+def test_prompts_over_the_limit_are_refused_on_every_transport_before_any_model_sees_them():
+    engine, _ = make_engine()
+    asked = []
+    real = engine.router.route_batch
+    engine.router.route_batch = lambda texts, *a, **k: asked.extend(texts) or real(texts, *a, **k)
+    long = "open the top drawer " * 5  # 100 characters
+    with TestClient(build_app(engine, ServerConfig(max_prompt_chars=60))) as c:
+        for path, body in (("/v1/route", {"instruction": long}), ("/v1/episodes", {"instruction": long})):
+            r = c.post(path, json=body)
+            assert r.status_code == 422 and "limit of 60" in r.json()["detail"], r.text
+        assert c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "e"}).status_code == 201
+        r = c.post("/v1/episodes/e/act", json={"observation": {STATE: [1, 2, 3], "prompt": long}})
+        assert r.status_code == 422 and "limit of 60" in r.json()["detail"]
+        with c.websocket_connect("/") as ws:
+            ws.receive_bytes()
+            ws.send_bytes(wire.packb(obs((1, 2, 3), long)))
+            text, code = _refusal(ws)
+            assert "100 characters" in text and "limit of 60" in text and code == 1008
+    assert long.strip() not in asked and asked == [DRAWER]
+
+
+def test_connections_over_the_limit_are_refused_at_the_handshake():
+    engine, _ = make_engine()
+    with TestClient(build_app(engine, ServerConfig(max_connections=2))) as c:
+        with c.websocket_connect("/") as a, c.websocket_connect("/") as b:
+            a.receive_bytes()
+            b.receive_bytes()
+            with pytest.raises(WebSocketDenialResponse) as info, c.websocket_connect("/"):
+                pass
+            assert info.value.status_code == 503 and "limit of 2 connections" in info.value.text
+            assert c.get("/healthz").json()["connections"] == 2
+        _wait(lambda: c.get("/healthz").json()["connections"] == 0)
+        with c.websocket_connect("/") as again:  # room again
+            assert wire.unpackb(again.receive_bytes())["pool"] == "tiny"
+
+
+def test_live_episodes_over_the_limit_and_episodes_per_connection_are_refused():
+    engine, _ = make_engine()
+    with TestClient(build_app(engine, ServerConfig(max_episodes=2, max_episodes_per_connection=2))) as c:
+        for eid in ("e1", "e2"):
+            assert c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": eid}).status_code == 201
+        r = c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "e3"})
+        assert r.status_code == 503 and "limit of 2 live episodes" in r.json()["detail"]
+        c.delete("/v1/episodes/e1")
+        assert c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "e3"}).status_code == 201
+        with c.websocket_connect("/") as ws:  # a websocket episode counts too
+            ws.receive_bytes()
+            ws.send_bytes(wire.packb(obs((1, 2, 3), DRAWER)))
+            text, code = _refusal(ws)
+            assert "limit of 2 live episodes" in text and code == 1013
+        c.delete("/v1/episodes/e2")
+        c.delete("/v1/episodes/e3")
+        with c.websocket_connect("/") as ws:
+            ws.receive_bytes()
+            for prompt in (DRAWER, BOWL):
+                ws.send_bytes(wire.packb(obs((1, 2, 3), prompt)))
+                assert "actions" in wire.unpackb(ws.receive_bytes())
+            ws.send_bytes(wire.packb(obs((1, 2, 3), "close the bottom drawer")))
+            text, code = _refusal(ws)
+            assert "limit of 2 episodes" in text and code == 1008
 
 
 def test_abandoned_episodes_are_reaped():
@@ -347,43 +476,159 @@ def test_abandoned_episodes_are_reaped():
         assert c.post("/v1/episodes/gone/act", json={"observation": {STATE: [0, 0, 0]}}).status_code == 404
 
 
-# -- batching ---------------------------------------------------------------------------------------
-def test_batcher_serves_waiting_requests_in_one_engine_call_and_isolates_a_bad_expert():
-    engine, policies = make_engine()
+# -- scheduling -------------------------------------------------------------------------------------
+def _counting_runs(engine):
+    """Record the episodes of every ``engine.run`` call."""
     calls = []
-    real = engine.infer
+    real = engine.run
 
-    def counting(reqs, **kw):
-        calls.append(sorted(reqs))
-        return real(reqs, **kw)
+    def counting(jobs):
+        calls.append(sorted(j.episode_id for j in jobs))
+        return real(jobs)
 
-    engine.infer = counting
+    engine.run = counting
+    return calls
+
+
+def test_scheduler_serves_queued_requests_in_one_engine_run_and_isolates_a_bad_expert():
+    engine, policies = make_engine()
+    calls = _counting_runs(engine)
     for eid, text in (("a", DRAWER), ("b", BOWL), ("c", DRAWER)):
         engine.start(text, episode_id=eid)
-    b = Batcher(engine, max_batch=8, window_ms=10_000, expected=lambda: 3)
+    # an opt-in window with max_batch 3: the batch closes when the third request is in
+    sch = Scheduler(engine, max_batch=3, window_ms=10_000)
     try:
-        futs = {e: b.infer(e, obs((1, 2, 3))) for e in "abc"}
+        futs = {e: sch.infer(e, obs((1, 2, 3))) for e in "abc"}
         res = {e: f.result(timeout=10) for e, f in futs.items()}
-        assert calls == [["a", "b", "c"]] and b.stats.mean_size == 3
+        assert calls == [["a", "b", "c"]] and sch.stats.mean_size == 3
         assert {e: r.expert for e, r in res.items()} == {"a": "drawer", "b": "bowl", "c": "drawer"}
         assert all(r.timing["batch_size"] == 3 for r in res.values())
-        # the bowl adapter goes bad: the mixed batch fails, is retried per expert, only "b" fails
+        # the bowl policy goes bad: its row fails alone, the others' chunks of the same call are served
         policies["bowl"].broken = True
         calls.clear()
-        futs = {e: b.infer(e, obs((1, 2, 3))) for e in "abc"}
+        futs = {e: sch.infer(e, obs((1, 2, 3))) for e in "abc"}
         with pytest.raises(AdapterError):
             futs["b"].result(timeout=10)
         assert futs["a"].result(timeout=10).expert == "drawer" and futs["c"].result(timeout=10).expert == "drawer"
-        assert calls[0] == ["a", "b", "c"] and sorted(calls[1:]) == [["a", "c"], ["b"]]
-        # a second request of an episode already in the batch waits for the next batch
-        policies["bowl"].broken = False
-        calls.clear()
-        b.window_s = 0.05  # the batch of the held-back request waits no longer for others
-        f1, f2, f3 = b.infer("a", obs((1, 2, 3))), b.infer("a", obs((3, 2, 1))), b.infer("b", obs((1, 1, 1)))
-        assert f1.result(timeout=10).chunk is not f2.result(timeout=10).chunk and f3.result(timeout=10).expert == "bowl"
-        assert all(len(set(c)) == len(c) for c in calls)
+        assert calls == [["a", "b", "c"]]
     finally:
-        b.close()
+        sch.close()
+
+
+class WholeBatchBackend(Backend):
+    """Fails a whole batch holding a broken expert, as a regime's forward pass does."""
+
+    def infer_batch(self, observations, expert_ids, episode_ids=None):
+        for e in expert_ids:
+            if self.policies[e].broken:
+                raise AdapterError(f"adapters/{e}/adapter_model.safetensors: checksum changed since registration")
+        return super().infer_batch(observations, expert_ids, episode_ids)
+
+
+def test_a_batch_that_fails_whole_is_served_again_per_expert_so_only_the_bad_expert_fails():
+    pool = tiny_pool()
+    policies = {eid: LinearPolicy(i) for i, eid in enumerate(pool.ids)}
+    router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False)
+    engine = Engine(router, WholeBatchBackend(policies, horizon=4, action_dim=2))
+    calls = _counting_runs(engine)
+    for eid, text in (("a", DRAWER), ("b", BOWL), ("c", DRAWER)):
+        engine.start(text, episode_id=eid)
+    policies["bowl"].broken = True
+    sch = Scheduler(engine, max_batch=3, window_ms=10_000)
+    try:
+        futs = {e: sch.infer(e, obs((1, 2, 3))) for e in "abc"}
+        with pytest.raises(AdapterError, match="checksum"):
+            futs["b"].result(timeout=10)
+        for e in "ac":
+            np.testing.assert_array_equal(futs[e].result(timeout=10).chunk, expected(policies, "drawer", np.float32([1, 2, 3])))
+        assert calls[0] == ["a", "b", "c"] and sorted(calls[1:]) == [["a", "c"], ["b"]]
+        assert sch.stats.retried_batches == 1
+    finally:
+        sch.close()
+
+
+def test_a_second_request_of_an_episode_waits_for_the_first_and_sees_its_state():
+    engine, policies = make_engine()
+    calls = _counting_runs(engine)
+    engine.start(DRAWER, episode_id="a")
+    sch = Scheduler(engine, max_batch=8, window_ms=50)
+    try:
+        f1, f2, f3 = sch.infer("a", obs((1, 2, 3))), sch.infer("a", obs((3, 2, 1), BOWL)), sch.infer("b", obs((1, 1, 1), BOWL))
+        r1, r2, r3 = f1.result(timeout=10), f2.result(timeout=10), f3.result(timeout=10)
+        assert all(len(set(c)) == len(c) for c in calls) and len(calls) >= 2  # never twice in one batch
+        assert r1.expert == "drawer" and r2.expert == "bowl" and r2.routed and r3.expert == "bowl"
+        np.testing.assert_array_equal(r2.chunk, expected(policies, "bowl", np.float32([3, 2, 1])))
+    finally:
+        sch.close()
+
+
+class GatedBackend(Backend):
+    """A backend whose lane ``slow`` blocks until ``gate`` is set; every call is recorded."""
+
+    def __init__(self, policies, lanes):
+        super().__init__(policies, horizon=4, action_dim=2)
+        self.lanes, self.gate, self.entered = lanes, threading.Event(), threading.Event()
+        self.calls = []
+
+    def lane(self, expert_id):
+        return self.lanes[expert_id]
+
+    def infer_batch(self, observations, expert_ids, episode_ids=None):
+        self.calls.append(list(episode_ids))
+        if self.lanes[expert_ids[0]] == "slow":
+            self.entered.set()
+            assert self.gate.wait(20)
+        return super().infer_batch(observations, expert_ids, episode_ids)
+
+
+def _gated_engine(slow_expert="bowl"):
+    pool = tiny_pool()
+    policies = {eid: LinearPolicy(i) for i, eid in enumerate(pool.ids)}
+    backend = GatedBackend(policies, {e: ("slow" if e == slow_expert else "fast") for e in pool.ids})
+    router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False)
+    return Engine(router, backend), policies, backend
+
+
+def test_a_slow_lane_holds_up_no_other_lane():
+    engine, policies, backend = _gated_engine()
+    engine.start(BOWL, episode_id="slow-robot")
+    engine.start(DRAWER, episode_id="fast-robot")
+    sch = Scheduler(engine)
+    try:
+        held = sch.infer("slow-robot", obs((1, 2, 3)))
+        assert backend.entered.wait(10)  # the bowl lane is stuck in its backend call
+        for k in range(5):  # the drawer lane serves on meanwhile
+            r = sch.infer("fast-robot", obs((k, 1, 1))).result(timeout=10)
+            np.testing.assert_array_equal(r.chunk, expected(policies, "drawer", np.float32([k, 1, 1])))
+        assert not held.done()
+        backend.gate.set()
+        assert held.result(timeout=10).expert == "bowl"
+    finally:
+        backend.gate.set()
+        sch.close()
+
+
+def test_requests_that_arrive_while_a_lane_computes_form_its_next_batch():
+    """Continuous batching: no window, nothing waits for robots that have not sent; what queues
+    while the worker is busy is served together the moment it is free."""
+    engine, policies, backend = _gated_engine(slow_expert="drawer")
+    for k in range(4):
+        engine.start(DRAWER, episode_id=f"r{k}")
+    sch = Scheduler(engine)  # window 0
+    try:
+        first = sch.infer("r0", obs((0, 1, 1)))
+        assert backend.entered.wait(10)  # served alone, at once
+        rest = [sch.infer(f"r{k}", obs((k, 1, 1))) for k in (1, 2, 3)]
+        time.sleep(0.05)
+        backend.gate.set()
+        assert first.result(timeout=10).timing["batch_size"] == 1
+        out = [f.result(timeout=10) for f in rest]
+        assert backend.calls == [["r0"], ["r1", "r2", "r3"]] and all(r.timing["batch_size"] == 3 for r in out)
+        for k, r in zip((1, 2, 3), out, strict=True):
+            np.testing.assert_array_equal(r.chunk, expected(policies, "drawer", np.float32([k, 1, 1])))
+    finally:
+        backend.gate.set()
+        sch.close()
 
 
 def test_observations_the_server_checked_are_not_checked_again_in_the_engine():
@@ -402,7 +647,7 @@ def test_observations_the_server_checked_are_not_checked_again_in_the_engine():
         engine.infer({"x": obs((1, 2), DRAWER)})
 
 
-def test_batcher_a_robot_rerouted_to_a_bad_expert_fails_alone():
+def test_scheduler_a_robot_rerouted_to_a_bad_expert_fails_alone():
     """Old bug: a failed batch was regrouped by each episode's expert *before* the batch's re-routing,
     so a robot whose new prompt routed it to an expert whose adapter went bad (disk-swap's activate
     raising AdapterError) sat in its old expert's group and failed every robot still on that expert."""
@@ -417,11 +662,13 @@ def test_batcher_a_robot_rerouted_to_a_bad_expert_fails_alone():
     engine.backend.prepare = prepare
     for eid in "abc":
         engine.start(DRAWER, episode_id=eid)
+    for eid in "abc":  # their drawer switch is done
+        engine.infer({eid: obs((0, 0, 0))})
     policies["bowl"].broken = True
-    b = Batcher(engine, max_batch=8, window_ms=10_000, expected=lambda: 3)
+    sch = Scheduler(engine, max_batch=3, window_ms=10_000)
     try:
-        futs = {"a": b.infer("a", obs((1, 2, 3))), "b": b.infer("b", obs((1, 2, 3), BOWL)),
-                "c": b.infer("c", obs((3, 2, 1)))}
+        futs = {"a": sch.infer("a", obs((1, 2, 3))), "b": sch.infer("b", obs((1, 2, 3), BOWL)),
+                "c": sch.infer("c", obs((3, 2, 1)))}
         with pytest.raises(AdapterError, match="bowl"):
             futs["b"].result(timeout=10)
         for e, state in (("a", (1, 2, 3)), ("c", (3, 2, 1))):
@@ -429,21 +676,72 @@ def test_batcher_a_robot_rerouted_to_a_bad_expert_fails_alone():
             assert r.expert == "drawer"
             np.testing.assert_array_equal(r.chunk, expected(policies, "drawer", np.float32(state)))
     finally:
-        b.close()
+        sch.close()
 
 
-def test_batcher_isolates_one_bad_observation_in_a_batch():
+def test_scheduler_refuses_a_bad_observation_before_it_joins_a_batch():
     engine, _ = make_engine()
+    calls = _counting_runs(engine)
     for eid in "ab":
         engine.start(DRAWER, episode_id=eid)
-    b = Batcher(engine, max_batch=8, window_ms=10_000, expected=lambda: 2)
+    sch = Scheduler(engine, max_batch=2, window_ms=50)
     try:
-        good, bad = b.infer("a", obs((1, 2, 3))), b.infer("b", {STATE: np.zeros(2, np.float32)})
-        assert good.result(timeout=10).expert == "drawer"
-        with pytest.raises(Exception, match="shape"):
+        good, bad = sch.infer("a", obs((1, 2, 3))), sch.infer("b", {STATE: np.zeros(2, np.float32)})
+        with pytest.raises(InputError, match="shape"):
             bad.result(timeout=10)
+        assert good.result(timeout=10).expert == "drawer"
+        assert calls == [["a"]]
     finally:
-        b.close()
+        sch.close()
+
+
+class FlakySession:
+    """A per-episode session that fails for one episode; counts what it was sent."""
+
+    def __init__(self, parent, fail):
+        self.parent, self.fail = parent, fail
+
+    def submit(self, o):
+        self.parent.sent.append(float(o[STATE][0]))
+        self.o = o
+
+    def result(self):
+        if self.fail:
+            raise BackendError("the remote timed out")
+        return {"actions": (self.parent.w @ np.asarray(self.o[STATE], np.float32)).reshape(4, 2)}
+
+
+class SessionPolicy(LinearPolicy):
+    stateless = False
+
+    def __init__(self, seed):
+        super().__init__(seed)
+        self.sent, self.fail_next = [], set()
+        self.opened = 0
+
+    def session(self):
+        self.opened += 1
+        return FlakySession(self, self.opened in self.fail_next)
+
+
+def test_a_failing_row_fails_alone_and_nothing_is_sent_twice():
+    pool = tiny_pool()
+    policies = {eid: SessionPolicy(i) for i, eid in enumerate(pool.ids)}
+    policies["drawer"].fail_next = {2}  # the second episode's session on drawer fails
+    router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False)
+    engine = Engine(router, Backend(policies, horizon=4, action_dim=2))
+    for eid in "abc":
+        engine.start(DRAWER, episode_id=eid)
+    sch = Scheduler(engine, max_batch=3, window_ms=10_000)
+    try:
+        futs = {e: sch.infer(e, obs((k, 2, 3))) for k, e in enumerate("abc")}
+        with pytest.raises(BackendError, match="timed out"):
+            futs["b"].result(timeout=10)
+        for k, e in ((0, "a"), (2, "c")):
+            np.testing.assert_allclose(futs[e].result(timeout=10).chunk, expected(policies, "drawer", np.float32([k, 2, 3])))
+        assert sorted(policies["drawer"].sent) == [0.0, 1.0, 2.0]  # one submit per request: no retry
+    finally:
+        sch.close()
 
 
 def running(app):

@@ -17,6 +17,8 @@ STATE = "observation/state"
 
 
 class _Policy:
+    stateless = True
+
     def infer(self, obs):
         return {"actions": np.zeros((4, 2), np.float32) + np.asarray(obs[STATE], np.float32).sum()}
 

@@ -6,8 +6,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from moira.server import wire
-from moira.server.wire import FrameTooLargeError, WireError, packb, unpackb
+from moira import wire
+from moira.wire import FrameTooLargeError, WireError, packb, unpackb
 
 
 def _raw(obj) -> bytes:

@@ -59,8 +59,8 @@ class BenchConfig:
     episodes: int = 2
     pool: str = "metaworld"
     regime: str = "multi-lora"
-    # The server's batch window (ms).
-    batch_window_ms: float = 5.0
+    # The server's batch window (ms; 0: continuous batching, the default).
+    batch_window_ms: float = 0.0
     # Rounds over all client counts (alternating); steps per second is the median over rounds.
     rounds: int = 3
     # The server's route cache (``moira serve --route-cache``; the in-process engine gets the same):
@@ -121,7 +121,7 @@ async def _client(port: int, c: int, states: np.ndarray, prompts: list[str], go:
                   ready: Callable[[], None]) -> tuple[list[dict[str, Any]], float]:
     from websockets.asyncio.client import connect
 
-    from moira.server import wire
+    from moira import wire
 
     # The load generator's own work stays out of the timed loop: frames are encoded before it and
     # replies decoded after it (every reply is still checked, below and in ``_cross_talk``).

@@ -39,7 +39,7 @@ from moira.benchmarks.serving_timing import (
     time_swaps_and_reads,
     time_switches,
 )
-from moira.serving.batching import batch_size
+from moira.serving.tensor_batches import batch_size
 from moira.serving.packed import empty_buffer
 from moira.serving.registry import make_regime
 from moira.serving.stats import module_bytes

@@ -1,35 +1,43 @@
 """Expert backends: what turns a batch of observations into action chunks for the episode engine.
 
-The engine (``moira.engine.episodes``) knows experts only by id; a backend runs them:
+The engine (``moira.engine.episodes``) knows experts only by id; a backend runs them. Each kind
+lives in its own module:
 
-* :class:`RegimeBackend` — experts are adapters on one backbone held by a ``ServingRegime``: one
-  ``infer_batch`` call per engine step, whatever mix of experts the batch holds;
-* :class:`PolicyBackend` — experts are arbitrary ``Policy`` objects (``infer``/``reset``), run one
-  observation at a time (a remote policy server, a LeRobot policy, a test double).
+* ``moira.engine.regime_backend.RegimeBackend`` — adapters on one backbone held by a
+  ``ServingRegime``: one ``infer_batch`` call per engine step, whatever mix of experts it holds;
+* ``moira.engine.policy_backend.PolicyBackend`` — arbitrary ``Policy`` objects (a remote policy
+  server, a LeRobot policy, a test double), with one policy state per episode;
+* ``moira.engine.lerobot_backend.LeRobotBackend`` — adapters on one LeRobot policy, in a regime;
+* ``moira.engine.composite.CompositeBackend`` — several of these as one (a mixed pool).
 
-``backend_for_pool(pool)`` builds the backend of a pool's own backbone (today ``metaworld-mlp``)
-with the pool's adapters and its bare backbone served through one regime; a pool with LeRobot or
-remote experts gets a ``moira.engine.mixed.CompositeBackend`` over one sub-backend per kind.
+``moira.engine.pool_backend.backend_for_pool`` builds the right one from a pool manifest.
 
-Usage::
+**Lanes.** Experts of one *lane* can share one ``infer_batch`` call (they run on the same
+backbone); experts of different lanes are independent, so a server runs each lane on its own
+worker and a slow or hung expert (a remote server) delays only the robots on its lane.
 
-    backend = backend_for_pool(load_pool("metaworld"), regime="multi-lora")
-    chunks = backend.infer_batch([obs_a, obs_b], ["mw_push", "mw_grasp"])   # (2, H, A)
+**Episodes.** ``begin(episode, expert)`` is called whenever an episode starts on an expert (or is
+re-routed to one: a new prompt is a new episode for the expert too) and ``end(episode)`` when it is
+over; a backend that keeps per-episode state (a remote connection, a stateful policy's queues)
+keeps one per episode and never lets one robot's episode reset another's.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from moira.errors import InputError, UnknownNameError
-from moira.policies.base import Policy
-from moira.types import OBS_PROMPT, OBS_STATE
+from moira.errors import BackendError, InputError
+
+__all__ = ["BACKBONE_EXPERT", "LOCAL_LANE", "Backend", "BatchRowErrors", "ExpertBackend", "check_state"]
 
 #: The expert id under which a pool's bare backbone (no adapter) is served.
 BACKBONE_EXPERT = "backbone"
+
+#: The lane of a backend whose experts all share one backbone.
+LOCAL_LANE = "local"
 
 
 @runtime_checkable
@@ -45,16 +53,30 @@ class ExpertBackend(Protocol):
         """The experts this backend can run."""
         ...
 
+    def lane(self, expert_id: str) -> Hashable:
+        """The lane of ``expert_id``: experts of one lane may share an ``infer_batch`` call."""
+        ...
+
     def prepare(self, expert_id: str) -> None:
         """Make ``expert_id`` ready to serve (a regime's ``activate``); the engine times it as the switch."""
         ...
 
-    def infer_batch(self, observations: Sequence[Mapping[str, Any]], expert_ids: Sequence[str]) -> np.ndarray:
-        """(B,) observations, sample ``i`` with ``expert_ids[i]`` → (B, H, A) float32 action chunks."""
+    def begin(self, episode_id: str, expert_id: str) -> None:
+        """Episode ``episode_id`` starts on ``expert_id`` (or is re-routed to it): fresh per-episode state."""
         ...
 
-    def reset(self, expert_id: str) -> None:
-        """An episode of ``expert_id`` starts: forget per-episode state (stateless backends do nothing)."""
+    def end(self, episode_id: str) -> None:
+        """Episode ``episode_id`` is over: release its per-episode state (unknown ids are ignored)."""
+        ...
+
+    def infer_batch(self, observations: Sequence[Mapping[str, Any]], expert_ids: Sequence[str],
+                    episode_ids: Sequence[str] | None = None) -> np.ndarray:
+        """(B,) observations, sample ``i`` with ``expert_ids[i]`` for episode ``episode_ids[i]`` →
+        (B, H, A) float32 action chunks."""
+        ...
+
+    def warm(self, texts: Sequence[str]) -> None:
+        """Compute what the experts derive from these instructions (text features) ahead of serving."""
         ...
 
     def check_observation(self, obs: Mapping[str, Any]) -> None:
@@ -64,6 +86,65 @@ class ExpertBackend(Protocol):
     def observation_spec(self) -> dict[str, Any]:
         """Observation keys → {"shape", "dtype"} (the server's metadata frame)."""
         ...
+
+    def close(self) -> None:
+        """Release what the backend holds."""
+        ...
+
+
+class Backend:
+    """Defaults for an ``ExpertBackend``: one lane, no per-episode state, nothing to warm or close.
+
+    Subclasses set ``horizon`` and ``action_dim`` and implement ``expert_ids`` and ``infer_batch``.
+    """
+
+    horizon: int = 0
+    action_dim: int = 0
+
+    @property
+    def expert_ids(self) -> list[str]:
+        raise NotImplementedError
+
+    def lane(self, expert_id: str) -> Hashable:
+        return LOCAL_LANE
+
+    def prepare(self, expert_id: str) -> None:
+        """Nothing to make ready."""
+
+    def begin(self, episode_id: str, expert_id: str) -> None:
+        """No per-episode state."""
+
+    def end(self, episode_id: str) -> None:
+        """No per-episode state."""
+
+    def warm(self, texts: Sequence[str]) -> None:
+        """Nothing derived from instructions."""
+
+    def check_observation(self, obs: Mapping[str, Any]) -> None:
+        if not isinstance(obs, Mapping):
+            raise InputError(f"an observation must be a dict, got {type(obs).__name__}")
+
+    def observation_spec(self) -> dict[str, Any]:
+        return {}
+
+    def close(self) -> None:
+        """Nothing held."""
+
+
+class BatchRowErrors(BackendError):
+    """Some rows of a batch failed; the others were served.
+
+    Attributes:
+        chunks: (B, H, A) float32, valid in the rows that did not fail (None if every row failed).
+        errors: row index → the exception that row failed with.
+    """
+
+    def __init__(self, chunks: np.ndarray | None, errors: Mapping[int, BaseException]):
+        self.chunks, self.errors = chunks, dict(errors)
+        # Set by ``Engine.run``: the lane's result for the good rows (``Engine.finish``).
+        self.result: Any = None
+        first = next(iter(self.errors.values()))
+        super().__init__(f"{len(self.errors)} of the batch's rows failed; the first: {first}")
 
 
 # -- observations -----------------------------------------------------------------------------------
@@ -85,170 +166,3 @@ def check_state(obs: Mapping[str, Any], key: str, dim: int) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise InputError(f"{key!r} holds NaN or infinite values")
     return arr
-
-
-class RegimeBackend:
-    """Experts that are adapters on one backbone held by a serving regime.
-
-    Args:
-        regime: a ``ServingRegime`` (its ``infer_batch`` serves every mixed-expert batch).
-        encode: observations → the backbone's batched inputs.
-        decode: the backbone's outputs → (B, H, A) float32.
-        horizon: H.
-        action_dim: A.
-        check: one observation → ``InputError`` if it cannot be served (default: no check).
-        spec: the observation keys with their shapes and dtypes.
-    """
-
-    def __init__(
-        self,
-        regime: Any,
-        encode: Callable[[Sequence[Mapping[str, Any]]], Any],
-        decode: Callable[[Any], np.ndarray],
-        horizon: int,
-        action_dim: int,
-        check: Callable[[Mapping[str, Any]], None] | None = None,
-        spec: Mapping[str, Any] | None = None,
-    ):
-        self.regime, self.encode, self.decode = regime, encode, decode
-        self.horizon, self.action_dim = int(horizon), int(action_dim)
-        self._check = check
-        self._spec = dict(spec or {})
-
-    @property
-    def expert_ids(self) -> list[str]:
-        return list(self.regime.expert_ids)
-
-    def prepare(self, expert_id: str) -> None:
-        self.regime.activate(expert_id)
-
-    def infer_batch(self, observations: Sequence[Mapping[str, Any]], expert_ids: Sequence[str]) -> np.ndarray:
-        out = self.decode(self.regime.infer_batch(self.encode(observations), list(expert_ids)))
-        return np.asarray(out, dtype=np.float32)
-
-    def reset(self, expert_id: str) -> None:
-        """Adapters on a feed-forward backbone keep no per-episode state."""
-
-    def check_observation(self, obs: Mapping[str, Any]) -> None:
-        if self._check is not None:
-            self._check(obs)
-
-    def observation_spec(self) -> dict[str, Any]:
-        return dict(self._spec)
-
-    def close(self) -> None:
-        self.regime.close()
-
-
-class PolicyBackend:
-    """Experts that are ``Policy`` objects, run one observation at a time.
-
-    Args:
-        policies: expert id → its ``Policy``.
-        horizon: H (None: taken from the first chunk a policy returns).
-        action_dim: A (None: likewise).
-    """
-
-    def __init__(self, policies: Mapping[str, Policy], horizon: int | None = None, action_dim: int | None = None):
-        if not policies:
-            raise InputError("a PolicyBackend needs at least one expert policy")
-        self.policies = dict(policies)
-        self.horizon = horizon if horizon is not None else 0
-        self.action_dim = action_dim if action_dim is not None else 0
-
-    @property
-    def expert_ids(self) -> list[str]:
-        return list(self.policies)
-
-    def _policy(self, expert_id: str) -> Policy:
-        try:
-            return self.policies[expert_id]
-        except KeyError:
-            raise UnknownNameError("expert of this backend", expert_id, self.policies) from None
-
-    def prepare(self, expert_id: str) -> None:
-        self._policy(expert_id)
-
-    def infer_batch(self, observations: Sequence[Mapping[str, Any]], expert_ids: Sequence[str]) -> np.ndarray:
-        if len(observations) != len(expert_ids):
-            raise InputError(f"{len(observations)} observations for {len(expert_ids)} expert ids")
-        chunks = [np.asarray(self._policy(e).infer(dict(o))["actions"], dtype=np.float32)
-                  for o, e in zip(observations, expert_ids, strict=True)]
-        shapes = {c.shape for c in chunks}
-        if len(shapes) != 1 or len(next(iter(shapes))) != 2:
-            raise InputError(f"expert policies returned action chunks of shapes {sorted(shapes)}; each must be (H, A), all alike")
-        h, a = next(iter(shapes))
-        self.horizon, self.action_dim = self.horizon or h, self.action_dim or a
-        return np.stack(chunks)
-
-    def reset(self, expert_id: str) -> None:
-        self._policy(expert_id).reset()
-
-    def check_observation(self, obs: Mapping[str, Any]) -> None:
-        if not isinstance(obs, Mapping):
-            raise InputError(f"an observation must be a dict, got {type(obs).__name__}")
-
-    def observation_spec(self) -> dict[str, Any]:
-        return {}
-
-
-# -- the pool's own backbone ------------------------------------------------------------------------
-def backend_for_pool(
-    pool: Any, regime: str = "multi-lora", device: str = "cpu", encoder: Any = None,
-    bare_expert: str | None = BACKBONE_EXPERT, **regime_opts: Any,
-) -> RegimeBackend:
-    """The backend serving a pool's adapters (and its bare backbone) on the pool's backbone.
-
-    Args:
-        pool: an ``ExpertPool`` whose manifest names a backbone with weights (``metaworld-mlp``).
-        regime: ``multi-lora`` | ``disk-swap`` | ``resident``.
-        device: where forward passes run.
-        encoder: the frozen text encoder the backbone conditions on (default: bundled MiniLM).
-        bare_expert: the id under which the backbone without any adapter is served (None: not served).
-        **regime_opts: regime options (``lru_size`` for disk-swap, ...).
-
-    Raises:
-        InputError: the pool names no backbone this function can build.
-    """
-    from moira.engine.mixed import backend_for_mixed_pool, is_mixed_pool
-
-    if is_mixed_pool(pool):  # LeRobot policies or remote servers beside (or instead of) adapters
-        return backend_for_mixed_pool(pool, regime=regime, device=device, encoder=encoder, bare_expert=bare_expert,
-                                      **regime_opts)
-    bb = pool.manifest.backbone
-    if bb is None or bb.path is None:
-        raise InputError(f"pool {pool.name!r} names no backbone weights; it can be served only by policies of its own "
-                         "(moira.engine.PolicyBackend)")
-    if bb.kind != "metaworld-mlp":
-        raise InputError(f"pool {pool.name!r}: no built-in backend for backbone kind {bb.kind!r} (known: metaworld-mlp)")
-    import torch
-
-    from moira.policies.metaworld_mlp import TextCache, load_backbone
-    from moira.serving import regime_from_pool
-
-    if encoder is None:
-        from moira.encoders import default_encoder
-
-        encoder = default_encoder()
-    path = pool.root / bb.path if pool.root is not None else bb.path
-    net = load_backbone(path, bb.config, bb.sha256)
-    cfg = net.config
-    opts = dict(regime_opts)
-    if bare_expert is not None:
-        opts["bare_expert"] = bare_expert
-    reg = regime_from_pool(regime, net, pool, device=device, **opts)
-    text = TextCache(encoder)
-
-    def encode(observations: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-        states = np.stack([np.asarray(o[OBS_STATE], dtype=np.float32) for o in observations])
-        emb = text([str(o[OBS_PROMPT]) for o in observations])
-        return {"state": torch.from_numpy(states), "text": torch.from_numpy(emb)}
-
-    def decode(out: Any) -> np.ndarray:
-        return out.detach().cpu().numpy()
-
-    def check(obs: Mapping[str, Any]) -> None:
-        check_state(obs, OBS_STATE, cfg.state_dim)
-
-    spec = {OBS_STATE: {"shape": [cfg.state_dim], "dtype": "float32"}, OBS_PROMPT: {"shape": [], "dtype": "str"}}
-    return RegimeBackend(reg, encode, decode, cfg.horizon, cfg.action_dim, check=check, spec=spec)

@@ -5,7 +5,7 @@ A LeRobot expert is a pretrained policy folder (``config.json`` + ``model.safete
 writes them) and, optionally, a PEFT LoRA adapter trained on it (``wrap_with_peft``,
 ``lerobot-train --peft.method_type=LORA``). Two ways to run one:
 
-* :func:`lerobot_backend` — several adapters over **one** loaded policy, held by a MoIRA serving
+* ``moira.engine.lerobot_backend.lerobot_backend`` — several adapters over **one** loaded policy, held by a MoIRA serving
   regime (resident, disk-swap, multi-LoRA; mixed-expert batches) exactly as the built-in backbone
   is. The regime's backbone is :class:`ChunkModule`: the policy's own modules under their own
   names (so an adapter's ``base_model.model.<module>`` keys fit), whose ``forward`` is the policy's
@@ -22,8 +22,8 @@ until a LeRobot expert is loaded.
 
 Usage::
 
-    backend = lerobot_backend("experts/act-base", {"push": "experts/act-push", "reach": "experts/act-reach"})
-    chunks = backend.infer_batch([obs_a, obs_b], ["push", "reach"])   # (2, H, A), one forward pass
+    policy = LeRobotPolicy("experts/act-base", adapter="experts/act-push")
+    policy.infer({"observation/state": state, "prompt": "push the puck"})["actions"]   # (H, A)
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from torch import nn
 from moira.errors import ConfigError, InputError, MissingDependencyError
 from moira.types import OBS_PROMPT
 
-__all__ = ["NOISE", "ChunkModule", "LeRobotCodec", "LeRobotPolicy", "import_lerobot", "lerobot_backend", "load_lerobot"]
+__all__ = ["NOISE", "SEQUENCE_FIRST", "ChunkModule", "LeRobotCodec", "LeRobotPolicy", "import_lerobot", "load_lerobot"]
 
 #: What to install when LeRobot is missing.
 INSTALL_HINT = (
@@ -53,7 +53,7 @@ _TASK = "task"
 # Policies whose layers see activations sequence-first, (T, B, D): a fused multi-LoRA batch picks
 # each row's adapter on dim 0, which is not the batch there, so their mixed batches run one
 # forward pass per expert group (a switch is still a pointer change).
-_SEQUENCE_FIRST = frozenset({"act"})
+SEQUENCE_FIRST = frozenset({"act"})
 # Policies whose predict_action_chunk returns n_action_steps actions rather than chunk_size.
 _N_ACTION_STEPS_CHUNK = frozenset({"diffusion", "tdmpc", "vqbet"})
 # Policies whose predict_action_chunk reads the observation queue select_action fills (``_queues``).
@@ -263,78 +263,6 @@ class LeRobotCodec:
         out = {self.sources[k][0]: {"shape": list(s), "dtype": "float32"} for k, s in self.features.items()}
         out[OBS_PROMPT] = {"shape": [], "dtype": "str"}
         return out
-
-
-def lerobot_backend(
-    path: str | Path,
-    adapters: Mapping[str, str | Path | None],
-    regime: str = "multi-lora",
-    device: str | torch.device = "cpu",
-    inputs: Mapping[str, str] | None = None,
-    checksums: Mapping[str, str | None] | None = None,
-    **regime_opts: Any,
-) -> Any:
-    """A ``RegimeBackend`` serving adapters over one LeRobot policy.
-
-    Args:
-        path: the pretrained policy folder (the shared backbone).
-        adapters: expert id → its PEFT adapter folder, or None for the policy as it is.
-        regime: ``multi-lora`` | ``disk-swap`` | ``resident``.
-        device: where the policy runs.
-        inputs: LeRobot feature key → observation key (see :class:`LeRobotCodec`).
-        checksums: expert id → sha256 of its ``adapter_model.safetensors``.
-        **regime_opts: regime options.
-    """
-    from moira.engine.backends import RegimeBackend
-    from moira.serving import make_regime
-
-    policy, pre, post = load_lerobot(path, device)
-    steps = int(getattr(policy.config, "n_obs_steps", 1) or 1)
-    if steps > 1:
-        raise ConfigError(f"{path}: this {policy.config.type} policy conditions on {steps} past observations, a "
-                          f"history the policy object keeps for one robot; the engine serves many episodes with "
-                          f"one policy, so it serves only policies with n_obs_steps=1 (use LeRobotPolicy for one robot)")
-    codec = LeRobotCodec(policy, pre, post, inputs)
-    module = ChunkModule(policy)
-    reg = make_regime(regime, module, dict(adapters), device=device, checksums=checksums, **regime_opts)
-    cls = _grouped_backend_class() if policy.config.type in _SEQUENCE_FIRST else RegimeBackend
-    backend = cls(reg, codec.encode, codec.decode, codec.horizon, codec.action_dim, check=codec.check, spec=codec.spec())
-
-    def reset(expert_id: str) -> None:
-        # predict_action_chunk keeps no per-episode state for the policies served this way; the
-        # policy's own queues (select_action) are cleared all the same, as LeRobot does per episode.
-        if expert_id not in reg.expert_ids:
-            reg.activate(expert_id)  # raises UnknownNameError
-        policy.reset()
-
-    backend.reset = reset  # type: ignore[method-assign]
-    backend.policy, backend.codec = policy, codec  # type: ignore[attr-defined]
-    return backend
-
-
-def _grouped_backend_class() -> type:
-    from moira.engine.backends import RegimeBackend
-    from moira.serving.batching import groups, take
-
-    class GroupedBackend(RegimeBackend):
-        """A ``RegimeBackend`` that serves a mixed batch as one forward pass per expert group."""
-
-        def infer_batch(self, observations: Sequence[Mapping[str, Any]], expert_ids: Sequence[str]) -> np.ndarray:
-            if len(observations) != len(expert_ids):
-                raise InputError(f"{len(observations)} observations for {len(expert_ids)} expert ids")
-            g = groups(expert_ids)
-            if len(g) == 1:
-                return super().infer_batch(observations, expert_ids)
-            inputs = self.encode(observations)
-            out: np.ndarray | None = None
-            for e, rows in g.items():
-                part = self.decode(self.regime.infer(take(inputs, torch.tensor(rows, dtype=torch.long)), e))
-                if out is None:
-                    out = np.empty((len(observations), *part.shape[1:]), dtype=np.float32)
-                out[rows] = part
-            return out
-
-    return GroupedBackend
 
 
 class LeRobotPolicy:

@@ -14,6 +14,7 @@ Usage::
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -29,6 +30,9 @@ from moira.policies.metaworld_config import MetaWorldMLPConfig
 from moira.types import OBS_PROMPT, OBS_STATE
 
 __all__ = ["LORA_TARGETS", "MetaWorldMLP", "MetaWorldMLPConfig", "MetaWorldPolicy", "TextCache", "load_backbone", "save_backbone"]
+
+#: The most memory the instruction-embedding cache takes by default (texts and embeddings).
+DEFAULT_TEXT_CACHE_BYTES = 64 * 1024 * 1024
 
 # The nn.Linear modules LoRA adapters are fitted on (PEFT ``target_modules``).
 LORA_TARGETS = ["text_proj", "trunk.0", "trunk.2", "trunk.4", "head"]
@@ -100,32 +104,49 @@ def load_backbone(path: str | Path, config: MetaWorldMLPConfig | dict, sha256: s
 class TextCache:
     """Instruction → embedding, computed once per text with a frozen encoder.
 
-    Bounded (least recently used out first): a long-lived server whose robots send ever new prompts
-    must not grow without end (65,536 MiniLM embeddings are ~100 MB). Safe to call from several
-    threads (engines sharing one backend): the cached rows a call uses are taken under a lock before
-    it encodes, so another call evicting them meanwhile changes nothing; the encoder runs unlocked.
+    Bounded in entries and in bytes (least recently used out first): a long-lived server whose
+    robots send ever new prompts must not grow without end, and a prompt's text can be far larger
+    than its embedding. An entry weighs its text's and its embedding's bytes (``sys.getsizeof``).
+    Safe to call from several threads (engines sharing one backend): the cached rows a call uses are
+    taken under a lock before it encodes, so another call evicting them meanwhile changes nothing;
+    the encoder runs unlocked.
+
+    Args:
+        encoder: a text encoder (``encode(texts) -> (N, D)``).
+        capacity: the most texts kept.
+        max_bytes: the most memory the kept texts and embeddings may take.
     """
 
-    def __init__(self, encoder: Any, capacity: int = 65_536):
-        if capacity < 1:
-            raise ValueError(f"capacity must be at least 1, got {capacity}")
-        self.encoder, self.capacity = encoder, int(capacity)
-        self._cache: LRU[str, np.ndarray] = LRU(capacity)
+    def __init__(self, encoder: Any, capacity: int = 65_536, max_bytes: int = DEFAULT_TEXT_CACHE_BYTES):
+        if capacity < 1 or max_bytes < 1:
+            raise ValueError(f"capacity and max_bytes must be at least 1, got {capacity} and {max_bytes}")
+        self.encoder, self.capacity, self.max_bytes = encoder, int(capacity), int(max_bytes)
+        self._cache: LRU[str, tuple[str, np.ndarray]] = LRU(capacity, weight=_entry_bytes, max_weight=self.max_bytes)
+
+    @property
+    def nbytes(self) -> int:
+        """The bytes the kept entries weigh."""
+        return self._cache.weight
 
     def __len__(self) -> int:
         return len(self._cache)
 
     def __call__(self, texts: Sequence[str]) -> np.ndarray:
         uniq = list(dict.fromkeys(texts))
-        rows = self._cache.take(uniq)
+        rows = {t: e for t, (_, e) in self._cache.take(uniq).items()}
         missing = [t for t in uniq if t not in rows]
         if missing:
             # Copies: a row kept as a view would keep its whole encoder batch alive past the bound.
             fresh = {t: np.array(e, dtype=np.float32)
                      for t, e in zip(missing, self.encoder.encode(missing), strict=True)}
-            self._cache.put(fresh)
+            self._cache.put({t: (t, e) for t, e in fresh.items()})
             rows.update(fresh)
         return np.stack([rows[t] for t in texts])
+
+
+def _entry_bytes(entry: tuple[str, np.ndarray]) -> int:
+    text, emb = entry
+    return sys.getsizeof(text) + sys.getsizeof(emb)
 
 
 class MetaWorldPolicy:
@@ -137,6 +158,9 @@ class MetaWorldPolicy:
             ``nn.Module``, else with one dict ``{"state", "text"}``.
         text: a ``TextCache`` (or any callable texts → (N, D) embeddings).
     """
+
+    #: Keeps no per-episode state: one object serves every episode (``moira.engine.PolicyBackend``).
+    stateless = True
 
     def __init__(self, forward: nn.Module | Callable[[dict[str, torch.Tensor]], torch.Tensor], text: Callable[[Sequence[str]], np.ndarray]):
         self.forward = forward

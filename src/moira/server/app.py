@@ -3,21 +3,23 @@
 **Websocket at ``/``** (openpi's protocol, for ``openpi_client.WebsocketClientPolicy`` and
 ``moira.client.WebsocketClient``): on connect the server sends one msgpack metadata frame (pool,
 experts, action horizon and dimension, observation keys); then every binary frame from the client is
-a msgpack-numpy observation dict and every reply is ``{"actions": float32[H, A], "expert": ...,
-"routed": bool, "route_ms": ..., "switch_ms": ..., "server_timing": {"infer_ms", "batch_size",
-"server_ms"}}``. A connection is one robot: its episode is routed at its first observation (which
-must carry a ``prompt``) and again whenever the prompt changes (openpi-client's ``reset()`` sends
-nothing, so a new prompt is the episode boundary it gives). An error is one text frame with a
-one-line reason (openpi-client raises ``RuntimeError`` with it), then a close.
+a msgpack-numpy observation dict and every reply is ``{"actions": float32[H, A], "episode_id",
+"expert", "predicted", "out_of_scope": bool, "routed": bool, "route_ms", "switch_ms",
+"server_timing": {"infer_ms", "batch_size", "server_ms"}}``. A connection is one robot: its first
+observation must carry a ``prompt``, and each new prompt starts a new episode (openpi-client's
+``reset()`` sends nothing, so a new prompt is the episode boundary it gives). A refusal (no expert
+fits and no fallback) is a text frame and the connection stays open; any other error is one text
+frame with a one-line reason (openpi-client raises ``RuntimeError`` with it), then a close.
 
 **HTTP**: ``POST /v1/route``, ``POST /v1/episodes``, ``POST /v1/episodes/{id}/act``,
+``GET /v1/episodes/{id}`` (a live or recently ended episode's record, websocket episodes too),
 ``DELETE /v1/episodes/{id}``, ``GET /v1/experts``, ``GET /healthz``, ``GET /metrics``; arrays are
 nested JSON lists; the schema is at ``/openapi.json``.
 
 A token, when set, is read from ``Authorization: Api-Key <token>`` (what openpi-client sends) on the
-websocket handshake and on every ``/v1`` request. Every engine call runs in one worker thread
-(``moira.server.batching``): concurrent observations form mixed-expert batches and the asyncio loop
-never waits on torch.
+websocket handshake and on every ``/v1`` request. Engine work runs on the scheduler's workers
+(``moira.server.scheduler``: continuous batching per lane, routing on its own worker), never on the
+asyncio loop; every limit (``ServerConfig``) is checked before a request is queued.
 
 Usage::
 
@@ -189,8 +191,13 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     @app.get("/healthz")
     async def healthz() -> dict[str, Any]:
         cache = getattr(engine, "route_cache", None)
-        return {"status": "ok", "pool": state.metadata["pool"], "connections": state.connections,
-                "route_cache": cache.stats() if cache is not None else None}
+        cfg = state.config
+        return {"status": "ok", "pool": state.metadata["pool"], "router": str(state.metadata["router"]),
+                "connections": state.connections, "live_episodes": len(engine.live),
+                "route_cache": cache.stats() if cache is not None else None,
+                "limits": {"max_connections": cfg.max_connections, "max_episodes": cfg.max_episodes,
+                           "max_prompt_chars": cfg.max_prompt_chars, "max_frame_bytes": cfg.max_frame_bytes,
+                           "max_episodes_per_connection": cfg.max_episodes_per_connection}}
 
     @app.get("/metrics")
     async def metrics() -> Response:
@@ -213,21 +220,27 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
         state.metrics.requests.labels("http", "route").inc()
         from moira.routers.base import check_instruction
 
-        text = check_instruction(body.instruction)
-        d = (await state.call(lambda: engine.route([text])))[0]  # the fallback rule applied, as for an episode
+        text = check_instruction(state.check_text(body.instruction))
+        d = await state.scheduler.route_async(text)  # the fallback rule applied, as for an episode
         return Decision(**d.to_dict())
 
     @app.post("/v1/episodes", dependencies=v1, responses={**ERRORS, 409: {"model": ErrorBody}}, status_code=201)
     async def start_episode(body: EpisodeCreate) -> EpisodeCreated:
         state.metrics.requests.labels("http", "start").inc()
+        from moira.engine import fixed_decision
+        from moira.routers.base import check_instruction
+
+        text = check_instruction(state.check_text(body.instruction))
         eid = body.episode_id or f"http-{uuid.uuid4().hex[:16]}"
-
-        def start() -> Any:
-            if eid in engine.live:
-                raise _Conflict(f"episode {eid!r} is live; end it first or pick another id")
-            return engine.start(body.instruction, episode_id=eid, expert_id=body.expert_id)
-
-        d = await state.call(start)
+        if eid in engine.live:
+            raise _Conflict(f"episode {eid!r} is live; end it first or pick another id")
+        state.check_episode_room()
+        if body.expert_id is not None:
+            if body.expert_id not in engine.backend.expert_ids:
+                raise UnknownNameError("expert of this server", body.expert_id, engine.backend.expert_ids)
+            d = await state.call(lambda: engine.begin(eid, fixed_decision(text, body.expert_id)))
+        else:
+            d = await state.scheduler.start_async(text, eid)
         return EpisodeCreated(episode_id=eid, decision=Decision(**d.to_dict()))
 
     @app.exception_handler(_Conflict)
@@ -239,19 +252,22 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
         t0 = time.perf_counter()
         state.metrics.requests.labels("http", "act").inc()
         obs = state.check(observation_from_json(body.observation, state.spec))
-
-        def live() -> bool:
-            return episode_id in engine.live
-
-        if not await state.call(live):
+        if episode_id not in engine.live:  # a prompt must not start an episode here: POST /v1/episodes does
             raise UnknownNameError("live episode", episode_id, [])
-        res = await state.batcher.infer_async(episode_id, obs)
+        res = await state.scheduler.infer_async(episode_id, obs)
         return ActResponse(
-            episode_id=episode_id, expert=res.expert, routed=res.routed, actions=np.asarray(res.chunk).tolist(),
+            episode_id=episode_id, expert=res.expert, predicted=res.decision.predicted_id,
+            out_of_scope=bool(res.decision.abstained), routed=res.routed, actions=np.asarray(res.chunk).tolist(),
             route_ms=res.timing["route_ms"], switch_ms=res.timing["switch_ms"],
             server_timing=Timing(infer_ms=res.timing["infer_ms"], batch_size=int(res.timing["batch_size"]),
                                  server_ms=(time.perf_counter() - t0) * 1e3),
         )
+
+    @app.get("/v1/episodes/{episode_id}", dependencies=v1, responses=ERRORS)
+    async def episode_record(episode_id: EpisodeId) -> EpisodeEnded:
+        state.metrics.requests.labels("http", "record").inc()
+        rec = engine.record(episode_id)
+        return EpisodeEnded(**rec.to_dict())
 
     @app.delete("/v1/episodes/{episode_id}", dependencies=v1, responses=ERRORS)
     async def end_episode(episode_id: EpisodeId) -> EpisodeEnded:

@@ -11,7 +11,7 @@ __all__ = ["ERRORS", "ActRequest", "ActResponse", "Decision", "EpisodeCreate", "
 
 
 class RouteRequest(BaseModel):
-    instruction: str = Field(description="The task in words.", max_length=4096)
+    instruction: str = Field(description="The task in words (at most the server's max_prompt_chars, 4096 by default).")
 
 
 class Decision(BaseModel):
@@ -29,7 +29,8 @@ class Decision(BaseModel):
 
 
 class EpisodeCreate(BaseModel):
-    instruction: str = Field(description="The task in words; routed unless expert_id is given.", max_length=4096)
+    instruction: str = Field(description="The task in words; routed unless expert_id is given (at most the server's "
+                                         "max_prompt_chars, 4096 by default).")
     expert_id: str | None = Field(None, description="Serve this expert without routing.", max_length=256)
     episode_id: str | None = Field(None, description="The caller's id (default: a new one).",
                                    min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")
@@ -52,7 +53,9 @@ class Timing(BaseModel):
 
 class ActResponse(BaseModel):
     episode_id: str
-    expert: str
+    expert: str = Field(description="The expert serving the episode (the fallback when out of scope).")
+    predicted: str = Field(description="The router's own best pick.")
+    out_of_scope: bool = Field(description="The router abstained: no expert fits, the fallback serves it.")
     routed: bool
     actions: list[list[float]] = Field(description="(H, A) action chunk.")
     route_ms: float

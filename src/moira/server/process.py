@@ -36,14 +36,16 @@ class ServerProcess:
         args: ``moira serve`` options (``--pool``, ``--regime``, ...).
         timeout_s: how long to wait for it to listen.
         env: variables added to this process's environment.
+        module: what ``python -m`` runs (a stand-in such as ``moira.testing.tiny_server`` speaks the same banner).
 
     Attributes:
         port: the port it listens on.
         banner: its first two lines (where it listens; what it serves).
     """
 
-    def __init__(self, args: Sequence[str], timeout_s: float = 180.0, env: dict[str, str] | None = None):
-        self.args, self.timeout_s = list(args), timeout_s
+    def __init__(self, args: Sequence[str], timeout_s: float = 180.0, env: dict[str, str] | None = None,
+                 module: Sequence[str] = ("moira.cli.main", "serve")):
+        self.args, self.timeout_s, self.module = list(args), timeout_s, list(module)
         self.env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", **(env or {})}
         self.proc: subprocess.Popen | None = None
         self.port = 0
@@ -52,7 +54,7 @@ class ServerProcess:
         self._listening = threading.Event()
 
     def start(self) -> ServerProcess:
-        cmd = [sys.executable, "-m", "moira.cli.main", "serve", "--host", "127.0.0.1", "--port", "0", *self.args]
+        cmd = [sys.executable, "-m", *self.module, "--host", "127.0.0.1", "--port", "0", *self.args]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=self.env)
         threading.Thread(target=self._read, name="moira-serve-output", daemon=True).start()
         deadline = time.monotonic() + self.timeout_s

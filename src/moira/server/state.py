@@ -1,5 +1,5 @@
-"""What the server's handlers share: its configuration, the engine behind its worker, the metrics, and
-the checks and error mapping both transports use."""
+"""What the server's handlers share: its configuration and limits, the engine behind its scheduler,
+the metrics, and the checks and error mapping both transports use."""
 
 from __future__ import annotations
 
@@ -11,27 +11,41 @@ from typing import Any
 
 import numpy as np
 
+from moira import wire
 from moira.errors import AbstentionError, AdapterError, BackendError, InputError, UnknownNameError
-from moira.server import wire
-from moira.server.batching import Batcher, BatchStats
 from moira.server.metrics import ServerMetrics
+from moira.server.scheduler import BatchStats, Scheduler
 from moira.types import OBS_PROMPT
 
-__all__ = ["ServerConfig", "ServerState", "check_prompt", "error_status", "observation_from_json", "one_line"]
+__all__ = ["LimitError", "ServerConfig", "ServerState", "check_prompt", "error_status", "observation_from_json", "one_line"]
+
+
+class LimitError(BackendError):
+    """The server is at one of its limits (connections, live episodes); try again later (503)."""
 
 
 @dataclass(frozen=True)
 class ServerConfig:
-    """How the server batches, guards and cleans up."""
+    """How the server batches, guards and cleans up. Every limit is on something a client controls."""
 
-    # At most this many episodes per engine batch.
+    # At most this many episodes per lane batch.
     max_batch: int = 64
-    # How long the first observation of a batch waits for others (ms); a lone robot never waits.
-    batch_window_ms: float = 5.0
+    # How long the first request of a batch waits for others (ms). 0: continuous batching, a batch
+    # is whatever is queued when the lane is free (no robot waits for robots that have not sent).
+    batch_window_ms: float = 0.0
     # When set, websocket handshakes and /v1 requests must carry ``Authorization: Api-Key <token>``.
     token: str | None = None
     # Websocket frames and HTTP bodies above this many bytes are refused.
     max_frame_bytes: int = 8 * 1024 * 1024
+    # Prompts (instructions) longer than this many characters are refused, on every transport,
+    # before any model sees them.
+    max_prompt_chars: int = 4096
+    # Websocket connections open at once (one per robot); more are refused at the handshake.
+    max_connections: int = 256
+    # Live episodes at once, of every transport; more are refused.
+    max_episodes: int = 4096
+    # Episodes one websocket connection may start (each new prompt starts one).
+    max_episodes_per_connection: int = 100_000
     # Episodes that received nothing for this long are ended (abandoned robots).
     episode_timeout_s: float = 600.0
     # How often the reaper looks for abandoned episodes.
@@ -44,12 +58,14 @@ class ServerConfig:
             raise InputError(f"batch_window_ms must be at least 0, got {self.batch_window_ms}")
         if self.max_frame_bytes < 1024:
             raise InputError(f"max_frame_bytes must be at least 1024, got {self.max_frame_bytes}")
+        for name in ("max_prompt_chars", "max_connections", "max_episodes", "max_episodes_per_connection"):
+            if getattr(self, name) < 1:
+                raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.episode_timeout_s <= 0 or self.reap_every_s <= 0:
             raise InputError(f"episode_timeout_s and reap_every_s must be positive, got "
                              f"{self.episode_timeout_s} and {self.reap_every_s}")
         if self.token is not None and not self.token.strip():
             raise InputError("the token must not be empty")
-
 
 
 def error_status(err: BaseException) -> int:
@@ -97,49 +113,75 @@ def observation_from_json(obs: dict[str, Any], spec: dict[str, Any]) -> dict[str
     return out
 
 
-def check_prompt(obs: dict[str, Any]) -> None:
-    if OBS_PROMPT in obs and not isinstance(obs[OBS_PROMPT], str):
-        raise InputError(f"{OBS_PROMPT!r} must be a string, got {type(obs[OBS_PROMPT]).__name__}")
+def check_prompt(obs: dict[str, Any], max_chars: int | None = None) -> None:
+    """A prompt, when present, must be a string of at most ``max_chars`` characters."""
+    if OBS_PROMPT not in obs:
+        return
+    check_text(obs[OBS_PROMPT], max_chars, OBS_PROMPT)
 
+
+def check_text(text: Any, max_chars: int | None, what: str = "instruction") -> str:
+    if not isinstance(text, str):
+        raise InputError(f"{what!r} must be a string, got {type(text).__name__}")
+    if max_chars is not None and len(text) > max_chars:
+        raise InputError(f"the {what} has {len(text)} characters, more than this server's limit of {max_chars} "
+                         f"(moira serve --max-prompt-chars)")
+    return text
 
 
 class ServerState:
-    """What the handlers share: the engine behind its worker, the metrics, the connection count."""
+    """What the handlers share: the engine behind its scheduler, the metrics, the connection count."""
 
     def __init__(self, engine: Any, config: ServerConfig):
         self.engine, self.config = engine, config
         self.metrics = ServerMetrics(getattr(engine, "route_cache", None))
         self.connections = 0
         self.batch_stats = BatchStats()
-        self._batcher: Batcher | None = None
-        self._batcher_lock = threading.Lock()
+        self._scheduler: Scheduler | None = None
+        self._scheduler_lock = threading.Lock()
+        self._conn_lock = threading.Lock()
         meta = dict(engine.metadata())
         meta.update(server="moira", protocol="openpi-websocket", max_batch=config.max_batch,
-                    max_frame_bytes=config.max_frame_bytes, token_required=config.token is not None)
+                    max_frame_bytes=config.max_frame_bytes, max_prompt_chars=config.max_prompt_chars,
+                    token_required=config.token is not None)
         self.metadata = meta
         self.spec = dict(meta.get("observation") or {})
 
     @property
-    def batcher(self) -> Batcher:
-        """The engine's worker; started on first use (and again after a lifespan shut it down)."""
-        with self._batcher_lock:
-            if self._batcher is None or self._batcher.closed:
-                self._batcher = Batcher(self.engine, self.config.max_batch, self.config.batch_window_ms,
-                                        expected=self._expected, on_batch=self.metrics.observe_batch,
-                                        stats=self.batch_stats, checked=True)
-            return self._batcher
+    def scheduler(self) -> Scheduler:
+        """The engine's workers; started on first use (and again after a lifespan shut them down)."""
+        with self._scheduler_lock:
+            if self._scheduler is None or self._scheduler.closed:
+                self._scheduler = Scheduler(self.engine, self.config.max_batch, self.config.batch_window_ms,
+                                            on_batch=self.metrics.observe_batch, stats=self.batch_stats, checked=True)
+            return self._scheduler
 
     def close(self) -> None:
-        with self._batcher_lock:
-            if self._batcher is not None:
-                self._batcher.close()
-
-    def _expected(self) -> int:
-        # Each websocket connection has at most one observation in flight.
-        return self.connections
+        with self._scheduler_lock:
+            if self._scheduler is not None:
+                self._scheduler.close()
 
     async def call(self, fn: Callable[[], Any]) -> Any:
-        return await self.batcher.call_async(fn)
+        return await self.scheduler.call_async(fn)
+
+    def connect(self) -> bool:
+        """Count a new websocket connection; False when the server holds its limit."""
+        with self._conn_lock:
+            if self.connections >= self.config.max_connections:
+                return False
+            self.connections += 1
+            return True
+
+    def disconnect(self) -> None:
+        with self._conn_lock:
+            self.connections -= 1
+
+    def check_episode_room(self) -> None:
+        """Refuse a new episode when the server holds its limit of live episodes."""
+        n = len(self.engine.live)
+        if n >= self.config.max_episodes:
+            raise LimitError(f"the server holds its limit of {self.config.max_episodes} live episodes; end one "
+                             f"(DELETE /v1/episodes/ID) or try again later")
 
     def token_ok(self, header: str | None) -> bool:
         token = self.config.token
@@ -152,10 +194,12 @@ class ServerState:
             return False
         return hmac.compare_digest(value.strip().encode(), token.encode())
 
+    def check_text(self, text: Any, what: str = "instruction") -> str:
+        return check_text(text, self.config.max_prompt_chars, what)
+
     def check(self, obs: Any) -> dict[str, Any]:
         if not isinstance(obs, dict) or not all(isinstance(k, str) for k in obs):
             raise InputError(f"an observation must be a map with string keys, got {type(obs).__name__}")
-        check_prompt(obs)
+        check_prompt(obs, self.config.max_prompt_chars)
         self.engine.backend.check_observation(obs)
         return obs
-

@@ -42,7 +42,7 @@ from torch import nn
 
 from moira.errors import InputError, UnknownNameError
 from moira.serving.adapters import AdapterLayout, inspect_adapter
-from moira.serving.batching import batch_size, call_backbone, groups, scatter, take, to_device
+from moira.serving.tensor_batches import batch_size, call_backbone, groups, scatter, take, to_device
 from moira.serving.protocol import ExpertHandle, Inputs, Outputs
 from moira.serving.registry import register_regime
 from moira.serving.stats import RegimeStats, module_bytes

@@ -39,7 +39,7 @@ from moira.serving.base import (
     register_regime,
     to_device,
 )
-from moira.serving.batching import scatter, take
+from moira.serving.tensor_batches import scatter, take
 
 
 class Groups:

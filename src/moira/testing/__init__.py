@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from moira.encoders import HashingEncoder
+from moira.engine.backends import Backend, check_state
 from moira.experts import ExpertPool
 
 TINY_POOL: dict[str, Any] = {
@@ -57,7 +58,7 @@ def hashing_encoder(dim: int = 256) -> HashingEncoder:
     return HashingEncoder(dim)
 
 
-class EchoBackend:
+class EchoBackend(Backend):
     """An ``ExpertBackend`` double whose actions say who computed them, and from what.
 
     Expert ``k`` (its position in ``expert_ids``) answers an observation with state ``s`` with the
@@ -69,19 +70,27 @@ class EchoBackend:
         horizon: H.
         action_dim: A.
         state_dim: the length of ``observation/state``.
+        lanes: expert id → its lane (default: one lane for all).
     """
 
-    def __init__(self, expert_ids: list[str], horizon: int = 4, action_dim: int = 2, state_dim: int = 3):
+    def __init__(self, expert_ids: list[str], horizon: int = 4, action_dim: int = 2, state_dim: int = 3,
+                 lanes: dict[str, str] | None = None):
         self._ids = list(expert_ids)
         self.horizon, self.action_dim, self.state_dim = horizon, action_dim, state_dim
-        # (expert ids of the batch) per infer_batch call, and expert ids passed to prepare / reset.
+        self.lanes = dict(lanes or {})
+        # (expert ids of the batch) per infer_batch call, and expert ids passed to prepare; the
+        # (episode, expert) of every begin and the episode of every end.
         self.batches: list[list[str]] = []
         self.prepared: list[str] = []
-        self.resets: list[str] = []
+        self.begins: list[tuple[str, str]] = []
+        self.ends: list[str] = []
 
     @property
     def expert_ids(self) -> list[str]:
         return list(self._ids)
+
+    def lane(self, expert_id: str) -> Any:
+        return self.lanes.get(expert_id, "local")
 
     def expected(self, expert_id: str, obs: dict[str, Any]) -> np.ndarray:
         """The (H, A) chunk ``expert_id`` gives for ``obs``."""
@@ -94,16 +103,17 @@ class EchoBackend:
             raise KeyError(expert_id)
         self.prepared.append(expert_id)
 
-    def infer_batch(self, observations: Any, expert_ids: Any) -> np.ndarray:
+    def begin(self, episode_id: str, expert_id: str) -> None:
+        self.begins.append((episode_id, expert_id))
+
+    def end(self, episode_id: str) -> None:
+        self.ends.append(episode_id)
+
+    def infer_batch(self, observations: Any, expert_ids: Any, episode_ids: Any = None) -> np.ndarray:
         self.batches.append(list(expert_ids))
         return np.stack([self.expected(e, o) for o, e in zip(observations, expert_ids, strict=True)])
 
-    def reset(self, expert_id: str) -> None:
-        self.resets.append(expert_id)
-
     def check_observation(self, obs: Any) -> None:
-        from moira.engine.backends import check_state
-
         check_state(obs, "observation/state", self.state_dim)
 
     def observation_spec(self) -> dict[str, Any]:

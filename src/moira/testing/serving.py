@@ -97,3 +97,44 @@ def peft_reference(backbone: nn.Module, adapter: str | Path) -> nn.Module:
     from peft import PeftModel
 
     return PeftModel.from_pretrained(copy.deepcopy(backbone), str(adapter)).eval()
+
+
+def tiny_regime_backend(root: str | Path, pool: object = None, regime: str = "multi-lora",
+                        text_cache_bytes: int | None = None) -> object:
+    """The tiny pool's experts as genuine PEFT adapters on a ``TinyMLP``, behind a ``RegimeBackend``
+    whose text features come through a ``TextCache`` of the hashing encoder (as the Meta-World
+    backbone's come through MiniLM): actions depend on the expert, the state and the prompt.
+
+    Observations: ``observation/state`` (3,) and ``prompt``; chunks (4, 2).
+
+    Args:
+        root: where the adapter folders are written.
+        pool: the pool whose experts get adapters (default ``moira.testing.tiny_pool()``).
+        regime: the serving regime.
+        text_cache_bytes: the text cache's memory bound (default its own).
+    """
+    import numpy as np
+
+    from moira.engine import RegimeBackend, check_state
+    from moira.policies.metaworld_mlp import TextCache
+    from moira.serving import make_regime
+    from moira.testing import hashing_encoder, tiny_pool
+
+    pool = pool if pool is not None else tiny_pool()
+    backbone = TinyMLP(d_in=3 + 8, hidden=32, d_out=8)
+    specs = [AdapterSpec(seed=s + 1) for s in range(len(pool.ids))]
+    adapters = write_random_adapters(backbone, root, specs, pool.ids)
+    reg = make_regime(regime, backbone, adapters)
+    text = TextCache(hashing_encoder(8)) if text_cache_bytes is None else TextCache(hashing_encoder(8), max_bytes=text_cache_bytes)
+
+    def encode(observations):
+        states = np.stack([np.asarray(o["observation/state"], np.float32) for o in observations])
+        emb = text([str(o["prompt"]) for o in observations])
+        return torch.from_numpy(np.concatenate([states, emb], axis=1))
+
+    def decode(out):
+        return out.detach().numpy().reshape(-1, 4, 2)
+
+    spec = {"observation/state": {"shape": [3], "dtype": "float32"}, "prompt": {"shape": [], "dtype": "str"}}
+    return RegimeBackend(reg, encode, decode, 4, 2, check=lambda o: check_state(o, "observation/state", 3),
+                         spec=spec, warm=text)
