@@ -216,46 +216,6 @@ def test_a_remote_that_answers_garbage_fails_as_that_expert():
         server.shutdown()
 
 
-class StubRemote:
-    """An openpi-protocol server on loopback: metadata, then one reply per request, held until
-    ``release`` is set (never, for a hung server); records each connection's requests."""
-
-    def __init__(self, hold: bool = False):
-        pytest.importorskip("websockets")
-        from websockets.sync.server import serve
-
-        from moira import wire
-
-        self.release = threading.Event()
-        if not hold:
-            self.release.set()
-        self.received = threading.Event()
-        self.connections: list[list[str]] = []
-        self.closed = 0
-
-        def handler(ws):
-            mine: list[str] = []
-            self.connections.append(mine)
-            ws.send(wire.packb({"action_horizon": 4}))
-            try:
-                for msg in ws:
-                    mine.append(wire.unpackb(msg)["prompt"])
-                    self.received.set()
-                    if not self.release.wait(30):
-                        return
-                    ws.send(wire.packb({"actions": np.full((4, 2), len(mine), np.float32)}))
-            finally:
-                self.closed += 1
-
-        self.server = serve(handler, "127.0.0.1", 0)
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
-        self.url = f"ws://127.0.0.1:{self.server.socket.getsockname()[1]}"
-
-    def stop(self):
-        self.release.set()
-        self.server.shutdown()
-
-
 def _wait_for(cond, timeout=10.0):
     t0 = time.monotonic()
     while not cond():
@@ -266,7 +226,9 @@ def _wait_for(cond, timeout=10.0):
 def test_a_remote_expert_keeps_one_connection_per_episode():
     from moira.engine import PolicyBackend
     from moira.policies.remote import RemotePolicy
+    from moira.testing.remote import StubRemote
 
+    pytest.importorskip("websockets")
     stub = StubRemote()
     try:
         backend = CompositeBackend([EchoBackend(["drawer", "bowl"]),
@@ -295,7 +257,9 @@ def test_a_slow_or_hung_remote_delays_only_its_own_robots(hung):
     from moira.engine import PolicyBackend
     from moira.policies.remote import RemoteExpertError, RemotePolicy
     from moira.server.scheduler import Scheduler
+    from moira.testing.remote import StubRemote
 
+    pytest.importorskip("websockets")
     stub = StubRemote(hold=True)
     local = EchoBackend(["drawer", "bowl"])
     remote = RemotePolicy(stub.url, timeout_s=0.5 if hung else 30, expert_id="generalist")

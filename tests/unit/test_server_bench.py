@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from moira.benchmarks.server_bench import _cross_talk
+from moira.benchmarks.server_bench import cross_talk
 from moira.engine import Engine
 from moira.routers import make_router
 from moira.testing import EchoBackend, hashing_encoder, tiny_pool
@@ -19,7 +19,7 @@ def _rows(backend, states, prompts, expert_of):
         for k, p in enumerate(ps):
             for s in range(states.shape[2]):
                 e = expert_of[p]
-                rows.append({"c": c, "k": k, "s": s, "expert": e,
+                rows.append({"prompt": p, "state": states[c, k, s], "expert": e,
                              "actions": backend.expected(e, {"observation/state": states[c, k, s]})})
     return rows
 
@@ -35,7 +35,7 @@ def test_a_wrong_decision_in_both_route_caches_is_still_counted_as_cross_talk():
     prompts = [[DRAWER], [BOWL]]
     right = {p: d.expert_id for p, d in zip((DRAWER, BOWL), engine.route([DRAWER, BOWL]), strict=True)}
     assert right == {DRAWER: "drawer", BOWL: "bowl"}
-    assert _cross_talk(engine, _rows(backend, states, prompts, right), states, prompts)[0] == 0
+    assert cross_talk(engine, _rows(backend, states, prompts, right))[0] == 0
 
     # The drawer instruction's cached decision now names the bowl expert; a server with the same
     # wrong entry serves the bowl expert's actions to the drawer robot.
@@ -43,5 +43,5 @@ def test_a_wrong_decision_in_both_route_caches_is_still_counted_as_cross_talk():
     held.put({DRAWER: held.take([BOWL])[BOWL]})
     wrong = {DRAWER: "bowl", BOWL: "bowl"}
     assert engine.route([DRAWER])[0].expert_id == "bowl"
-    bad, _ = _cross_talk(engine, _rows(backend, states, prompts, wrong), states, prompts)
+    bad, _ = cross_talk(engine, _rows(backend, states, prompts, wrong))
     assert bad == 3  # the drawer robot's 3 replies

@@ -42,7 +42,7 @@ from moira.errors import InputError
 from moira.provenance import git_revision, load_average
 from moira.types import OBS_PROMPT, OBS_STATE
 
-__all__ = ["BenchConfig", "check_targets", "markdown_table", "run_server_bench"]
+__all__ = ["BenchConfig", "check_targets", "cross_talk", "markdown_table", "run_server_bench"]
 
 Progress = Callable[[str], None]
 
@@ -124,7 +124,7 @@ async def _client(port: int, c: int, states: np.ndarray, prompts: list[str], go:
     from moira import wire
 
     # The load generator's own work stays out of the timed loop: frames are encoded before it and
-    # replies decoded after it (every reply is still checked, below and in ``_cross_talk``).
+    # replies decoded after it (every reply is still checked, below and in ``cross_talk``).
     frames = [[wire.packb({OBS_STATE: states[k, s], OBS_PROMPT: prompt}) for s in range(states.shape[1])]
               for k, prompt in enumerate(prompts)]
     raw_replies = []
@@ -226,33 +226,36 @@ def _scrape(port: int) -> tuple[float, float, float, float]:
 _ATOL = 1e-3
 
 
-def _cross_talk(engine: Any, rows: list[dict[str, Any]], states: np.ndarray,
-                prompts: list[list[str]]) -> tuple[int, float]:
+def cross_talk(engine: Any, replies: list[dict[str, Any]]) -> tuple[int, float]:
     """Replies that differ from their own expert's direct action on their own observation, and the
-    largest difference seen among the replies of the right expert."""
+    largest difference seen among the replies of the right expert.
+
+    Args:
+        engine: an engine over the server's pool (its router and backend give the reference).
+        replies: each ``{"prompt", "state", "expert", "actions"}``: what a robot sent and got.
+    """
     from moira.benchmarks.metaworld_eval import predict_chunks
 
     from moira.engine import Engine
 
-    texts = sorted({p for ps in prompts for p in ps})
+    texts = sorted({r["prompt"] for r in replies})
     # The engine's decisions (routing plus its fallback rule), routed now: not read from its route
     # cache, which is the same code as the server's, so a wrong cached decision would agree with itself.
     fresh = Engine(engine.router, engine.backend, fallback=engine.fallback, validate=False)
     want = {p: d.expert_id for p, d in zip(texts, fresh.route(texts), strict=True)}
     bad, worst = 0, 0.0
     by_expert: dict[str, list[dict[str, Any]]] = {}
-    for r in rows:
-        r["want"] = want[prompts[r["c"]][r["k"]]]
-        if r["expert"] != r["want"]:
+    for r in replies:
+        if r["expert"] != want[r["prompt"]]:
             bad += 1
             continue
-        by_expert.setdefault(r["want"], []).append(r)
+        by_expert.setdefault(r["expert"], []).append(r)
     for expert, rs in by_expert.items():
         for i in range(0, len(rs), 256):
             part = rs[i:i + 256]
             # Through the engine, as one-query episodes with the expert fixed (no routing, no server).
-            ref = predict_chunks(engine, np.stack([states[r["c"], r["k"], r["s"]] for r in part]),
-                                 [prompts[r["c"]][r["k"]] for r in part], [expert] * len(part))
+            ref = predict_chunks(engine, np.stack([r["state"] for r in part]), [r["prompt"] for r in part],
+                                 [expert] * len(part))
             for r, a in zip(part, ref, strict=True):
                 if r["actions"].shape != a.shape:
                     bad += 1
@@ -313,7 +316,9 @@ def run_server_bench(cfg: BenchConfig, progress: Progress | None = None) -> dict
                     a["server_cpu_s"] += cpu1 - cpu0
                 a["client_cpu_s"] += mine1 - mine0
                 total = n * cfg.episodes * cfg.steps
-                xt, worst = _cross_talk(engine, s_rows, states, prompts)
+                for r in s_rows:
+                    r["prompt"], r["state"] = prompts[r["c"]][r["k"]], states[r["c"], r["k"], r["s"]]
+                xt, worst = cross_talk(engine, s_rows)
                 a["s_lat"] += [r["ms"] for r in s_rows]
                 a["s_rate"].append(len(s_rows) / s_wall if s_wall > 0 else 0.0)
                 a["d_lat"] += d_lat

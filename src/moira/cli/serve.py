@@ -8,6 +8,7 @@ Examples::
     moira serve --pool metaworld --batch-invariant            # actions independent of the batch
     moira bench server --json > server-bench.json
     moira bench server --clients 1,8 --steps 20
+    moira bench server --fleet --json --out server-fleet.json --plot fleet.png
 
 Mount them with ``app.command("serve")(serve)`` and ``bench_app.command("server")(bench_server)``.
 """
@@ -113,10 +114,20 @@ def bench_server(
     route_cache: Annotated[int, typer.Option(help="The server's route cache (0: every episode routed from scratch).")] = 4096,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else on stdout.")] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Also write the JSON result to this file.")] = None,
+    fleet: Annotated[bool, typer.Option("--fleet", help="Thinking robots, idle connections, a big-prompt robot and a "
+                                        "slow or hung remote expert, scenario by scenario (moira.benchmarks.server_fleet).")] = False,
+    duration_s: Annotated[float, typer.Option(help="--fleet: seconds per scenario.")] = 15.0,
+    robots: Annotated[int, typer.Option(help="--fleet: thinking robots in the fleet scenario.")] = 32,
+    plot: Annotated[Path | None, typer.Option(help="--fleet: write the latency distributions to this PNG.")] = None,
 ) -> None:
-    """N concurrent loopback clients against a real `moira serve`, beside the same steps in-process."""
-    from moira.benchmarks.server_bench import BenchConfig, markdown_table, run_server_bench
+    """N concurrent loopback clients against a real `moira serve`, beside the same steps in-process
+    (with --fleet: a realistic fleet, scenario by scenario)."""
     from moira.errors import InputError
+
+    if fleet:
+        _bench_fleet(pool, regime, duration_s, robots, json_out, out, plot)
+        return
+    from moira.benchmarks.server_bench import BenchConfig, markdown_table, run_server_bench
 
     try:
         counts = tuple(int(x) for x in clients.split(",") if x.strip())
@@ -129,6 +140,28 @@ def bench_server(
     if out is not None:
         import json
 
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(markdown_table(result))
+
+
+def _bench_fleet(pool: str, regime: str, duration_s: float, robots: int, json_out: bool, out: Path | None,
+                 plot: Path | None) -> None:
+    import json
+
+    from moira.benchmarks.server_fleet import FleetConfig, markdown_table, plot_latencies, run_fleet_bench
+
+    cfg = FleetConfig(pool=pool, regime=regime, duration_s=duration_s, robots=robots)
+    quiet_libraries()
+    result = run_fleet_bench(cfg, progress=lambda msg: err_console.print(msg, markup=False, highlight=False))
+    if plot is not None:
+        plot_latencies(result, plot)
+        err_console.print(f"latency distributions → {plot}", markup=False, highlight=False)
+    result.pop("latencies_ms", None)  # drawn, not stored: the JSON keeps the percentiles
+    if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     if json_out:
