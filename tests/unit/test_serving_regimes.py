@@ -177,6 +177,42 @@ def test_add_expert_grows_multi_lora(mlp_setup, tmp_path):
         regime.add_expert("a", adapters["a"])
 
 
+@pytest.mark.parametrize("name", regime_names())
+def test_remove_expert_releases_it_and_the_others_serve_on(mlp_setup, name):
+    """A growing or cached pool drops experts at run time (a Ray replica's adapter cache evicts):
+    the removed one is refused, the others are unchanged, and it can come back."""
+    backbone, adapters, x, refs, base_out = mlp_setup
+    regime = make_regime(name, copy.deepcopy(backbone), adapters)
+    regime.activate("b")
+    held = regime.stats().adapters_held
+    regime.remove_expert("b")  # the active one
+    assert "b" not in regime.expert_ids and regime.active is None
+    with pytest.raises(UnknownNameError):
+        regime.infer(x, "b")
+    with pytest.raises(UnknownNameError):
+        regime.remove_expert("b")
+    assert regime.stats().adapters_held <= held - (0 if name == "disk-swap" else 1)
+    for eid in ("a", "c", "d"):
+        torch.testing.assert_close(regime.infer(x, eid), refs[eid], atol=ATOL, rtol=0)
+    ids = ["d", "a", "c", "a", "d", "c"]
+    y = regime.infer_batch(x, ids)
+    for i, eid in enumerate(ids):
+        torch.testing.assert_close(y[i], refs[eid][i], atol=ATOL, rtol=0)
+    regime.remove_expert("d")
+    regime.add_expert("b", adapters["b"])  # back again, in a freed slot for multi-LoRA
+    ids = ["b", "a", "c", "b", "a", "c"]
+    y = regime.infer_batch(x, ids)
+    for i, eid in enumerate(ids):
+        torch.testing.assert_close(y[i], refs[eid][i], atol=ATOL, rtol=0)
+    torch.testing.assert_close(regime.infer(x, "b"), refs["b"], atol=ATOL, rtol=0)
+    if name == "multi-lora":  # two removals, one addition: the stacks did not grow
+        assert all(layer.lora_a.shape[0] == 4 for layer in regime.layers.values())
+        regime.add_expert("d", adapters["d"])
+        assert all(layer.lora_a.shape[0] == 4 for layer in regime.layers.values())
+        torch.testing.assert_close(regime.infer(x, "d"), refs["d"], atol=ATOL, rtol=0)
+    regime.close()
+
+
 def test_close_restores_backbone(mlp_setup):
     backbone, adapters, x, _, base_out = mlp_setup
     for name in ("multi-lora", "disk-swap"):

@@ -39,7 +39,7 @@ from typing import Any
 from moira.engine.backends import BatchRowErrors
 from moira.errors import AbstentionError, AdapterError, BackendError
 
-__all__ = ["BatchStats", "Scheduler"]
+__all__ = ["BatchStats", "Scheduler", "Worker"]
 
 _local = threading.local()  # each worker thread's results for asyncio callers, sent after each batch
 
@@ -141,8 +141,9 @@ class BatchStats:
             self.max_size = max(self.max_size, n)
 
 
-class _Worker:
-    """One thread serving a queue: each turn takes what is queued (up to ``max_batch``) and serves it.
+class Worker:
+    """One thread serving a queue: each turn takes what is queued (up to ``max_batch``) and serves it
+    (continuous batching; the server's lanes, and a Ray replica's mixed-expert batches).
 
     Args:
         name: the thread's name.
@@ -247,10 +248,10 @@ class Scheduler:
         self._lock = threading.Lock()
         # Episode → the requests waiting behind its one in flight (present while one is in flight).
         self._busy: dict[str, collections.deque[_Request]] = {}
-        self._lanes: dict[Hashable, _Worker] = {}
+        self._lanes: dict[Hashable, Worker] = {}
         self._closed = False
-        self._router = _Worker("moira-router", self._serve_routing, self.max_batch)
-        self._control = _Worker("moira-control", self._serve_calls, 1)
+        self._router = Worker("moira-router", self._serve_routing, self.max_batch)
+        self._control = Worker("moira-control", self._serve_calls, 1)
 
     # -- submitting (any thread) -----------------------------------------------------------------------
     def infer(self, episode_id: str, obs: Mapping[str, Any]) -> concurrent.futures.Future:
@@ -371,11 +372,11 @@ class Scheduler:
         if not self._lane(job.lane).put((job, req)):
             self._answer(req, err=BackendError("the server is shutting down"))
 
-    def _lane(self, key: Hashable) -> _Worker:
+    def _lane(self, key: Hashable) -> Worker:
         with self._lock:
             lane = self._lanes.get(key)
             if lane is None:
-                lane = self._lanes[key] = _Worker(f"moira-lane-{len(self._lanes)}", self._serve_lane, self.max_batch,
+                lane = self._lanes[key] = Worker(f"moira-lane-{len(self._lanes)}", self._serve_lane, self.max_batch,
                                                   self.window_s)
             return lane
 

@@ -56,8 +56,9 @@ class RegimeBase:
 
     Subclasses implement ``_install(expert_id)`` (make it active; raise ``AdapterError`` leaving
     the previous state intact), ``_forward(inputs)`` (run with the active expert), ``_register``
-    (one more expert at run time) and ``_held_objects()`` (what ``resident_bytes`` counts);
-    ``multi-lora`` overrides ``infer_batch``.
+    and ``_unregister`` (one more or one less expert at run time: a growing pool, an adapter cache
+    of a Ray replica) and ``_held_objects()`` (what ``resident_bytes`` counts); ``multi-lora``
+    overrides ``infer_batch``.
 
     ``layouts`` maps every expert id to its validated adapter, or to None for an expert that is the
     bare backbone (no adapter): every regime serves that like any other expert — ``activate``,
@@ -170,6 +171,20 @@ class RegimeBase:
             self._register(expert_id, layout)
             self.layouts[expert_id] = layout
 
+    def remove_expert(self, expert_id: str) -> None:
+        """Unregister an expert at run time and release what the regime holds for it (a forward pass
+        in progress finishes first; the expert's next request is refused as unknown).
+
+        Raises:
+            UnknownNameError: ``expert_id`` is not registered.
+        """
+        with self._lock:
+            self._check_known(expert_id)
+            self._unregister(expert_id)
+            del self.layouts[expert_id]
+            if self.active == expert_id:
+                self.active = None
+
     def stats(self) -> RegimeStats:
         with self._lock:
             sw = np.asarray(self._switch_ns, dtype=np.float64) / 1e6
@@ -210,6 +225,9 @@ class RegimeBase:
         raise NotImplementedError
 
     def _register(self, expert_id: str, layout: AdapterLayout | None) -> None:
+        raise NotImplementedError
+
+    def _unregister(self, expert_id: str) -> None:
         raise NotImplementedError
 
     def _held_objects(self) -> list[Any]:

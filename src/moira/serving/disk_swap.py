@@ -121,6 +121,24 @@ class DiskSwapRegime(RegimeBase):
         if self.verify == "sha256":
             self._digests[expert_id] = sha256_file(layout.weights)
 
+    def _unregister(self, expert_id: str) -> None:
+        # A prefetch of it still reading files its bytes first (it takes only the buffer lock), then
+        # they are dropped with the rest; the layers stay wrapped (they add nothing while empty).
+        with self._cache_lock:
+            fut = self._buffers.reads.get(expert_id)
+        if fut is not None:
+            try:
+                fut.result()
+            except Exception:  # noqa: BLE001 - a failed read filed nothing
+                pass
+        if self.active == expert_id:
+            clear_all(self.layers)
+            self._active_dev = None
+        with self._cache_lock:
+            self._buffers.forget(expert_id)
+        self._plans.pop(expert_id, None)
+        self._digests.pop(expert_id, None)
+
     # -- reading ----------------------------------------------------------------------------------
     def _read(self, expert_id: str, layout: AdapterLayout, buf: torch.Tensor | None) -> torch.Tensor:
         """Read the file into ``buf`` (or a new buffer); called without any lock held."""

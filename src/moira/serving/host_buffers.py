@@ -163,6 +163,13 @@ class HostBuffers:
         if buf is not None:
             self._file(expert_id, buf, keep=True)
 
+    def forget(self, expert_id: str) -> None:
+        """``expert_id`` is no longer served: its bytes (LRU entry, or active) become the spare."""
+        buf = self.lru.pop(expert_id, None)
+        if self.active_id == expert_id:
+            buf, self.active_id, self.active = self.active, None, None
+        self.give_spare(buf)
+
     # -- accounting -------------------------------------------------------------------------------
     def held(self) -> list[torch.Tensor]:
         """Every buffer held between operations (reads in flight are not counted)."""

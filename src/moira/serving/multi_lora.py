@@ -138,6 +138,13 @@ class MultiLoraLinear(nn.Module):
         self.ranks[i], self.scales[i] = r, float(scaling)
         self._views_of = None
 
+    def clear_slot(self, i: int) -> None:
+        """Zero slot ``i`` (a removed adapter): it adds nothing until it is filled again."""
+        self.lora_a[i].zero_()
+        self.lora_b[i].zero_()
+        self.ranks[i], self.scales[i] = 0, 0.0
+        self._views_of = None
+
     def grow(self, n: int, rank: int) -> None:
         """Enlarge to ``n`` slots and padded rank ``rank`` (existing slots keep their values)."""
         n0, _, r0 = self.lora_a.shape
@@ -229,6 +236,8 @@ class MultiLoraRegime(RegimeBase):
         # the grouping costs a tenth of a ~1 ms MLP step once caches are cold.
         self._last_groups: tuple[tuple[int, ...], Groups] | None = None
         self.slots: dict[str, int] = {}
+        # Slots of removed experts (zeros), reused by the next registration.
+        self._free: list[int] = []
         self.layers: dict[str, MultiLoraLinear] = {}
         self._originals: dict[str, nn.Linear] = {}
         n = len(self.layouts)
@@ -260,17 +269,28 @@ class MultiLoraRegime(RegimeBase):
             layer.set_slot(slot, a, b, m.scaling)
 
     def _register(self, expert_id: str, layout: AdapterLayout | None) -> None:
-        n = len(self.slots) + 1
+        # A slot freed by a removed expert is reused (it holds zeros); else the stacks grow by one.
+        slot = self._free.pop() if self._free else len(self.slots)
+        n = max(len(self.slots) + len(self._free) + 1, slot + 1)
         modules = layout.modules if layout is not None else ()  # None: the bare backbone, zeros
         for m in modules:
             if m.module not in self.layers:
                 self._wrap(m.module, n, m.rank)
         for name, layer in self.layers.items():
             need = next((m.rank for m in modules if m.module == name), 0)
-            layer.grow(n, max(need, layer.lora_a.shape[2]))
+            layer.grow(max(n, layer.lora_a.shape[0]), max(need, layer.lora_a.shape[2]))
         if layout is not None:
-            self._fill(n - 1, layout)
-        self.slots[expert_id] = n - 1
+            self._fill(slot, layout)
+        self.slots[expert_id] = slot
+
+    def _unregister(self, expert_id: str) -> None:
+        slot = self.slots.pop(expert_id)
+        for layer in self.layers.values():
+            layer.clear_slot(slot)
+        self._free.append(slot)
+        if self.selector.index == slot:
+            self.selector.index = None
+        self._last_groups = None
 
     def _install(self, expert_id: str) -> None:
         self.selector.index = self.slots[expert_id]

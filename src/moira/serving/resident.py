@@ -62,6 +62,9 @@ class ResidentRegime(RegimeBase):
     def _register(self, expert_id: str, layout: AdapterLayout | None) -> None:
         self.models[expert_id] = self._merged_copy(layout)
 
+    def _unregister(self, expert_id: str) -> None:
+        del self.models[expert_id]
+
     def _install(self, expert_id: str) -> None:
         pass  # every expert is already in memory; the active id selects the copy
 
