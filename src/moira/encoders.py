@@ -126,5 +126,37 @@ class CachedEncoder:
 
 @lru_cache(maxsize=4)
 def default_encoder(model: str | None = None) -> SentenceTransformerEncoder:
-    """One shared instance per model per process (loading MiniLM takes about a second)."""
+    """The bundled MiniLM (or ``model``) through sentence-transformers, one instance per model per process.
+
+    This is the text conditioning of the built-in policy backbone, in training and in serving: its
+    adapters were trained on these exact embeddings, and the shipped pool is rebuilt bit for bit from
+    them, so it stays on the arithmetic it was trained with. Routers use ``routing_encoder``.
+    """
     return SentenceTransformerEncoder(model)
+
+
+@lru_cache(maxsize=4)
+def routing_encoder(model: str | None = None) -> TextEncoder:
+    """The embedding router's encoder, one instance per model per process.
+
+    The bundled MiniLM runs on ONNX Runtime (``moira.onnx_encoder``: no torch, no
+    sentence-transformers; exported once on first use, then cached), with embeddings within 1e-5
+    cosine of sentence-transformers', so the shipped calibration thresholds hold for it. A ``model``
+    folder is loaded by sentence-transformers. Where the ONNX path cannot run (onnxruntime missing, or
+    an export that fails its check against PyTorch) the bundled model falls back to
+    sentence-transformers, with a warning.
+    """
+    if model is not None:
+        return default_encoder(model)
+    import warnings
+
+    from moira.errors import MissingDependencyError
+    from moira.onnx_encoder import ExportCheckError, OnnxEncoder
+
+    minilm_path()  # a missing model package is an error on either path, not a reason to fall back
+    try:
+        return OnnxEncoder()
+    except (ExportCheckError, MissingDependencyError) as err:
+        warnings.warn(f"{err}; embedding with sentence-transformers instead (slower to start)", RuntimeWarning,
+                      stacklevel=2)
+        return default_encoder()

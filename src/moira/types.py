@@ -53,7 +53,10 @@ class RouteDecision:
         instruction: the instruction that was routed.
         predicted_id: the router's own top pick (equals ``expert_id`` unless it abstained to a fallback).
         raw_output: for an LM router, its generated text; else None.
-        flags: notes about the decision (e.g. ``"unparseable"``).
+        flags: notes about the decision (e.g. ``"unparseable"``, ``"out-of-scope"``, ``"fallback"``).
+        score_threshold: the calibrated threshold on the best score the decision was held to (None:
+            the router had none, so it could not abstain for lack of a fitting expert).
+        confidence_threshold: the threshold on ``confidence`` it was held to (0: none).
     """
 
     expert_id: ExpertId
@@ -67,11 +70,45 @@ class RouteDecision:
     predicted_id: ExpertId
     raw_output: str | None = None
     flags: tuple[str, ...] = field(default_factory=tuple)
+    score_threshold: float | None = None
+    confidence_threshold: float = 0.0
 
     @property
     def ranking(self) -> list[ExpertId]:
         """Expert ids, best first."""
         return list(self.scores)
+
+    @property
+    def top_score(self) -> float:
+        """The best native score over the experts in the record: what ``score_threshold`` is compared with."""
+        return max(self.scores.values())
+
+    @property
+    def outcome(self) -> str:
+        """``"routed"`` (the best expert runs), ``"fallback"`` (abstained, the pool's fallback runs) or
+        ``"refused"`` (abstained with no fallback: the engine and the server refuse the episode)."""
+        if not self.abstained:
+            return "routed"
+        return "fallback" if "fallback" in self.flags else "refused"
+
+    @property
+    def served_id(self) -> ExpertId | None:
+        """The expert that runs: ``expert_id``, or None when the decision is refused."""
+        return None if self.outcome == "refused" else self.expert_id
+
+    @property
+    def reason(self) -> str | None:
+        """Why the decision abstained, with the number that decided and its threshold (None: it did not)."""
+        if not self.abstained:
+            return None
+        why = []
+        if "out-of-scope" in self.flags and self.score_threshold is not None:
+            why.append(f"out of scope: best score {self.top_score:.4f} is below the calibrated threshold "
+                       f"{self.score_threshold:.4f}")
+        if "low-confidence" in self.flags:
+            why.append(f"low confidence: {self.confidence:.3f} is below the confidence threshold "
+                       f"{self.confidence_threshold:.3f}")
+        return "; ".join(why) or "abstained"
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (the CLI's ``--json`` output); ``expert`` is the chosen expert id."""

@@ -72,23 +72,29 @@ def router_config(
 
 
 def quiet_libraries() -> None:
-    """Keep third-party progress bars and info logs off the terminal (ours are enough)."""
+    """Keep third-party progress bars and info logs off the terminal (ours are enough), and pin torch's
+    threads to ``MOIRA_NUM_THREADS``, without importing torch or transformers: a command that never
+    needs them (``moira route`` on the ONNX path) must not pay their import."""
     import os
+    import sys
     import warnings
 
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    # Read by transformers and huggingface_hub when they are first imported.
+    os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     # On a shared, loaded machine torch's spinning worker threads can make a 30 ms query take
-    # 300 ms; MOIRA_NUM_THREADS pins the intra-op thread count (benchmarks report it).
+    # 300 ms; MOIRA_NUM_THREADS pins the intra-op thread count (benchmarks report it). torch reads
+    # OMP_NUM_THREADS when it is imported; one imported already is told directly. ONNX Runtime reads
+    # MOIRA_NUM_THREADS itself (moira.onnx_encoder).
     threads = os.environ.get("MOIRA_NUM_THREADS")
     if threads:
-        import torch
-
-        torch.set_num_threads(int(threads))
+        os.environ["OMP_NUM_THREADS"] = threads
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(int(threads))
     warnings.filterwarnings("ignore", category=FutureWarning)
-    try:
+    if "transformers" in sys.modules:
         from transformers.utils import logging as hf_logging
 
         hf_logging.set_verbosity_error()
         hf_logging.disable_progress_bar()
-    except ImportError:
-        pass

@@ -19,6 +19,8 @@ from typing import Annotated
 
 import typer
 
+from rich.markup import escape
+
 from moira.cli.common import err_console, handle_errors, print_json, quiet_libraries, router_config
 
 app = typer.Typer(
@@ -49,32 +51,60 @@ def _mount() -> None:
 
 _mount()
 
-PoolOpt = Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")]
+PoolOpt = Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name (`moira pools list`) or a pool.yaml path.")]
 RouterOpt = Annotated[
-    str | None, typer.Option("--router", "-r", help="embedding | prompt | cascade (default: the pool's recommended router).")
+    str | None,
+    typer.Option("--router", "-r", help="embedding (MiniLM similarity to the experts' texts) | prompt (SmolLM2 reads the "
+                 "descriptions) | cascade (MiniLM, then the LM on near-ties or novel instructions). Default: the "
+                 "pool's recommended router (routing.router in its manifest)."),
 ]
 DescOpt = Annotated[
-    str | None, typer.Option("--descriptions", "-d", help="simple | abstract | examples | all (router default if unset).")
+    str | None,
+    typer.Option("--descriptions", "-d", help="Which expert texts the router reads: simple | abstract (the two "
+                 "meta-descriptions) | examples (the example instructions) | all (both). Default: the pool's "
+                 "routing.descriptions for its own router, else the router's."),
 ]
-ModeOpt = Annotated[str | None, typer.Option(help="Prompt-router mode: score | generate | channel.")]
-ModelOpt = Annotated[str | None, typer.Option(help="Model folder (sentence-transformers for embedding, causal LM for prompt).")]
+ModeOpt = Annotated[
+    str | None,
+    typer.Option(help="Prompt and cascade routers: channel (how well each expert's description explains the "
+                 "instruction; default) | score (the log-probability of each expert's label) | generate (the LM "
+                 "writes an answer)."),
+]
+ModelOpt = Annotated[
+    str | None,
+    typer.Option(help="Another model folder: a sentence-transformers model for the embedding router, a causal LM "
+                 "(folder or .gguf file) for the prompt and cascade routers. Default: the bundled MiniLM and SmolLM2-135M."),
+]
 EndpointOpt = Annotated[
     str | None, typer.Option(help="OpenAI-compatible LM server base URL (vLLM, llama.cpp, Ollama), e.g. http://localhost:8080/v1.")
 ]
-ThresholdOpt = Annotated[float | None, typer.Option(help="Abstain below this confidence (default: the pool's).")]
-ShortlistOpt = Annotated[int | None, typer.Option(help="Cascade: how many experts the embedding stage shortlists.")]
+ThresholdOpt = Annotated[
+    float | None,
+    typer.Option(help="An extra abstention gate on the softmax confidence (the top probability, 0-1): a decision "
+                 "below it abstains even when its best score passes the calibrated threshold. Default: the "
+                 "pool's confidence_threshold (0: off). Out-of-scope requests are caught by the calibrated score "
+                 "threshold (`moira calibrate`), not by this."),
+]
+ShortlistOpt = Annotated[
+    int | None, typer.Option(help="Cascade: how many of MiniLM's best experts the LM chooses among (default 4).")
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else on stdout.")]
 
 
-def _router(pool_name: str, router: str, descriptions, mode, model, endpoint, threshold, shortlist):
-    from moira.experts import load_pool
+def _router(p, router: str | None, descriptions, mode, model, endpoint, threshold, shortlist):
+    """(router, the options the user set) for an already loaded pool: a bad pool or task file is refused
+    before this loads any model. Warns on stderr when the router cannot abstain (no calibration)."""
     from moira.routers import make_router
+    from moira.routers.calibration import calibration_warning
 
     quiet_libraries()
-    pool = load_pool(pool_name)
-    router = router or pool.manifest.routing.router
+    router = router or p.manifest.routing.router
     cfg = router_config(router, descriptions, mode, model, endpoint, threshold, shortlist)
-    return pool, make_router(router, pool, **cfg), cfg
+    r = make_router(router, p, **cfg)
+    warning = calibration_warning(p, r)
+    if warning:
+        err_console.print(f"[bold yellow]warning:[/] {escape(warning)}", soft_wrap=True, highlight=False)
+    return r, cfg
 
 
 @app.command()
@@ -91,30 +121,21 @@ def route(
     shortlist: ShortlistOpt = None,
     json: JsonOpt = False,
 ) -> None:
-    """Route one instruction and print the decision."""
+    """Route one instruction: the expert that runs (or, when the router abstains, the fallback or a refusal, with
+    the score and threshold that decided), then the ranking."""
+    from moira.experts import load_pool
     from moira.routers import check_instruction
 
-    check_instruction(instruction)  # refuse an empty instruction before loading any model
-    _, r, _ = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
+    check_instruction(instruction)  # refuse an empty instruction, then a bad pool, before loading any model
+    p = load_pool(pool)
+    r, _ = _router(p, router, descriptions, mode, model, endpoint, threshold, shortlist)
     d = r.route(instruction)
-    if json:
-        print_json(d.to_dict())
-        return
-    from rich.console import Console
-    from rich.table import Table
+    from moira.cli.decision import decision_json, print_decision
 
-    t = Table(title=f"{d.router}: {d.instruction!r}")
-    for col in ("expert", "score", "probability"):
-        t.add_column(col)
-    for eid, s in list(d.scores.items())[:10]:
-        mark = " ← chosen" if eid == d.expert_id else ""
-        t.add_row(eid + mark, f"{s:.4f}", f"{d.probabilities[eid]:.3f}")
-    con = Console()
-    con.print(t)
-    con.print(
-        f"expert: [bold]{d.expert_id}[/]  confidence {d.confidence:.3f}  abstained {d.abstained}  "
-        f"latency {d.latency_ms:.1f} ms" + (f"  flags {list(d.flags)}" if d.flags else "")
-    )
+    if json:
+        print_json(decision_json(d))
+        return
+    print_decision(d)
 
 
 @eval_app.command("routing")
@@ -148,13 +169,19 @@ def eval_routing(
     from moira.tasks import default_task_set, load_task_set
     from moira.tasks.splits import split_items
 
-    p, r, cfg = _router(pool, router, descriptions, mode, model, endpoint, threshold, shortlist)
+    from moira.experts import load_pool
+    from moira.tasks.splits import load_out_of_scope
+
+    p = load_pool(pool)
     name = tasks or default_task_set(p)
+    # The task set and the out-of-scope rows are read before any model loads: a typo fails in a second.
     items = split_items(load_task_set(name, p, perturbed=perturbed, language=language), split)
+    ood_rows = load_out_of_scope(ood, split) if ood is not None else None
+    r, cfg = _router(p, router, descriptions, mode, model, endpoint, threshold, shortlist)
     label = f"{name}{'/perturbed' if perturbed else ''}{'/bddl' if language == 'bddl' else ''}" + (
         f"/{split}" if split != "all" else "")
-    if ood is not None:
-        _eval_ood(p, r, cfg, items, label, ood, split, plot, json)
+    if ood_rows is not None:
+        _eval_ood(p, r, cfg, items, label, ood, ood_rows, split, plot, json)
         return
     res = evaluate_routing(r, items, leave_one_out=leave_one_out, tasks_name=label, progress=True)
     res.config = cfg | {
@@ -188,11 +215,10 @@ def eval_routing(
         con.print(f"  … and {len(wrong) - 10} more misrouted")
 
 
-def _eval_ood(p, r, cfg, items, label, ood, split, plot, json) -> None:
+def _eval_ood(p, r, cfg, items, label, ood, ood_rows, split, plot, json) -> None:
     from moira.benchmarks.routing_eval import evaluate_ood, plot_ood
-    from moira.tasks.splits import load_out_of_scope
 
-    res = evaluate_ood(r, items, load_out_of_scope(ood, split), tasks_name=label, ood_name=ood, split=split)
+    res = evaluate_ood(r, items, ood_rows, tasks_name=label, ood_name=ood, split=split)
     res.config = cfg | {"router": res.router, "pool": p.name, "tasks": label, "ood": ood, "split": split}
     if plot is not None:
         plot_ood(res, plot)
@@ -224,6 +250,7 @@ def calibrate(
         list[str] | None,
         typer.Option("--router", "-r", help="Router(s) to calibrate (repeatable; default: the pool's recommended router)."),
     ] = None,
+    descriptions: DescOpt = None,
     lm: Annotated[bool, typer.Option(help="Also calibrate the prompt router (SmolLM2, channel mode; slow on CPU).")] = False,
     rephrasings: Annotated[bool, typer.Option(help="Add the dev half of the pool's catalogue rephrasings to the in-scope texts.")] = True,
     dry_run: Annotated[bool, typer.Option(help="Print the records, do not write the manifest.")] = False,
@@ -236,10 +263,13 @@ def calibrate(
 
     quiet_libraries()
     p = load_pool(pool)
-    names = list(router or [p.manifest.routing.router]) + (["prompt"] if lm and "prompt" not in (router or []) else [])
+    # --descriptions applies to the routers named (or the default), not to the prompt router --lm adds.
+    asked = {"descriptions": descriptions} if descriptions else {}
+    names = [(n, asked) for n in (router or [p.manifest.routing.router])]
+    names += [("prompt", {})] if lm and "prompt" not in (router or []) else []
     records = []
-    for name in names:
-        r = make_router(name, p, calibrated=False)
+    for name, kw in names:
+        r = make_router(name, p, calibrated=False, **kw)
         err_console.print(f"calibrating {r.name} on {p.name} (alpha {alpha})")
         records.append(calibrate_router(r, alpha=alpha, rephrasings=rephrasings))
         stage = getattr(r, "embedding", None)

@@ -205,6 +205,8 @@ def make_decision(
         predicted_id=best,
         raw_output=raw_output,
         flags=tuple(flags),
+        score_threshold=score_threshold,
+        confidence_threshold=float(threshold),
     )
 
 

@@ -46,12 +46,47 @@ import numpy as np
 from moira.errors import InputError
 from moira.experts import ExpertPool
 
-__all__ = ["CALIBRATION_COMMENT", "calibrate_router", "conformal_threshold", "in_scope_texts", "render_calibration",
-           "write_calibration"]
+__all__ = ["CALIBRATION_COMMENT", "calibrate_router", "calibration_warning", "conformal_threshold", "in_scope_texts",
+           "min_texts", "render_calibration", "write_calibration"]
 
 #: The comment written above a manifest's ``calibration:`` block.
 CALIBRATION_COMMENT = ("# Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below "
                        "score_threshold.")
+
+
+def min_texts(alpha: float) -> int:
+    """How many in-scope texts a finite threshold at ``alpha`` needs: ⌈1/alpha − 1⌉ (19 at 0.05)."""
+    n = max(1, math.ceil(1.0 / alpha - 1.0 - 1e-9))
+    while math.floor(alpha * (n + 1)) < 1:  # float rounding of 1/alpha: the rule below decides
+        n += 1
+    return n
+
+
+def calibration_warning(pool: ExpertPool, router: Any) -> str | None:
+    """One line saying that ``router`` cannot abstain on ``pool`` for want of a calibration, and the
+    command that fixes it; None when the router has a score threshold (calibrated or given).
+
+    Without one a router sends every instruction, "make me a sandwich" included, to some expert. The
+    CLI prints this on stderr before routing (``moira route``, ``moira eval routing``); a server
+    should print it at start-up and report it on its health endpoint.
+    """
+    if getattr(router, "score_threshold", None) is not None:
+        return None
+    from moira.experts.pool import pool_ref
+
+    flag = getattr(router, "registry_name", None)
+    default = pool.manifest.routing
+    cmd = f"moira calibrate --pool {pool_ref(pool)}"
+    if flag and flag != default.router:
+        cmd += f" --router {flag}"
+    desc = getattr(router, "descriptions", None)
+    if desc and not (flag == default.router and desc == default.descriptions):
+        cmd += f" --descriptions {desc}"
+    model = getattr(router, "model_name", "")
+    return (f"pool {pool.name!r} has no calibration for router {router.name}" + (f" ({model})" if model else "")
+            + f": it never abstains, so an out-of-scope request still goes to an expert; run `{cmd}` "
+            f"(it needs at least {min_texts(0.05)} in-scope texts at alpha 0.05: example instructions with a task, "
+            "or catalogue rephrasings)")
 
 
 def conformal_threshold(scores: Sequence[float], alpha: float) -> float:
@@ -65,7 +100,7 @@ def conformal_threshold(scores: Sequence[float], alpha: float) -> float:
     s = np.sort(np.asarray(scores, dtype=np.float64))
     k = math.floor(alpha * (len(s) + 1))
     if k < 1:
-        need = math.ceil(1.0 / alpha - 1.0)
+        need = min_texts(alpha)
         raise InputError(
             f"calibration at alpha={alpha} needs at least {need} in-scope texts, the pool gives {len(s)}: "
             "add example instructions or rephrasings, or raise --alpha"

@@ -204,7 +204,8 @@ class CascadeRouter(ScoringRouter):
                      + (f"/g{gate:g}" if gate != DEFAULT_GATE and gate_on != "novelty" else "")
                      + (f"/{gate_on}" if gate_on != DEFAULT_GATE_ON else "")
                      + (f"/l{lm_weight:g}" if lm_weight is not None else ""))
-        # Build one sub-router now, so bad prompt options fail at construction, not at first query.
+        # Build one sub-router now, so bad prompt options fail at construction, not at first query
+        # (a local LM given by path is not loaded by this: it loads for the first instruction that reaches it).
         self._sub(tuple(range(self.shortlist)))
 
     @property
@@ -235,7 +236,8 @@ class CascadeRouter(ScoringRouter):
             return hit
         experts = self.pool.experts
         sub_pool = self.pool.with_experts([experts[k] for k in members], name=f"{self.pool.name}-shortlist")
-        router = PromptRouter(sub_pool, backend=self.lm, threshold=0.0, **self.prompt_options)
+        # Not warmed: the LM loads, and its prompt prefixes run, when an instruction first reaches it.
+        router = PromptRouter(sub_pool, backend=self.lm, threshold=0.0, **{"warm": False, **self.prompt_options})
         self._subs.put({members: router})
         return router
 

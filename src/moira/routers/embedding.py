@@ -18,7 +18,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from moira.encoders import CachedEncoder, TextEncoder, default_encoder
+from moira.encoders import CachedEncoder, TextEncoder, routing_encoder
 from moira.errors import InputError
 from moira.experts import DESCRIPTION_KINDS, ExpertPool
 from moira.routers.base import ScoringRouter, ThresholdOptions, register_router, softmax
@@ -153,7 +153,7 @@ class EmbeddingRouter(ScoringRouter):
             raise InputError(f"temperature must be > 0, got {temperature}")
         self.descriptions = descriptions
         self.temperature = temperature
-        self.encoder: TextEncoder = encoder if encoder is not None else default_encoder(
+        self.encoder: TextEncoder = encoder if encoder is not None else routing_encoder(
             None if model is None else str(model)
         )
         uses_examples = descriptions in ("examples", "all") and any(e.examples for e in pool)

@@ -28,6 +28,21 @@ _MODELS: dict[tuple[str, str | None, str], tuple[Any, Any]] = {}
 _LOAD_LOCK = threading.Lock()
 
 
+def model_target(path: str | Path, gguf_file: str | None = None) -> tuple[Path, str | None, Path]:
+    """(folder, GGUF file name or None, the file or folder to load) of a local LM; a missing one is refused
+    here, before anything is loaded."""
+    p = Path(path)
+    if p.suffix == ".gguf" and gguf_file is None:
+        p, gguf_file = p.parent, p.name
+    target = p / gguf_file if gguf_file else p
+    if not target.exists():
+        raise InputError(
+            f"no language model at {target}: pass a local Hugging Face model folder, a .gguf file, "
+            "or leave `model` unset for the bundled SmolLM2-135M-Instruct"
+        )
+    return p, gguf_file, target
+
+
 def load_causal_lm(path: str | Path, gguf_file: str | None = None, device: str = "cpu") -> tuple[Any, Any]:
     """(model, tokenizer) of a local causal LM, loaded once per process and cached by path.
 
@@ -40,19 +55,11 @@ def load_causal_lm(path: str | Path, gguf_file: str | None = None, device: str =
     import torch
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
-    p = Path(path)
-    if p.suffix == ".gguf" and gguf_file is None:
-        p, gguf_file = p.parent, p.name
+    p, gguf_file, target = model_target(path, gguf_file)
     key = (str(p.resolve()), gguf_file, device)
     with _LOAD_LOCK:
         if key in _MODELS:
             return _MODELS[key]
-        target = p / gguf_file if gguf_file else p
-        if not target.exists():
-            raise InputError(
-                f"no language model at {target}: pass a local Hugging Face model folder, a .gguf file, "
-                "or leave `model` unset for the bundled SmolLM2-135M-Instruct"
-            )
         if gguf_file:
             from moira.errors import require_package
 
@@ -205,9 +212,12 @@ def _crop(cache: Any, length: int) -> None:
 class TransformersLM:
     """A local causal LM through transformers, with prefix key-value caching.
 
+    A model given by path is loaded on first use, not when the backend is made (a missing path is
+    refused at once): a cascade whose embedding stage decides an instruction never loads its LM.
+
     Args:
-        model: a model folder or ``.gguf`` file path (loaded once per process), or a loaded
-            ``PreTrainedModel`` (tests pass a tiny randomly initialised one).
+        model: a model folder or ``.gguf`` file path (loaded once per process, on first use), or a
+            loaded ``PreTrainedModel`` (tests pass a tiny randomly initialised one).
         tokenizer: the tokenizer when ``model`` is an object.
         gguf_file: GGUF file name inside the ``model`` folder.
         device: torch device string.
@@ -225,25 +235,58 @@ class TransformersLM:
         max_prefixes: int = 128,
         label: str | None = None,
     ):
+        self._lock = threading.RLock()
+        self._model: Any = None
+        self._tokenizer: Any = None
+        self._source: tuple[Path, str | None] | None = None
         if isinstance(model, str | Path):
-            self.model, self.tokenizer = load_causal_lm(model, gguf_file=gguf_file, device=device)
+            model_target(model, gguf_file)  # a missing model fails now; loading waits for first use
+            self._source = (Path(model), gguf_file)
             self.name = label or Path(model).name
         else:
             if tokenizer is None:
                 raise InputError("TransformersLM(model=<object>) needs its tokenizer too")
-            self.model, self.tokenizer = model, tokenizer
+            self._set(model, tokenizer)
             self.name = label or type(model).__name__
         self.device = device
         self.max_prefixes = max_prefixes
         self._prefixes: OrderedDict[str, _Prefix] = OrderedDict()
         self._batches: OrderedDict[tuple[str, ...], Any] = OrderedDict()
         self._label_ids: dict[str, list[int]] = {}
-        self._lock = threading.RLock()
+
+    def _set(self, model: Any, tokenizer: Any) -> None:
         # transformers renamed `past_key_values` to `cache` (5.x deprecates the old name).
         import inspect
 
-        params = inspect.signature(self.model.forward).parameters
+        params = inspect.signature(model.forward).parameters
         self._cache_kw = "cache" if "cache" in params else "past_key_values"
+        self._tokenizer = tokenizer
+        self._model = model  # last: a loaded model means everything else is set
+
+    def _load(self) -> None:
+        if self._model is None:
+            with self._lock:
+                if self._model is None:
+                    assert self._source is not None
+                    path, gguf_file = self._source
+                    self._set(*load_causal_lm(path, gguf_file=gguf_file, device=self.device))
+
+    @property
+    def loaded(self) -> bool:
+        """Whether the model is in memory (a model given by path loads on first use)."""
+        return self._model is not None
+
+    @property
+    def model(self) -> Any:
+        """The causal LM (loaded now if it was given by path and not used yet)."""
+        self._load()
+        return self._model
+
+    @property
+    def tokenizer(self) -> Any:
+        """Its tokenizer (loaded with the model)."""
+        self._load()
+        return self._tokenizer
 
     # -- tokens ----------------------------------------------------------------------------------
     def encode(self, text: str, first: bool = False) -> list[int]:
