@@ -15,6 +15,7 @@ from moira.tasks import (
     TaskItem,
     catalog,
     catalog_names,
+    default_task_set,
     load_jsonl_tasks,
     load_lerobot_tasks,
     load_task_set,
@@ -161,7 +162,7 @@ def test_registry_names_and_unknown():
     assert {"libero", "gr1", "metaworld"} <= set(catalog_names())
     # modules that register catalogues are imported on first lookup
     assert "metaworld" in catalog_names()
-    assert task_set_names() == catalog_names()
+    assert task_set_names() == [*catalog_names(), "pool"]
     with pytest.raises(UnknownNameError, match="Did you mean 'libero'"):
         catalog("libro")
 
@@ -391,3 +392,57 @@ def test_existing_path_of_wrong_kind(tmp_path: Path):
     p = _write(tmp_path, "x", "tasks.csv")
     with pytest.raises(TaskSetError, match=r"must be a \.jsonl/\.json file or a LeRobot dataset folder"):
         load_task_set(p, _pool({"a": ["CanSort"]}))
+
+
+# -- a pool's own task set (its examples and their rephrasings) -----------------------------------
+def _own_pool():
+    from moira.experts import ExpertPool
+
+    return ExpertPool.from_dict({"name": "own", "experts": [
+        {"id": "cups", "name": "Cups", "descriptions": {"simple": "puts cups in the sink", "abstract": "clears dishes"},
+         "examples": [{"instruction": "put the cup in the sink", "task": "cup-sink",
+                       "rephrasings": ["move the cup into the sink", "place the mug in the sink", "cup to the sink"]}]},
+        {"id": "towels", "name": "Towels", "descriptions": {"simple": "folds towels", "abstract": "tidies cloth"},
+         "examples": [{"instruction": "fold the towel", "task": "towel-fold", "rephrasings": ["fold up the towel"]},
+                      "shake out the towel"]},
+    ]})
+
+
+def test_a_pool_no_catalogue_knows_is_its_own_task_set():
+    pool = _own_pool()
+    assert default_task_set(pool) == "pool"
+    orig = load_task_set("pool", pool)
+    # Examples without a task are no rows: nothing says which task they are.
+    assert [(i.instruction, i.expert, i.task, i.variant) for i in orig] == [
+        ("put the cup in the sink", "cups", "cup-sink", "original"), ("fold the towel", "towels", "towel-fold", "original")]
+    pert = load_task_set("pool", pool, perturbed=True)
+    assert [i.instruction for i in pert] == ["move the cup into the sink", "place the mug in the sink", "cup to the sink",
+                                             "fold up the towel"]
+    assert {i.variant for i in pert} == {"perturbed"} and [i.expert for i in pert] == ["cups"] * 3 + ["towels"]
+
+
+def test_the_dev_half_of_a_pools_rephrasings_are_calibration_texts():
+    from moira.routers.calibration import in_scope_texts
+    from moira.tasks.splits import split_items
+
+    pool = _own_pool()
+    rows, sources = in_scope_texts(pool)
+    dev = [i.instruction for i in split_items(load_task_set("pool", pool, perturbed=True), "dev")]
+    # rephrasing i of task j is dev when i + j is even: cup-sink (j 0) keeps 0 and 2, towel-fold (j 1) none.
+    assert dev == ["move the cup into the sink", "cup to the sink"]
+    assert rows == [("put the cup in the sink", "cup-sink"), ("fold the towel", "towel-fold"),
+                    *[(t, None) for t in dev], *[(t, "cup-sink") for t in dev]]
+    assert sources[1] == "2 pool rephrasings (dev half)"
+
+
+def test_rephrasings_need_a_task_and_a_pool_without_them_says_where_they_go():
+    from moira.errors import PoolError, TaskSetError
+    from moira.experts import ExpertPool
+
+    with pytest.raises(PoolError, match="rephrasings need the example's task"):
+        ExpertPool.from_dict({"name": "x", "experts": [{"id": "a", "name": "A", "descriptions": {"simple": "s", "abstract": "a"},
+                                                         "examples": [{"instruction": "go", "rephrasings": ["move"]}]}]})
+    pool = ExpertPool.from_dict({"name": "x", "experts": [{"id": "a", "name": "A", "descriptions": {"simple": "s", "abstract": "a"},
+                                                            "examples": [{"instruction": "go", "task": "go"}]}]})
+    with pytest.raises(TaskSetError, match="no rephrasings under its examples"):
+        load_task_set("pool", pool, perturbed=True)

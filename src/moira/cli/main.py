@@ -6,8 +6,9 @@ Examples:
     moira route --pool libero-suites --router prompt --json "turn on the stove"
     moira eval routing --pool libero-suites --tasks libero --perturbed --plot confusion.png
     moira eval routing --pool gr1-embodiments --tasks my_tasks.jsonl --descriptions examples --leave-one-out
-    moira pools list
-    moira pools show libero-suites --json
+    moira pools init my-pool && moira calibrate --pool my-pool/pool.yaml
+    moira pools check my-pool/pool.yaml
+    moira pools show libero-suites > pool.yaml
     moira bench routing --json
     moira demo
 """
@@ -27,19 +28,18 @@ app = typer.Typer(
     name="moira", help=__doc__, no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
     rich_markup_mode=None,
 )
-pools_app = typer.Typer(help="List and show expert pools.", no_args_is_help=True)
 eval_app = typer.Typer(help="Evaluate routing and control.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks: latency, memory, closed-loop success.", no_args_is_help=True)
-app.add_typer(pools_app, name="pools")
 app.add_typer(eval_app, name="eval")
 app.add_typer(bench_app, name="bench")
 
 
 def _mount() -> None:
     # Commands that live in their own modules (each imports its heavy libraries lazily).
-    from moira.cli import bench_metaworld, data, lm, serving, train
+    from moira.cli import bench_metaworld, data, lm, pools, serving, train
     from moira.cli import serve as serve_cli
 
+    app.add_typer(pools.app, name="pools")
     app.add_typer(lm.app, name="lm")
     app.add_typer(train.app, name="train")
     app.add_typer(data.app, name="data")
@@ -206,7 +206,7 @@ def eval_routing(
     ci = "" if res.macro_f1_ci is None else f" [95% {res.macro_f1_ci[0]:.2f}–{res.macro_f1_ci[1]:.2f}, tasks resampled]"
     con.print(
         f"macro-F1 [bold]{res.macro_f1:.3f}[/]{ci}  accuracy {res.accuracy:.3f}  n {res.n}  abstained {res.abstained}  "
-        f"latency p50 {res.latency_ms.p50:.1f} ms  p95 {res.latency_ms.p95:.1f} ms"
+        f"latency p50 {res.latency_ms.p50:.1f} ms  p95 {res.latency_ms.p95:.1f} ms", soft_wrap=True,
     )
     wrong = [row for row in res.rows if row.predicted != row.expert]
     for row in wrong[:10]:
@@ -308,51 +308,6 @@ def describe(
         return
     for eid, text in out.items():
         typer.echo(f"{eid}: {text}")
-
-
-@pools_app.command("list")
-@handle_errors
-def pools_list(json: JsonOpt = False) -> None:
-    """List the built-in pools."""
-    from moira.experts import builtin_pool_names, load_pool
-
-    rows = []
-    for name in builtin_pool_names():
-        p = load_pool(name)
-        rows.append({"name": name, "experts": p.ids, "fallback": p.fallback,
-                     "backbone": p.manifest.backbone.kind if p.manifest.backbone else None,
-                     "description": p.manifest.description})
-    if json:
-        print_json({"pools": rows})
-        return
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title="built-in pools")
-    for col in ("name", "experts", "backbone", "fallback"):
-        t.add_column(col)
-    for r in rows:
-        t.add_row(r["name"], ", ".join(r["experts"]), r["backbone"] or "-", r["fallback"] or "-")
-    Console().print(t)
-
-
-@pools_app.command("show")
-@handle_errors
-def pools_show(
-    pool: Annotated[str, typer.Argument(help="Built-in pool name or a pool.yaml path.")], json: JsonOpt = False
-) -> None:
-    """Show a pool's manifest (experts, descriptions, tasks)."""
-    from moira.experts import load_pool
-
-    p = load_pool(pool)
-    data = p.to_dict()
-    if json:
-        print_json(data)
-        return
-    import yaml
-    from rich.console import Console
-
-    Console().print(yaml.safe_dump(data, sort_keys=False, allow_unicode=True), highlight=False, markup=False)
 
 
 @bench_app.command("routing")

@@ -23,47 +23,68 @@ DESCRIPTION_KINDS: tuple[str, ...] = ("simple", "abstract", "examples", "all")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Attribute docstrings are the fields' descriptions: in the JSON Schema (``moira pools schema``,
+    # what editors show) and in the API reference alike.
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
 
 
 class Descriptions(_Strict):
-    """The two meta-description kinds the paper uses."""
+    """The two meta-description kinds the paper uses: the only text a router has of an expert besides
+    its examples."""
 
-    # Literal actions and objects ("picks up the black bowl and places it on the plate").
     simple: NonBlankStr
-    # Intent without object names ("transports items between spatial zones").
+    """Literal actions and objects ("picks up the black bowl and places it on the plate")."""
     abstract: NonBlankStr
+    """Intent without object names ("transports items between spatial zones")."""
 
 
 class Example(_Strict):
-    """An instruction the expert was trained on, optionally tied to its benchmark task id."""
+    """An instruction the expert was trained on, tied to its task (a bare string is shorthand for an
+    example without a task)."""
 
     instruction: NonBlankStr
-    # The task id the instruction belongs to; `--leave-one-out` drops an item's own task's examples.
+    """The instruction, as a robot would be given it."""
     task: str | None = None
+    """The task id the instruction belongs to. Leave-one-out evaluation hides a task's examples, and
+    calibration routes each example with its own task hidden: examples without a task are not
+    calibration texts."""
+    rephrasings: list[NonBlankStr] = Field(default_factory=list)
+    """Meaning-preserving rephrasings of the instruction (other words, same task), for a pool whose
+    tasks no built-in catalogue holds: ``moira eval routing --perturbed`` routes them, and calibration
+    reads their dev half (``moira.tasks.splits``). Never shown to the router. Needs ``task``."""
+
+    @model_validator(mode="after")
+    def _rephrasings_need_a_task(self) -> Example:
+        if self.rephrasings and self.task is None:
+            raise ValueError("rephrasings need the example's task (they are scored and split by task)")
+        return self
 
 
 class AdapterRef(_Strict):
-    """Where an expert's weights live. A relative ``path`` is relative to the manifest's folder."""
+    """Where an expert's weights live (a bare string is shorthand for ``path``)."""
 
     path: str
-    # "peft": a folder with adapter_config.json + adapter_model.safetensors.
+    """A PEFT adapter folder (``adapter_config.json`` + ``adapter_model.safetensors``); a relative path
+    is relative to the manifest's folder."""
     format: Literal["peft"] = "peft"
-    # sha256 of adapter_model.safetensors, checked before loading when given.
+    """The adapter format; PEFT's is the only one."""
     sha256: str | None = None
+    """sha256 of ``adapter_model.safetensors``, checked before loading when given."""
 
 
 class BackboneRef(_Strict):
-    """The shared base model the adapters are trained on."""
+    """The shared base model the adapters are trained on (a bare string is shorthand for ``kind``)."""
 
-    # A registered backbone kind (e.g. "metaworld-mlp"), or a free-form name for display ("pi0-base").
     kind: str
+    """A registered backbone kind (e.g. "metaworld-mlp"), or a free-form name for display ("pi0-base")."""
     path: str | None = None
+    """The backbone's weights (safetensors); relative to the manifest's folder."""
     sha256: str | None = None
-    # Constructor settings of the backbone (sizes, horizon, ...): the fields of the kind's registered
-    # config class (``moira.schemas.BACKBONE_CONFIGS``), checked when the pool loads; a display-only
-    # kind has none.
+    """sha256 of the weights file, checked before loading when given."""
     config: dict[str, Any] = Field(default_factory=dict)
+    """Constructor settings of the backbone (sizes, horizon, ...): the fields of the kind's registered
+    config class (``moira.schemas.BACKBONE_CONFIGS``), checked when the pool loads; a display-only kind
+    has none."""
 
 
 class PolicyRef(_Strict):
@@ -77,21 +98,22 @@ class PolicyRef(_Strict):
     """
 
     kind: Literal["lerobot", "remote"]
-    # lerobot: the pretrained policy folder (the backbone).
+    """lerobot: a LeRobot policy folder; remote: an openpi-protocol websocket server."""
     path: str | None = None
-    # lerobot: a PEFT LoRA adapter folder trained on that policy (none: the policy as it is).
+    """lerobot: the pretrained policy folder (the backbone)."""
     adapter: AdapterRef | None = None
-    # lerobot: LeRobot input feature → the observation key that feeds it. Unnamed features
-    # ``observation.X`` read ``observation/X`` (openpi's spelling) or ``observation.X``.
+    """lerobot: a PEFT LoRA adapter folder trained on that policy (none: the policy as it is)."""
     inputs: dict[str, str] = Field(default_factory=dict)
-    # remote: ``ws://host:port`` of the server.
+    """lerobot: LeRobot input feature → the observation key that feeds it. Unnamed features
+    ``observation.X`` read ``observation/X`` (openpi's spelling) or ``observation.X``."""
     url: str | None = Field(default=None, pattern=r"^wss?://[^/\s]+(/.*)?$")
-    # remote: sent as ``Authorization: Api-Key <token>``; ``$NAME`` reads the environment variable NAME.
+    """remote: ``ws://host:port`` of the server."""
     token: str | None = None
-    # remote: seconds to wait for the connection and for each reply before the expert's episodes fail.
+    """remote: sent as ``Authorization: Api-Key <token>``; ``$NAME`` reads the environment variable NAME."""
     timeout_s: float = Field(default=10.0, gt=0)
+    """remote: seconds to wait for the connection and for each reply before the expert's episodes fail."""
 
-    @field_validator("adapter", mode="before")
+    @field_validator("adapter", mode="before", json_schema_input_type=AdapterRef | str | None)
     @classmethod
     def _adapter_from_string(cls, v: Any) -> Any:
         return {"path": v} if isinstance(v, str) else v
@@ -114,24 +136,32 @@ class ExpertSpec(_Strict):
     """One expert the router can choose."""
 
     id: str = Field(pattern=_ID_PATTERN)
+    """The expert's id: letters, digits, ``_``, ``.``, ``-`` (what decisions, task files and the server name)."""
     name: NonBlankStr
+    """A display name."""
     descriptions: Descriptions
+    """The expert's meta-descriptions (simple and abstract)."""
     examples: list[Example] = Field(default_factory=list)
-    # Benchmark task ids this expert is responsible for (LIBERO .bddl stems, GR1 dataset task
-    # names, Meta-World env names). They are the ground truth of routing evaluation.
+    """Instructions the expert was trained on, each with its task: the embedding router's strongest
+    texts (``descriptions: examples`` or ``all``) and the calibration's in-scope texts."""
     tasks: list[str] = Field(default_factory=list)
-    # Tasks of this expert's family that no adapter was trained on (routing and control on them
-    # measure generalisation).
+    """Task ids this expert is responsible for (LIBERO .bddl stems, GR1 dataset task names, Meta-World
+    env names, or your own): the ground truth of routing evaluation and task files."""
     held_out_tasks: list[str] = Field(default_factory=list)
+    """Tasks of this expert's family that it was not trained on (routing and control on them measure
+    generalisation)."""
     adapter: AdapterRef | None = None
-    # A policy of its own (a LeRobot policy, a remote server) instead of ``adapter``.
+    """Its LoRA adapter on the pool's backbone (PEFT folder), or a bare path."""
     policy: PolicyRef | None = None
+    """A policy of its own (a LeRobot policy, a remote server) instead of ``adapter``."""
     embodiment: str | None = None
+    """The robot body it drives (free text, for display and result files)."""
     tags: list[str] = Field(default_factory=list)
-    # Free metadata (training seed, step budget, ...); never read by routers.
+    """Free labels (for display and filtering)."""
     meta: dict[str, Any] = Field(default_factory=dict)
+    """Free metadata (training seed, step budget, ...); never read by routers."""
 
-    @field_validator("examples", mode="before")
+    @field_validator("examples", mode="before", json_schema_input_type=list[Example | NonBlankStr])
     @classmethod
     def _examples_from_strings(cls, v: Any) -> Any:
         # A bare string is shorthand for {"instruction": string}.
@@ -139,7 +169,7 @@ class ExpertSpec(_Strict):
             return [{"instruction": e} if isinstance(e, str) else e for e in v]
         return v
 
-    @field_validator("adapter", mode="before")
+    @field_validator("adapter", mode="before", json_schema_input_type=AdapterRef | str | None)
     @classmethod
     def _adapter_from_string(cls, v: Any) -> Any:
         return {"path": v} if isinstance(v, str) else v
@@ -160,13 +190,14 @@ class ExpertSpec(_Strict):
 class RoutingDefaults(_Strict):
     """The routing configuration a pool recommends (what ``make_router(None, pool)`` builds)."""
 
-    # Registered router name used when none is asked for.
     router: str = "embedding"
-    # Which texts that router compares with: simple | abstract | examples | all.
+    """Registered router name used when none is asked for: embedding | prompt | cascade."""
     descriptions: Literal["simple", "abstract", "examples", "all"] = "simple"
-    # Further make_router keyword arguments for that router (e.g. temperature, mode): the fields of
-    # its options model (``moira.schemas.ROUTER_OPTIONS``), checked when the pool loads.
+    """Which texts that router compares with: simple | abstract (the descriptions), examples (the
+    example instructions), all (both)."""
     options: dict[str, Any] = Field(default_factory=dict)
+    """Further settings of that router (e.g. temperature, mode, fusion weights): the fields of its
+    options model (``moira.schemas.ROUTER_OPTIONS``), checked when the pool loads."""
 
 
 class Calibration(_Strict):
@@ -181,36 +212,45 @@ class Calibration(_Strict):
     not exchangeable with a new request (``moira.routers.calibration``).
     """
 
-    # The router's name (``RouteDecision.router``: "embedding/all", "prompt/channel/simple", ...).
     router: str
-    # The encoder or LM the scores came from; another model's scores are not comparable.
+    """The router's name (``RouteDecision.router``: "embedding/all", "prompt/channel/simple", ...)."""
     model: str
+    """The encoder or LM the scores came from; another model's scores are not comparable."""
     score_threshold: float
+    """Abstain when the best expert's score is below this."""
     alpha: float = Field(gt=0.0, lt=1.0)
-    # How many in-scope texts the quantile was taken over (at least 1/alpha - 1 for a finite threshold).
+    """The target share of in-scope instructions that abstain."""
     n: int = Field(ge=1)
-    # What the in-scope texts were ("examples leave-one-task-out", "libero perturbed dev half", ...).
+    """How many in-scope texts the quantile was taken over (at least 1/alpha - 1 for a finite threshold)."""
     sources: list[str] = Field(default_factory=list)
+    """What the in-scope texts were ("examples leave-one-task-out", "libero perturbed dev half", ...)."""
 
 
 class PoolManifest(_Strict):
-    """A pool: its experts, the shared backbone, the fallback and the abstention threshold."""
+    """A pool: its experts, the shared backbone, the fallback and the abstention thresholds."""
 
     name: str = Field(pattern=_ID_PATTERN)
+    """The pool's name: letters, digits, ``_``, ``.``, ``-``."""
     description: str = ""
+    """One line about the pool, for listings."""
     backbone: BackboneRef | None = None
-    # The expert (usually a generalist) that takes instructions the router abstains on.
+    """The shared base model the adapters sit on (none: every expert is a ``policy`` of its own)."""
     fallback: str | None = None
-    # Decisions whose confidence (top probability) is below this are flagged as abstained.
+    """The expert (usually a generalist) that takes instructions the router abstains on; without one,
+    an abstained instruction is refused (the engine and the server answer it with an error)."""
     confidence_threshold: float = Field(default=0.0, ge=0.0, le=1.0)
-    # The router configuration measured best for this pool (see README's routing table).
+    """An extra abstention gate: decisions whose confidence (top probability) is below this abstain,
+    even when their best score passes the calibrated threshold (0: off)."""
     routing: RoutingDefaults = Field(default_factory=RoutingDefaults)
-    # Calibrated abstention thresholds, one per router configuration (``moira calibrate``).
+    """The router configuration recommended for this pool."""
     calibration: list[Calibration] = Field(default_factory=list)
+    """Calibrated abstention thresholds, one per router configuration (written by ``moira calibrate``)."""
     experts: list[ExpertSpec] = Field(min_length=1)
+    """The experts, at least one."""
     meta: dict[str, Any] = Field(default_factory=dict)
+    """Free metadata (how the pool was trained, ...); never read by routers."""
 
-    @field_validator("backbone", mode="before")
+    @field_validator("backbone", mode="before", json_schema_input_type=BackboneRef | str | None)
     @classmethod
     def _backbone_from_string(cls, v: Any) -> Any:
         return {"kind": v} if isinstance(v, str) else v
@@ -230,6 +270,15 @@ class PoolManifest(_Strict):
                     raise ValueError(f"task {t!r} belongs to both {owner[t]!r} and {e.id!r}")
                 owner[t] = e.id
         return self
+
+
+def manifest_schema() -> dict[str, Any]:
+    """The manifest's JSON Schema (draft 2020-12), from the pydantic models: what ``moira pools schema``
+    prints, for editors to complete and check pool files. Bare-string shorthands (an example, an
+    adapter path, a backbone kind) are part of it."""
+    schema = PoolManifest.model_json_schema(mode="validation")
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "MoIRA expert pool (pool.yaml)",
+            **{k: v for k, v in schema.items() if k != "title"}}
 
 
 # -- checks that need the router and backbone registries ------------------------------------------

@@ -86,7 +86,7 @@ def calibration_warning(pool: ExpertPool, router: Any) -> str | None:
     return (f"pool {pool.name!r} has no calibration for router {router.name}" + (f" ({model})" if model else "")
             + f": it never abstains, so an out-of-scope request still goes to an expert; run `{cmd}` "
             f"(it needs at least {min_texts(0.05)} in-scope texts at alpha 0.05: example instructions with a task, "
-            "or catalogue rephrasings)")
+            "or rephrasings)")
 
 
 def conformal_threshold(scores: Sequence[float], alpha: float) -> float:

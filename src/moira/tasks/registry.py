@@ -22,15 +22,34 @@ from moira.experts import ExpertPool
 from moira.tasks.catalog import CATALOGS, TaskItem, catalog, catalog_names
 from moira.tasks.files import load_jsonl_tasks, load_lerobot_task_set
 
-__all__ = ["LANGUAGES", "default_task_set", "load_task_set", "task_set_names"]
+__all__ = ["LANGUAGES", "POOL_TASK_SET", "default_task_set", "load_task_set", "pool_task_set", "task_set_names"]
 
 #: The language variants ``load_task_set`` understands.
 LANGUAGES: tuple[str, ...] = ("task", "bddl")
+#: The task set a pool carries itself: its examples with a task, and their ``rephrasings``.
+POOL_TASK_SET = "pool"
 
 
 def task_set_names() -> list[str]:
-    """Names ``load_task_set`` accepts besides a file or dataset path (the catalogue names)."""
-    return catalog_names()
+    """Names ``load_task_set`` accepts besides a file or dataset path (the catalogue names, and "pool")."""
+    return [*catalog_names(), POOL_TASK_SET]
+
+
+def pool_task_set(pool: ExpertPool, perturbed: bool = False) -> list[TaskItem]:
+    """The pool's own task set: one row per example with a task (its owner the ground truth), or with
+    ``perturbed`` one per rephrasing of such an example, in manifest order.
+
+    Raises:
+        TaskSetError: no example has a task, or (``perturbed``) none has rephrasings.
+    """
+    items = [TaskItem(text, e.id, x.task, "perturbed" if perturbed else "original")
+             for e in pool for x in e.examples if x.task is not None
+             for text in (x.rephrasings if perturbed else [x.instruction])]
+    if not items:
+        what = "rephrasings under its examples" if perturbed else "examples with a task"
+        raise TaskSetError(f"pool {pool.name!r} has no {what} to make its own task set from: add them to its manifest "
+                           "(docs/pools.md), or pass --tasks with a .jsonl task file")
+    return items
 
 
 def _fitting_catalogues(pool: ExpertPool) -> list[str]:
@@ -48,13 +67,17 @@ def _fitting_catalogues(pool: ExpertPool) -> list[str]:
 
 
 def default_task_set(pool: ExpertPool) -> str:
-    """The catalogue that holds the pool's tasks (the pool's own task set)."""
+    """The catalogue that holds most of the pool's tasks; for a pool no catalogue knows, ``"pool"``
+    (its own examples and rephrasings) when it has examples with a task."""
     fits = _fitting_catalogues(pool)
-    if not fits:
-        raise TaskSetError(
-            f"no built-in catalogue has tasks of pool {pool.name!r}; pass --tasks with a .jsonl task file"
-        )
-    return fits[0]
+    if fits:
+        return fits[0]
+    if any(x.task is not None for e in pool for x in e.examples):
+        return POOL_TASK_SET
+    raise TaskSetError(
+        f"no built-in catalogue has tasks of pool {pool.name!r}, and none of its examples has a task; "
+        "pass --tasks with a .jsonl task file, or give its examples their tasks (docs/pools.md)"
+    )
 
 
 def load_task_set(
@@ -67,8 +90,9 @@ def load_task_set(
     """The rows to route, each with its ground-truth expert in ``pool``.
 
     Args:
-        name_or_path: a catalogue name (``libero``, ``gr1``, ...); a ``.jsonl`` / ``.json`` task
-            file; or a LeRobot dataset folder (with ``meta/tasks.jsonl`` or ``meta/tasks.parquet``).
+        name_or_path: a catalogue name (``libero``, ``gr1``, ...); ``"pool"``, the pool's own
+            examples and rephrasings (``pool_task_set``); a ``.jsonl`` / ``.json`` task file; or a
+            LeRobot dataset folder (with ``meta/tasks.jsonl`` or ``meta/tasks.parquet``).
         pool: the experts; a catalogue contributes every task the pool owns (trained and held out).
         perturbed: one row per hand-written rephrasing instead of the original instruction.
         language: ``task`` (the benchmark's instruction, default) or ``bddl`` (LIBERO's
@@ -88,6 +112,10 @@ def load_task_set(
         raise InputError("perturbed rephrasings exist for the task instructions only; drop language='bddl'")
     path = Path(name_or_path)
     key = str(name_or_path)
+    if key == POOL_TASK_SET:
+        if language != "task":
+            raise InputError("language='bddl' applies to the LIBERO catalogue only, not to a pool's own task set")
+        return pool_task_set(pool, perturbed)
     if key not in CATALOGS:
         if path.suffix in {".jsonl", ".json"}:
             if perturbed or language != "task":
@@ -99,7 +127,7 @@ def load_task_set(
             return load_lerobot_task_set(path, pool, task_id, perturbed)
         if path.exists():
             raise TaskSetError(f"{path}: a task set must be a .jsonl/.json file or a LeRobot dataset folder")
-        raise UnknownNameError("task set", key, catalog_names())
+        raise UnknownNameError("task set", key, task_set_names())
     tasks = catalog(key)
     owned = [t for t in tasks if t.id in pool.task_owner]
     if not owned:
