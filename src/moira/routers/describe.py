@@ -7,6 +7,11 @@ example into its shape ("pick up the x and place it in the basket") and its slot
 soup"); an expert's description lists its most frequent shapes, then the objects that fill them.
 It reads only the pool's examples (a LeRobot dataset's task strings can be turned into examples
 first), so it is reproducible and never downloads a model; a local LM can rewrite its output.
+
+Slot words are content words only: a run of rare words is cut at every ``FILLER_WORDS`` word
+(articles, pronouns, prepositions, conjunctions, auxiliaries, and the politeness and hedging a user
+adds: "please", "some", "carefully"), so "pick up some milk please" gives "milk", never "some" or
+"please". Spatial words ("between", "behind", "top") and verbs stay: they are what tells tasks apart.
 """
 
 from __future__ import annotations
@@ -17,7 +22,20 @@ from moira.errors import InputError
 from moira.experts import ExpertPool
 from moira.routers.embedding import TEMPLATE_MIN_DF, _words, mask_rare_words
 
-__all__ = ["describe_expert", "describe_pool"]
+__all__ = ["FILLER_WORDS", "describe_expert", "describe_pool"]
+
+#: Words that are never slot words (see the module docstring): function words, and the fillers
+#: people put into instructions. Not a general stop list: spatial relations and verbs are kept.
+FILLER_WORDS = frozenset("""
+a an the this that these those it its it's them they their there here
+i me my we our you your he she his her
+and or but nor so then than also too as if
+of in into onto on off from to at by for with without within about over under up down out
+is are be been being was were am do does did done have has had will would can could should shall may might must
+please kindly thanks thank just now again still even only really very quite rather much many
+some any each every all both either neither one another other others more most less few
+carefully gently slowly quickly softly firmly properly nicely well
+""".split())
 
 
 def _vocab(pool: ExpertPool) -> frozenset[str]:
@@ -42,7 +60,7 @@ def describe_expert(pool: ExpertPool, expert_id: str, shapes: int = 3, objects: 
     for x in e.examples:
         run: list[str] = []
         for w in [*_words(x.instruction), ""]:
-            if w and w not in vocab:
+            if w and w not in vocab and w not in FILLER_WORDS:
                 run.append(w)
             elif run:
                 phrase = " ".join(run)
