@@ -131,6 +131,7 @@ def _text_findings(pool: ExpertPool) -> list[Finding]:
 
 def _calibration_findings(pool: ExpertPool, router: Any, alpha: float) -> list[Finding]:
     from moira.errors import InputError
+    from moira.experts.pool import pool_ref
     from moira.routers.base import find_calibration
     from moira.routers.calibration import calibration_warning, in_scope_texts, min_texts
 
@@ -155,7 +156,8 @@ def _calibration_findings(pool: ExpertPool, router: Any, alpha: float) -> list[F
         rec = find_calibration(pool, stage.name, stage.model_name)
     if rec is not None and n and rec.n != n:
         out.append(Finding("warning", "calibration", f"the record of {rec.router} was made on {rec.n} in-scope texts, "
-                           f"the pool gives {n} now (experts, examples or rephrasings changed): run `moira calibrate` again"))
+                           f"the pool gives {n} now (experts, examples or rephrasings changed): run `moira calibrate --pool "
+                           f"{pool_ref(pool)}` again"))
     return out
 
 

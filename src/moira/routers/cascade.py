@@ -114,8 +114,12 @@ class CascadeRouter(ScoringRouter):
             which is strong on trained tasks).
         encoder: a ``TextEncoder`` for the shortlist stage (default the bundled MiniLM).
         embedding_model: a sentence-transformers folder instead of the bundled MiniLM.
-        model, backend, endpoint, api_model, api_key, timeout: the LM (see ``PromptRouter``); one
-            backend is shared by every sub-router.
+        model: the LM's model folder or .gguf file (see ``PromptRouter``; default the bundled SmolLM2).
+        backend: an ``LMBackend`` (or "transformers" / "openai"), shared by every sub-router.
+        endpoint: an OpenAI-compatible server's base URL, instead of a local model.
+        api_model: the model name the endpoint serves.
+        api_key: the endpoint's API key.
+        timeout: seconds to wait for the endpoint.
         max_subrouters: how many shortlists keep a built prompt router (LRU).
         gate: the LM decides only where the embedding stage's best two are closer than this
             (0: never, the cascade is its embedding stage); elsewhere the stage decides.

@@ -103,12 +103,16 @@ class EmbeddingRouter(ScoringRouter):
         threshold: abstention threshold on the top probability (default: the pool's).
         cache: cache description embeddings on disk, keyed by model and text.
         top: keep only the ``top`` experts in each decision record.
-        description_weight, template_weight: fusion weights (see ``EmbeddingOptions``).
-        novelty_threshold, novel_description_weight: the novelty test and the description weight
-            of novel instructions' probabilities (see ``EmbeddingOptions``).
+        description_weight: fusion weight of the best description similarity (see ``EmbeddingOptions``).
+        template_weight: fusion weight of the template similarity (see ``EmbeddingOptions``).
+        score_threshold: abstain when the best score is below this (default: the pool's calibration).
+        calibrated: use the pool's calibrated score threshold for this router.
         template_min_df: how many examples must use a word for it to be a template word.
-        probe_c, probe_augment, probe_template: the linear probe (``moira.routers.probe``); off
-            when ``probe_c`` is None.
+        probe_c: inverse L2 strength of the linear probe (``moira.routers.probe``); None: no probe.
+        probe_augment: slot-substituted copies of each example added to the probe's texts.
+        probe_template: the probe also sees each text's template embedding.
+        novelty_threshold: below this best example cosine an instruction is novel (see ``EmbeddingOptions``).
+        novel_description_weight: the description weight of novel instructions' probabilities.
     """
 
     def __init__(
