@@ -142,21 +142,21 @@ def routing_encoder(model: str | None = None) -> TextEncoder:
     The bundled MiniLM runs on ONNX Runtime (``moira.onnx_encoder``: no torch, no
     sentence-transformers; exported once on first use, then cached), with embeddings within 1e-5
     cosine of sentence-transformers', so the shipped calibration thresholds hold for it. A ``model``
-    folder is loaded by sentence-transformers. Where the ONNX path cannot run (onnxruntime missing, or
-    an export that fails its check against PyTorch) the bundled model falls back to
-    sentence-transformers, with a warning.
+    folder is loaded by sentence-transformers. Where the ONNX path cannot run (onnxruntime missing, an
+    exporter that fails, or an export that fails its check against PyTorch) the bundled model falls
+    back to sentence-transformers, with a warning.
     """
     if model is not None:
         return default_encoder(model)
     import warnings
 
     from moira.errors import MissingDependencyError
-    from moira.onnx_encoder import ExportCheckError, OnnxEncoder
+    from moira.onnx_encoder import ExportError, OnnxEncoder
 
     minilm_path()  # a missing model package is an error on either path, not a reason to fall back
     try:
         return OnnxEncoder()
-    except (ExportCheckError, MissingDependencyError) as err:
+    except (ExportError, MissingDependencyError) as err:
         warnings.warn(f"{err}; embedding with sentence-transformers instead (slower to start)", RuntimeWarning,
                       stacklevel=2)
         return default_encoder()

@@ -37,7 +37,7 @@ import numpy as np
 from moira.errors import BackendError, MissingDependencyError
 from moira.types import Embeddings
 
-__all__ = ["EXPORT_TOLERANCE", "ExportCheckError", "OnnxEncoder", "export_onnx", "onnx_cache_folder"]
+__all__ = ["EXPORT_TOLERANCE", "ExportCheckError", "ExportError", "OnnxEncoder", "export_onnx", "onnx_cache_folder"]
 
 CACHE_MARKER = "moira-cache.json"
 # Bump when the exported graph changes (inputs, pooling, opset): older caches are then rebuilt.
@@ -62,7 +62,11 @@ EXPORT_CHECK_TEXTS = (
 BATCH = 32
 
 
-class ExportCheckError(BackendError):
+class ExportError(BackendError):
+    """The model could not be exported to ONNX here (the exporter failed, or its output failed the check)."""
+
+
+class ExportCheckError(ExportError):
     """An ONNX export's embeddings differ from its PyTorch model's by more than ``EXPORT_TOLERANCE``."""
 
 
@@ -251,7 +255,12 @@ def ensure_export(model_dir: Path) -> Path:
             return folder
         tmp = Path(tempfile.mkdtemp(prefix=folder.name + ".tmp-", dir=folder.parent))
         try:
-            export_onnx(model_dir, tmp)
+            try:
+                export_onnx(model_dir, tmp)
+            except ExportError:
+                raise
+            except Exception as err:  # an exporter that fails on this torch/transformers: say so, cache nothing
+                raise ExportError(f"exporting {model_dir} to ONNX failed ({type(err).__name__}: {err})") from err
             if folder.exists():
                 shutil.rmtree(folder, ignore_errors=True)
             os.replace(tmp, folder)
@@ -270,7 +279,7 @@ class OnnxEncoder:
             records and cached description embeddings made with either apply to both.
 
     Raises:
-        ExportCheckError: the export (made on first use, with torch) failed its check.
+        ExportError: the export (made on first use, with torch) failed, or failed its check.
         MissingDependencyError: onnxruntime or tokenizers is not installed, or the folder is not a
             mean-pooled, normalised sentence-transformers model.
     """

@@ -129,3 +129,14 @@ def test_route_imports_neither_torch_nor_sentence_transformers(args, onnx):
     assert d["outcome"] == "routed"
     if d["router"].startswith("cascade"):
         assert "embedding-decided" in d["flags"]
+
+
+def test_an_export_that_fails_its_check_is_not_cached(tmp_path, monkeypatch):
+    from moira import onnx_encoder
+    from moira.onnx_encoder import ExportCheckError
+
+    monkeypatch.setenv("MOIRA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(onnx_encoder, "EXPORT_TOLERANCE", -1.0)  # no export can pass: every one is refused
+    with pytest.raises(ExportCheckError, match="differs from its PyTorch model"):
+        OnnxEncoder()
+    assert [p.name for p in (tmp_path / "onnx").iterdir()] == []
