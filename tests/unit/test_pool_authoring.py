@@ -177,3 +177,15 @@ def test_pools_check_of_an_invalid_manifest_lists_its_problems(tmp_path):
     bad.write_text(yaml.safe_dump({"name": "x", "experts": [{"id": "a", "name": "A"}], "fallbak": 1}))
     res = CliRunner().invoke(app, ["pools", "check", str(bad)])
     assert res.exit_code == 1 and "2 problems" in _err(res) and "fallbak" in _err(res)
+
+
+def test_pools_show_notes_a_pool_without_calibration_on_stderr_only(tmp_path):
+    path = write_template(tmp_path)
+    res = CliRunner().invoke(app, ["pools", "show", str(path)])
+    assert res.exit_code == 0 and "has no calibration" in _err(res)
+    assert load_pool(_write(tmp_path / "f.yaml", res.stdout)).manifest == load_pool(path).manifest
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path

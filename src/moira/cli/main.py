@@ -252,7 +252,7 @@ def calibrate(
     ] = None,
     descriptions: DescOpt = None,
     lm: Annotated[bool, typer.Option(help="Also calibrate the prompt router (SmolLM2, channel mode; slow on CPU).")] = False,
-    rephrasings: Annotated[bool, typer.Option(help="Add the dev half of the pool's catalogue rephrasings to the in-scope texts.")] = True,
+    rephrasings: Annotated[bool, typer.Option(help="Add the dev half of the pool's rephrasings (its catalogue's, or its examples' own) to the in-scope texts.")] = True,
     dry_run: Annotated[bool, typer.Option(help="Print the records, do not write the manifest.")] = False,
     json: JsonOpt = False,
 ) -> None:

@@ -70,6 +70,9 @@ def pools_show(pool: PoolArg, json: JsonOpt = False) -> None:
     from moira.experts import load_pool
 
     p = load_pool(pool)
+    if not p.manifest.calibration:
+        err_console.print(f"note: pool {p.name!r} has no calibration: its routers never abstain; `moira pools check` "
+                          "says what to run", markup=False, highlight=False, soft_wrap=True)
     if json:
         print_json(p.to_dict())
         return
