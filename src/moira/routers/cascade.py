@@ -114,8 +114,12 @@ class CascadeRouter(ScoringRouter):
             which is strong on trained tasks).
         encoder: a ``TextEncoder`` for the shortlist stage (default the bundled MiniLM).
         embedding_model: a sentence-transformers folder instead of the bundled MiniLM.
-        model, backend, endpoint, api_model, api_key, timeout: the LM (see ``PromptRouter``); one
-            backend is shared by every sub-router.
+        model: the LM's model folder or .gguf file (see ``PromptRouter``; default the bundled SmolLM2).
+        backend: an ``LMBackend`` (or "transformers" / "openai"), shared by every sub-router.
+        endpoint: an OpenAI-compatible server's base URL, instead of a local model.
+        api_model: the model name the endpoint serves.
+        api_key: the endpoint's API key.
+        timeout: seconds to wait for the endpoint.
         max_subrouters: how many shortlists keep a built prompt router (LRU).
         gate: the LM decides only where the embedding stage's best two are closer than this
             (0: never, the cascade is its embedding stage); elsewhere the stage decides.
@@ -204,7 +208,8 @@ class CascadeRouter(ScoringRouter):
                      + (f"/g{gate:g}" if gate != DEFAULT_GATE and gate_on != "novelty" else "")
                      + (f"/{gate_on}" if gate_on != DEFAULT_GATE_ON else "")
                      + (f"/l{lm_weight:g}" if lm_weight is not None else ""))
-        # Build one sub-router now, so bad prompt options fail at construction, not at first query.
+        # Build one sub-router now, so bad prompt options fail at construction, not at first query
+        # (a local LM given by path is not loaded by this: it loads for the first instruction that reaches it).
         self._sub(tuple(range(self.shortlist)))
 
     @property
@@ -235,7 +240,8 @@ class CascadeRouter(ScoringRouter):
             return hit
         experts = self.pool.experts
         sub_pool = self.pool.with_experts([experts[k] for k in members], name=f"{self.pool.name}-shortlist")
-        router = PromptRouter(sub_pool, backend=self.lm, threshold=0.0, **self.prompt_options)
+        # Not warmed: the LM loads, and its prompt prefixes run, when an instruction first reaches it.
+        router = PromptRouter(sub_pool, backend=self.lm, threshold=0.0, **{"warm": False, **self.prompt_options})
         self._subs.put({members: router})
         return router
 
