@@ -39,6 +39,7 @@ nav:
   - Home: index.md
   - Guides:
       - Your own pool: pools.md
+      - Serving robots: serving.md
       - Command line: cli.md
       - Python: python.md
       - Built-in pools: builtin-pools.md

@@ -70,3 +70,23 @@ def test_an_adapter_file_that_goes_bad_while_serving_fails_only_its_experts_robo
         door = WebsocketClient("127.0.0.1", srv.port)
         assert door.infer({"observation/state": state, "prompt": "open the door by pulling its handle"})["expert"] == "mw_articulate"
         assert srv.alive
+
+
+def test_a_pool_that_cannot_abstain_is_said_at_start_up_and_on_healthz(tmp_path):
+    import httpx
+    import yaml
+
+    from moira.experts import load_pool
+    from moira.server.process import ServerProcess
+
+    src = load_pool("metaworld").root
+    dst = tmp_path / "pool"
+    shutil.copytree(src, dst)
+    manifest = yaml.safe_load((dst / "pool.yaml").read_text())
+    manifest["calibration"] = []  # as a user's own pool before `moira calibrate`
+    (dst / "pool.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    with ServerProcess(["--pool", str(dst / "pool.yaml")]) as srv:
+        health = httpx.get(f"http://127.0.0.1:{srv.port}/healthz", timeout=10).json()
+        assert "no calibration" in (health["calibration_warning"] or "")
+    assert "warning: pool 'metaworld' has no calibration" in srv.output
+    assert "moira calibrate --pool" in srv.output

@@ -105,6 +105,17 @@ def test_http_episode_life(server):
     assert engine.live == []
 
 
+def test_healthz_says_when_the_pool_cannot_abstain():
+    engine, _ = make_engine()  # the tiny pool has no calibration: the router never abstains
+    with TestClient(build_app(engine)) as c:
+        warn = c.get("/healthz").json()["calibration_warning"]
+        assert "no calibration" in warn and "moira calibrate" in warn
+    router = make_router("embedding", tiny_pool(), encoder=hashing_encoder(512), descriptions="examples", cache=False,
+                         score_threshold=0.5)  # a given (or calibrated) score threshold: nothing to say
+    with TestClient(build_app(Engine(router, engine.backend))) as c:
+        assert c.get("/healthz").json()["calibration_warning"] is None
+
+
 def test_http_fixed_expert_and_generated_ids(server):
     c, *_ = server
     r = c.post("/v1/episodes", json={"instruction": "anything", "expert_id": "bowl"}).json()

@@ -6,6 +6,7 @@ Examples::
     moira serve --pool metaworld --regime disk-swap --port 8001 --token s3cret
     moira serve --pool metaworld --host 0.0.0.0 --token "$MOIRA_TOKEN" --max-batch 32 --max-connections 64
     moira serve --pool metaworld --batch-invariant            # actions independent of the batch
+    moira serve --ray --config deploy/ray/serve.yaml          # Ray Serve: ingress + multiplexed expert replicas
     moira bench server --json > server-bench.json
     moira bench server --clients 1,8 --steps 20
     moira bench server --fleet --json --out server-fleet.json --plot fleet.png
@@ -60,17 +61,30 @@ def serve(
                                                    "bitwise the same whoever else is in its batch (slower).")] = False,
     device: Annotated[str, typer.Option(help="cpu | cuda | cuda:N.")] = "cpu",
     log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "warning",
+    ray: Annotated[bool, typer.Option("--ray", help="Serve on Ray Serve: an ingress speaking this same protocol and "
+                                      "expert replicas holding a bounded set of adapters each (pip install 'moira[ray]').")] = False,
+    address: Annotated[str | None, typer.Option(help="--ray: an existing cluster's address (default: start a local one).")] = None,
+    config: Annotated[Path | None, typer.Option(help="--ray: a Ray Serve config file (deploy/ray/serve.yaml): replicas, "
+                                                "autoscaling, the application's args; options given here win.")] = None,
+    max_models_per_replica: Annotated[int, typer.Option(help="--ray: adapters one expert replica holds at once.")] = 3,
+    ctx: typer.Context = None,  # type: ignore[assignment]
 ) -> None:
     """Serve a pool's routed experts: openpi websocket at /, HTTP under /v1, /healthz, /metrics."""
     from moira.engine import Engine, backend_for_pool
     from moira.errors import InputError
     from moira.experts import load_pool
     from moira.routers import make_router
+    from moira.routers.calibration import calibration_warning
     from moira.server.app import ServerConfig, bind, build_app
     from moira.server.app import serve as run
 
     if cache_mb <= 0:
         raise InputError(f"--cache-mb must be positive, got {cache_mb}")
+    if ray:
+        _serve_ray(ctx, locals())
+        return
+    if address is not None or config is not None:
+        raise InputError("--address and --config are options of --ray; add --ray, or leave them out")
     cfg = ServerConfig(max_batch=max_batch, batch_window_ms=batch_window_ms, token=token,
                        max_frame_bytes=max_frame_bytes, max_prompt_chars=max_prompt_chars,
                        max_connections=max_connections, max_episodes=max_episodes,
@@ -82,7 +96,11 @@ def serve(
     # The pool's experts only (the bare backbone is no expert the router can choose); a bad adapter
     # file is refused here.
     backend = backend_for_pool(p, regime=regime, device=device, bare_expert=None, text_cache_bytes=cache_bytes)
-    engine = Engine(make_router(router, p), backend, route_cache=route_cache, route_cache_bytes=cache_bytes,
+    r = make_router(router, p)
+    warn = calibration_warning(p, r)
+    if warn:
+        err_console.print(f"warning: {warn}", markup=False, highlight=False, soft_wrap=True)
+    engine = Engine(r, backend, route_cache=route_cache, route_cache_bytes=cache_bytes,
                     records_bytes=cache_bytes, batch_invariant=batch_invariant)
     app = build_app(engine, cfg)
     h, bound = sock.getsockname()[:2]
@@ -168,3 +186,44 @@ def _bench_fleet(pool: str, regime: str, duration_s: float, robots: int, json_ou
         print_json(result)
         return
     typer.echo(markdown_table(result))
+
+
+# The options of `moira serve` that mean the same with --ray (RaySettings' fields).
+_RAY_FIELDS = ("pool", "regime", "router", "device", "token", "max_batch", "batch_window_ms", "max_frame_bytes",
+               "max_prompt_chars", "max_connections", "max_episodes", "episode_timeout_s", "route_cache", "cache_mb",
+               "max_models_per_replica")
+
+
+def _serve_ray(ctx: typer.Context, opts: dict) -> None:
+    """``moira serve --ray``: the options (a config file's args, then the options given here) to Ray Serve."""
+    from click.core import ParameterSource
+
+    from moira.distributed.launch import read_config, require_ray, serve_on_ray
+    from moira.distributed.settings import RaySettings
+    from moira.errors import InputError
+
+    require_ray()
+    if opts["batch_invariant"]:
+        raise InputError("--batch-invariant is not available with --ray: expert replicas batch requests from "
+                         "every ingress together; serve without --ray for bitwise-reproducible actions")
+    args, deployments, http = read_config(opts["config"]) if opts["config"] is not None else ({}, {}, {})
+
+    def given(name: str) -> bool:
+        return ctx is not None and ctx.get_parameter_source(name) not in (ParameterSource.DEFAULT, None)
+
+    values = {**{k: opts[k] for k in _RAY_FIELDS if k not in args}, **args,
+              **{k: opts[k] for k in _RAY_FIELDS if given(k)}}
+    try:
+        settings = RaySettings(**values)
+    except Exception as err:  # pydantic's message names the field
+        raise InputError(f"the Ray Serve application's options do not validate: {err}") from None
+    host = opts["host"] if given("host") or "host" not in http else http["host"]
+    port = opts["port"] if given("port") or "port" not in http else int(http["port"])
+    if port == 0:
+        raise InputError("--ray needs a fixed --port (Ray Serve's proxy does not report a free port back)")
+    quiet_libraries()
+    if not _loopback(host) and settings.token is None:
+        err_console.print(f"warning: listening on {host} without a token: anyone who can reach this port can drive the robots",
+                          markup=False, highlight=False)
+    serve_on_ray(settings, host, port, address=opts["address"], deployments=deployments,
+                 say=lambda line: print(line, flush=True))

@@ -90,8 +90,7 @@ def serve_on_ray(settings: RaySettings, host: str, port: int, address: str | Non
     else:
         ray.init(address=address, log_to_driver=False, configure_logging=False)
     done = stop or threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)} \
-        if threading.current_thread() is threading.main_thread() else {}
+    previous: dict[int, Any] = {}
     try:
         serve.start(http_options={"host": host, "port": port})
         app = build(settings.model_dump(), ingress=deps.get("MoiraIngress"), experts=deps.get("ExpertReplica"))
@@ -102,7 +101,12 @@ def serve_on_ray(settings: RaySettings, host: str, port: int, address: str | Non
         ex = deps.get("ExpertReplica", {})
         say(f"moira serve: pool {settings.pool!r}, regime {settings.regime}, expert replicas "
             f"{ex.get('num_replicas', ex.get('autoscaling_config', 1))}, up to {settings.max_models_per_replica} adapters each")
-        done.wait()
+        # Installed now: Ray and Serve install handlers of their own while they start.
+        if threading.current_thread() is threading.main_thread():
+            previous = {sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+        while not done.wait(0.5):
+            pass
+        say("moira serve: stopping")
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

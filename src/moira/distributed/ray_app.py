@@ -93,7 +93,10 @@ class ExpertReplica:
         self._loaded: dict[str, _Loaded] = {}
         self.loads = 0
         self._worker = Worker(f"moira-replica-{self.id}", self._serve, s.replica_max_batch)
-        self.adapter = serve.multiplexed(max_num_models_per_replica=s.max_models_per_replica)(self._load)
+        async def load(expert_id: str) -> _Loaded:  # a function of its own: Serve keeps its cache on it
+            return await self._load(expert_id)
+
+        self.adapter = serve.multiplexed(max_num_models_per_replica=s.max_models_per_replica)(load)
         self.infer.set_max_batch_size(s.replica_max_batch)
         self.infer.set_batch_wait_timeout_s(s.replica_batch_wait_s)
 

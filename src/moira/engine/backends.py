@@ -130,6 +130,10 @@ class Backend:
     def close(self) -> None:
         """Nothing held."""
 
+    def stats(self) -> dict[str, Any] | None:
+        """What the backend has to report on the server's ``/healthz`` (None: nothing)."""
+        return None
+
 
 class BatchRowErrors(BackendError):
     """Some rows of a batch failed; the others were served.

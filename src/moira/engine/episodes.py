@@ -502,7 +502,8 @@ class Engine:
         no other); experts the jobs switch to are made ready first, each timed once.
 
         Raises:
-            whatever the backend raises (``BatchRowErrors`` when some rows failed alone).
+            BatchRowErrors: some rows failed alone (its ``result`` holds the others' chunks); any
+                other error of the backend's ``infer_batch`` or ``prepare`` propagates as it is.
         """
         switch: dict[str, float] = {}
         for job in jobs:
@@ -621,8 +622,8 @@ class Engine:
             return d
         if self.fallback is None:
             return AbstentionError(
-                f"no expert of pool {self.pool.name!r} fits {d.instruction!r} (best: {d.predicted_id!r}, "
-                f"{_why(d)}) and the pool has no fallback expert; refusing it"
+                f"no expert of pool {self.pool.name!r} fits {d.instruction!r} (best: {d.predicted_id!r}; "
+                f"{d.reason or 'abstained'}) and the pool has no fallback expert; refusing it"
             )
         return dataclasses.replace(d, expert_id=self.fallback, flags=(*d.flags, "fallback"))
 
@@ -677,14 +678,6 @@ class Engine:
         row["step"] = step
         row["fallback"] = "fallback" in d.flags
         return row
-
-
-def _why(d: RouteDecision) -> str:
-    """What made the router abstain: a best score below the calibrated threshold, or a low confidence."""
-    best = max(d.scores.values()) if d.scores else float("nan")
-    if "out-of-scope" in d.flags:
-        return f"out of scope: its best score {best:.3f} is below the pool's calibrated threshold"
-    return f"confidence {d.confidence:.2f} below the pool's threshold"
 
 
 def _router_key(router: Any) -> tuple:

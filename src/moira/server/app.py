@@ -137,6 +137,10 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     """
     config = config or ServerConfig()
     state = ServerState(engine, config)
+    from moira.routers.calibration import calibration_warning
+
+    # A pool whose router cannot abstain sends "make me a sandwich" to some expert: say so.
+    calibration = calibration_warning(engine.pool, engine.router)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -193,8 +197,10 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
         cache = getattr(engine, "route_cache", None)
         cfg = state.config
         return {"status": "ok", "pool": state.metadata["pool"], "router": str(state.metadata["router"]),
+                "calibration_warning": calibration,
                 "connections": state.connections, "live_episodes": len(engine.live),
                 "route_cache": cache.stats() if cache is not None else None,
+                "backend": engine.backend.stats() if hasattr(engine.backend, "stats") else None,
                 "limits": {"max_connections": cfg.max_connections, "max_episodes": cfg.max_episodes,
                            "max_prompt_chars": cfg.max_prompt_chars, "max_frame_bytes": cfg.max_frame_bytes,
                            "max_episodes_per_connection": cfg.max_episodes_per_connection}}
@@ -222,7 +228,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
 
         text = check_instruction(state.check_text(body.instruction))
         d = await state.scheduler.route_async(text)  # the fallback rule applied, as for an episode
-        return Decision(**d.to_dict())
+        return _decision(d)
 
     @app.post("/v1/episodes", dependencies=v1, responses={**ERRORS, 409: {"model": ErrorBody}}, status_code=201)
     async def start_episode(body: EpisodeCreate) -> EpisodeCreated:
@@ -241,7 +247,7 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
             d = await state.call(lambda: engine.begin(eid, fixed_decision(text, body.expert_id)))
         else:
             d = await state.scheduler.start_async(text, eid)
-        return EpisodeCreated(episode_id=eid, decision=Decision(**d.to_dict()))
+        return EpisodeCreated(episode_id=eid, decision=_decision(d))
 
     @app.exception_handler(_Conflict)
     async def _conflict(request: Request, err: Exception) -> JSONResponse:
@@ -288,6 +294,10 @@ class _Unauthorized(Exception):
 
 class _Conflict(Exception):
     pass
+
+
+def _decision(d: Any) -> Decision:
+    return Decision(**d.to_dict(), outcome=d.outcome, reason=d.reason)
 
 
 def _descriptions(expert: Any) -> dict[str, Any]:

@@ -26,6 +26,10 @@ class Decision(BaseModel):
     predicted_id: str
     raw_output: str | None = None
     flags: list[str] = []
+    score_threshold: float | None = Field(None, description="The calibrated score threshold the best score was compared with.")
+    confidence_threshold: float = 0.0
+    outcome: str = Field("routed", description="routed | fallback (out of scope, the fallback serves it) | refused.")
+    reason: str | None = Field(None, description="Why it abstained: the number that decided and its threshold.")
 
 
 class EpisodeCreate(BaseModel):
