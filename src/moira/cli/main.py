@@ -47,6 +47,7 @@ def _mount() -> None:
     bench_app.command("serving")(serving.serving)
     app.command("serve")(serve_cli.serve)
     bench_app.command("server")(serve_cli.bench_server)
+    bench_app.command("ray")(serve_cli.bench_ray)
 
 
 _mount()

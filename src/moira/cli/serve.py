@@ -10,8 +10,10 @@ Examples::
     moira bench server --json > server-bench.json
     moira bench server --clients 1,8 --steps 20
     moira bench server --fleet --json --out server-fleet.json --plot fleet.png
+    moira bench ray --json --out ray-bench.json --plot ray.png
 
-Mount them with ``app.command("serve")(serve)`` and ``bench_app.command("server")(bench_server)``.
+Mount them with ``app.command("serve")(serve)``, ``bench_app.command("server")(bench_server)`` and
+``bench_app.command("ray")(bench_ray)``.
 """
 
 from __future__ import annotations
@@ -227,3 +229,42 @@ def _serve_ray(ctx: typer.Context, opts: dict) -> None:
                           markup=False, highlight=False)
     serve_on_ray(settings, host, port, address=opts["address"], deployments=deployments,
                  say=lambda line: print(line, flush=True))
+
+
+@handle_errors
+def bench_ray(
+    clients: Annotated[str, typer.Option(help="Comma-separated numbers of concurrent robots.")] = "1,4,8,16",
+    replicas: Annotated[str, typer.Option(help="Comma-separated numbers of expert replicas, one part each.")] = "1,2",
+    max_models_per_replica: Annotated[int, typer.Option(help="Adapters one replica holds (fewer than the pool's experts).")] = 3,
+    steps: Annotated[int, typer.Option(help="Chunk requests per robot per round.")] = 60,
+    rounds: Annotated[int, typer.Option(help="Rounds alternating Ray and the single-process server.")] = 2,
+    pool: Annotated[str, typer.Option("--pool", "-p", help="Built-in pool name or a pool.yaml path.")] = "metaworld",
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object and nothing else on stdout.")] = False,
+    out: Annotated[Path | None, typer.Option("--out", help="Also write the JSON result to this file.")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Write latency against robots to this PNG.")] = None,
+) -> None:
+    """Loopback robots against MoIRA on Ray Serve (1 and 2 expert replicas) beside the single-process server."""
+    import json
+
+    from moira.benchmarks.ray_bench import RayBenchConfig, markdown_table, plot_latency, run_ray_bench
+    from moira.errors import InputError
+
+    try:
+        counts = tuple(int(x) for x in clients.split(",") if x.strip())
+        reps = tuple(int(x) for x in replicas.split(",") if x.strip())
+    except ValueError:
+        raise InputError(f"--clients and --replicas take comma-separated whole numbers, got {clients!r}, {replicas!r}") from None
+    cfg = RayBenchConfig(pool=pool, clients=counts, replicas=reps, max_models_per_replica=max_models_per_replica,
+                         steps=steps, rounds=rounds)
+    quiet_libraries()
+    result = run_ray_bench(cfg, progress=lambda msg: err_console.print(msg, markup=False, highlight=False))
+    if plot is not None:
+        plot_latency(result, plot)
+        err_console.print(f"latency against robots → {plot}", markup=False, highlight=False)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(markdown_table(result))

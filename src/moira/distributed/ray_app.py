@@ -40,6 +40,7 @@ import numpy as np
 from ray import serve
 
 from moira.distributed.settings import RaySettings
+from moira.lru import LRU
 
 __all__ = ["ExpertReplica", "MoiraIngress", "build"]
 
@@ -73,7 +74,13 @@ class _Loaded:
         self.replica._unload(self.expert_id)
 
 
-@serve.deployment
+# Requests in flight per replica (Serve's default is 5): the ingress holds every robot's websocket
+# connection as one long request; an expert replica takes many short calls at once, to batch them.
+INGRESS_MAX_ONGOING = 1024
+EXPERT_MAX_ONGOING = 256
+
+
+@serve.deployment(max_ongoing_requests=EXPERT_MAX_ONGOING)
 class ExpertReplica:
     """The pool's backbone with up to ``max_models_per_replica`` adapters (see the module docstring)."""
 
@@ -92,6 +99,8 @@ class ExpertReplica:
         self._lock = threading.Lock()
         self._loaded: dict[str, _Loaded] = {}
         self.loads = 0
+        # Instructions whose text features were computed here (their embeddings sit in the backend's cache).
+        self._warmed: LRU[str, bool] = LRU(65_536, weight=len, max_weight=s.cache_bytes)
         self._worker = Worker(f"moira-replica-{self.id}", self._serve, s.replica_max_batch)
         async def load(expert_id: str) -> _Loaded:  # a function of its own: Serve keeps its cache on it
             return await self._load(expert_id)
@@ -128,9 +137,13 @@ class ExpertReplica:
             hit = expert in self._loaded
         adapter = await self.adapter(expert)
         flat = [o for r in requests for o in r]
-        loop = asyncio.get_running_loop()
-        # New instructions' text features, computed before the batch that needs them (not inside it).
-        await loop.run_in_executor(None, self.backend.warm, sorted({str(o["prompt"]) for o in flat}))
+        # New instructions' text features, computed before the batch that needs them (not inside it,
+        # where a long prompt's encoder pass would hold up every expert's requests).
+        prompts = sorted({str(o["prompt"]) for o in flat})
+        new = [p for p in prompts if not self._warmed.take([p])]
+        if new:
+            await asyncio.get_running_loop().run_in_executor(None, self.backend.warm, new)
+            self._warmed.put(dict.fromkeys(new, True))
         with adapter:
             fut: concurrent.futures.Future = concurrent.futures.Future()
             self._worker.put((expert, flat, fut))
@@ -163,7 +176,7 @@ class ExpertReplica:
             k += len(os_)
 
 
-@serve.deployment
+@serve.deployment(max_ongoing_requests=INGRESS_MAX_ONGOING)
 @serve.ingress()
 class MoiraIngress:
     """The single-process server's app over an engine whose experts are the expert deployment."""
