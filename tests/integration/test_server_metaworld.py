@@ -90,3 +90,45 @@ def test_a_pool_that_cannot_abstain_is_said_at_start_up_and_on_healthz(tmp_path)
         assert "no calibration" in (health["calibration_warning"] or "")
     assert "warning: pool 'metaworld' has no calibration" in srv.output
     assert "moira calibrate --pool" in srv.output
+
+
+def test_sighup_reloads_the_pool_of_a_running_server(tmp_path):
+    import os
+    import signal
+    import time
+
+    import httpx
+    import numpy as np
+    import yaml
+
+    from moira.client import WebsocketClient
+    from moira.experts import load_pool
+    from moira.server.process import ServerProcess
+
+    src = load_pool("metaworld").root
+    dst = tmp_path / "pool"
+    shutil.copytree(src, dst)
+    path = dst / "pool.yaml"
+    with ServerProcess(["--pool", str(path)]) as srv:
+        with WebsocketClient("127.0.0.1", srv.port, timeout=60) as robot:
+            first = robot.infer({"observation/state": np.zeros(39, np.float32),
+                                 "prompt": "open the door by pulling its handle"})
+            manifest = yaml.safe_load(path.read_text())
+            push = next(e for e in manifest["experts"] if e["id"] == "mw_push")
+            manifest["experts"].insert(0, {**push, "id": "mw_sweep", "name": "Sweeper",
+                                           "examples": [{"instruction": "sweep the crumbs off the table", "task": "sweep"}],
+                                           "tasks": ["sweep"], "held_out_tasks": []})
+            path.write_text(yaml.safe_dump(manifest, sort_keys=False))
+            os.kill(srv.proc.pid, signal.SIGHUP)
+            deadline = time.monotonic() + 60
+            while "pool reloaded" not in srv.output and time.monotonic() < deadline:
+                time.sleep(0.1)
+            again = robot.infer({"observation/state": np.zeros(39, np.float32)})  # the live episode goes on
+        health = httpx.get(f"http://127.0.0.1:{srv.port}/healthz", timeout=10).json()
+        with WebsocketClient("127.0.0.1", srv.port, timeout=60) as newcomer:
+            assert "mw_sweep" in newcomer.metadata["experts"]
+            out = newcomer.infer({"observation/state": np.zeros(39, np.float32),
+                                  "prompt": "sweep the crumbs off the table"})
+    assert "pool reloaded (version 2; added ['mw_sweep']" in srv.output
+    assert health["pool_version"] == 2 and again["episode_id"] == first["episode_id"]
+    assert again["expert"] == first["expert"] == "mw_articulate" and out["expert"] == "mw_sweep"

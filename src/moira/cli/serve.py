@@ -7,6 +7,7 @@ Examples::
     moira serve --pool metaworld --host 0.0.0.0 --token "$MOIRA_TOKEN" --max-batch 32 --max-connections 64
     moira serve --pool metaworld --batch-invariant            # actions independent of the batch
     moira serve --ray --config deploy/ray/serve.yaml          # Ray Serve: ingress + multiplexed expert replicas
+    kill -HUP <pid>    # or POST /v1/pool/reload: serve the pool's manifest as it is now (new experts, no restart)
     moira bench server --json > server-bench.json
     moira bench server --clients 1,8 --steps 20
     moira bench server --fleet --json --out server-fleet.json --plot fleet.png
@@ -79,6 +80,7 @@ def serve(
     from moira.routers.calibration import calibration_warning
     from moira.server.app import ServerConfig, bind, build_app
     from moira.server.app import serve as run
+    from moira.server.reload import PoolSource
 
     if cache_mb <= 0:
         raise InputError(f"--cache-mb must be positive, got {cache_mb}")
@@ -104,7 +106,7 @@ def serve(
         err_console.print(f"warning: {warn}", markup=False, highlight=False, soft_wrap=True)
     engine = Engine(r, backend, route_cache=route_cache, route_cache_bytes=cache_bytes,
                     records_bytes=cache_bytes, batch_invariant=batch_invariant)
-    app = build_app(engine, cfg)
+    app = build_app(engine, cfg, source=PoolSource(pool, router))  # POST /v1/pool/reload, SIGHUP
     h, bound = sock.getsockname()[:2]
     shown = f"[{h}]" if ":" in h else h
     print(f"moira serve: listening on ws://{shown}:{bound} (HTTP http://{shown}:{bound}/v1, docs /docs, metrics /metrics)",

@@ -91,6 +91,14 @@ class ExpertBackend(Protocol):
         """Release what the backend holds."""
         ...
 
+    def add_experts(self, pool: Any, expert_ids: Sequence[str]) -> None:
+        """Serve these experts of ``pool`` from now on, all or none (a pool reloaded while serving)."""
+        ...
+
+    def remove_experts(self, expert_ids: Sequence[str]) -> None:
+        """Stop serving these experts and release what they hold."""
+        ...
+
 
 class Backend:
     """Defaults for an ``ExpertBackend``: one lane, no per-episode state, nothing to warm or close.
@@ -133,6 +141,23 @@ class Backend:
     def stats(self) -> dict[str, Any] | None:
         """What the backend has to report on the server's ``/healthz`` (None: nothing)."""
         return None
+
+    def add_experts(self, pool: Any, expert_ids: Sequence[str]) -> None:
+        """Serve these experts of ``pool`` from now on (a pool grown while serving); all or none.
+
+        Raises:
+            ConfigError: this backend cannot take new experts while it runs (restart the server).
+        """
+        from moira.errors import ConfigError
+
+        raise ConfigError(f"a {type(self).__name__} cannot add experts while it serves ({', '.join(expert_ids)}); "
+                          f"restart the server to serve them")
+
+    def remove_experts(self, expert_ids: Sequence[str]) -> None:
+        """Stop serving these experts and release what they hold (the inverse of ``add_experts``)."""
+        from moira.errors import ConfigError
+
+        raise ConfigError(f"a {type(self).__name__} cannot drop experts while it serves ({', '.join(expert_ids)})")
 
 
 class BatchRowErrors(BackendError):

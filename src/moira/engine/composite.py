@@ -158,3 +158,46 @@ class CompositeBackend(Backend):
     def close(self) -> None:
         for part in self.parts:
             part.close()
+
+    def add_experts(self, pool: Any, expert_ids: Sequence[str]) -> None:
+        """New adapter experts go to the part of the pool's own backbone, new remote experts to the
+        remote experts' part; all or none."""
+        from moira.engine.policy_backend import PolicyBackend
+        from moira.engine.regime_backend import RegimeBackend
+        from moira.errors import ConfigError
+
+        plan: dict[int, list[str]] = {}
+        for eid in expert_ids:
+            spec = pool[eid]
+            if spec.adapter is not None:
+                kind = RegimeBackend
+            elif spec.policy is not None and spec.policy.kind == "remote":
+                kind = PolicyBackend
+            else:
+                raise ConfigError(f"expert {eid!r} is a {spec.policy.kind if spec.policy else 'policy'} expert: a new one "
+                                  f"needs a restart of the server")
+            k = next((i for i, p in enumerate(self.parts) if type(p) is kind), None)
+            if k is None:
+                raise ConfigError(f"expert {eid!r}: this server has no part for its kind yet; restart it to serve it")
+            plan.setdefault(k, []).append(eid)
+        done: list[tuple[int, list[str]]] = []
+        try:
+            for k, ids in plan.items():
+                self.parts[k].add_experts(pool, ids)
+                done.append((k, ids))
+        except BaseException:
+            for k, ids in done:  # what the other parts took goes again
+                self.parts[k].remove_experts(ids)
+            raise
+        for k, ids in plan.items():
+            for eid in ids:
+                self._owner[eid] = k
+
+    def remove_experts(self, expert_ids: Sequence[str]) -> None:
+        by: dict[int, list[str]] = {}
+        for eid in expert_ids:
+            by.setdefault(self._index(eid), []).append(eid)
+        for k, ids in by.items():
+            self.parts[k].remove_experts(ids)
+            for eid in ids:
+                del self._owner[eid]

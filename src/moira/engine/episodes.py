@@ -260,10 +260,29 @@ class Engine:
     @router.setter
     def router(self, router: Router) -> None:
         """Swap the router (a rebuilt pool's): cached decisions of the old one are forgotten."""
-        self._router = router
-        self.pool = router.pool
-        if self.route_cache is not None:
-            self.route_cache.clear()
+        self.swap(router)
+
+    def swap(self, router: Router, fallback: str | None = None) -> None:
+        """Route new decisions with ``router`` over its pool (a pool reloaded while serving); live
+        episodes keep their decisions and experts. The route cache is emptied.
+
+        Args:
+            router: the new router (its ``pool`` becomes the engine's).
+            fallback: the expert taking abstained decisions (default: the new pool's fallback).
+
+        Raises:
+            ConfigError: the backend does not serve an expert of the new pool (nothing changes).
+        """
+        fallback = fallback if fallback is not None else router.pool.fallback
+        served = set(self.backend.expert_ids)
+        missing = [e for e in [*router.pool.ids, *([fallback] if fallback else [])] if e not in served]
+        if missing:
+            raise ConfigError(f"the backend does not serve expert(s) {sorted(set(missing))} of pool "
+                              f"{router.pool.name!r} (it serves {sorted(served)})")
+        with self._lock:
+            self._router, self.pool, self.fallback = router, router.pool, fallback
+            if self.route_cache is not None:
+                self.route_cache.clear()
 
     # -- episodes ----------------------------------------------------------------------------------
     @property

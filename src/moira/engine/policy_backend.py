@@ -191,6 +191,32 @@ class PolicyBackend(Backend):
             out[i] = chunk
         return out
 
+    def add_experts(self, pool: Any, expert_ids: Sequence[str]) -> None:
+        """Add remote experts of ``pool`` (a new remote policy each); other kinds need a restart."""
+        from moira.errors import ConfigError
+        from moira.policies.remote import RemotePolicy
+
+        new = {}
+        for eid in expert_ids:
+            ref = pool[eid].policy
+            if ref is None or ref.kind != "remote":
+                raise ConfigError(f"expert {eid!r} of pool {pool.name!r} is not a remote expert; only remote experts "
+                                  f"join a running policy backend (restart the server for the others)")
+            new[eid] = RemotePolicy(ref.url, token=ref.token, timeout_s=ref.timeout_s, expert_id=eid)
+        with self._lock:
+            clash = sorted(set(new) & set(self.policies))
+            if clash:
+                raise ConfigError(f"expert(s) {clash} are served already")
+            self.policies.update(new)
+
+    def remove_experts(self, expert_ids: Sequence[str]) -> None:
+        with self._lock:
+            gone = [self.policies.pop(eid) for eid in expert_ids if eid in self.policies]
+        for p in gone:
+            close = getattr(p, "close", None)
+            if close is not None:
+                close()
+
     def close(self) -> None:
         with self._lock:
             held = list(self._sessions)

@@ -107,3 +107,25 @@ class RegimeBackend(Backend):
 
     def close(self) -> None:
         self.regime.close()
+
+    def add_experts(self, pool: Any, expert_ids: Sequence[str]) -> None:
+        """Load these experts' adapters into the running regime (checksums verified); a refusal of
+        one removes those already added, so the regime serves exactly what it served before."""
+        from moira.errors import ConfigError
+
+        added: list[str] = []
+        try:
+            for eid in expert_ids:
+                path = pool.adapter_path(eid)
+                if path is None:
+                    raise ConfigError(f"expert {eid!r} of pool {pool.name!r} has no adapter on the pool's backbone; "
+                                      f"an expert of another kind needs a restart of the server")
+                self.regime.add_expert(eid, path, pool[eid].adapter.sha256)
+                added.append(eid)
+        except BaseException:
+            self.remove_experts(added)
+            raise
+
+    def remove_experts(self, expert_ids: Sequence[str]) -> None:
+        for eid in expert_ids:
+            self.regime.remove_expert(eid)

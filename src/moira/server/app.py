@@ -13,6 +13,7 @@ frame with a one-line reason (openpi-client raises ``RuntimeError`` with it), th
 
 **HTTP**: ``POST /v1/route``, ``POST /v1/episodes``, ``POST /v1/episodes/{id}/act``,
 ``GET /v1/episodes/{id}`` (a live or recently ended episode's record, websocket episodes too),
+``POST /v1/pool/reload`` (serve the pool's manifest as it is now: ``moira.server.reload``),
 ``DELETE /v1/episodes/{id}``, ``GET /v1/experts``, ``GET /healthz``, ``GET /metrics``; arrays are
 nested JSON lists; the schema is at ``/openapi.json``.
 
@@ -34,6 +35,7 @@ import asyncio
 import contextlib
 import http
 import logging
+import signal
 import socket
 import time
 import uuid
@@ -63,6 +65,7 @@ from moira.server.models import (
     RouteRequest,
     Timing,
 )
+from moira.server.reload import PoolReloader, PoolSource
 from moira.server.state import ServerConfig, ServerState, error_status, observation_from_json, one_line
 from moira.server.websocket import serve_websocket
 
@@ -129,25 +132,33 @@ class _BodyLimit:
         await resp(scope, receive, send)
 
 
-def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
+def build_app(engine: Any, config: ServerConfig | None = None, source: PoolSource | None = None) -> FastAPI:
     """The FastAPI application serving ``engine`` (an ``Engine``).
 
-    The batcher's worker thread starts on first use; the app's lifespan runs the reaper and stops the
-    worker at shutdown.
+    The scheduler's workers start on first use; the app's lifespan runs the reaper and stops the
+    workers at shutdown.
+
+    Args:
+        engine: what serves the robots.
+        config: limits, batching, the token.
+        source: where the pool came from: ``POST /v1/pool/reload`` (and SIGHUP to ``moira serve``)
+            reload it from there (``moira.server.reload``); None: the pool cannot be reloaded.
     """
     config = config or ServerConfig()
     state = ServerState(engine, config)
     from moira.routers.calibration import calibration_warning
 
-    # A pool whose router cannot abstain sends "make me a sandwich" to some expert: say so.
-    calibration = calibration_warning(engine.pool, engine.router)
+    state.reloader = PoolReloader(engine, source) if source is not None else None
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         reaper = asyncio.create_task(_reap_forever(state))
+        hup = _reload_on_sighup(state) if state.reloader is not None else False
         try:
             yield
         finally:
+            if hup:
+                asyncio.get_running_loop().remove_signal_handler(signal.SIGHUP)
             reaper.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await reaper
@@ -196,8 +207,12 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     async def healthz() -> dict[str, Any]:
         cache = getattr(engine, "route_cache", None)
         cfg = state.config
+        reloader = state.reloader
         return {"status": "ok", "pool": state.metadata["pool"], "router": str(state.metadata["router"]),
-                "calibration_warning": calibration,
+                "pool_version": reloader.version if reloader is not None else 1,
+                "pool_fingerprint": reloader.fingerprint if reloader is not None else engine.pool.fingerprint(),
+                # A pool whose router cannot abstain sends "make me a sandwich" to some expert: say so.
+                "calibration_warning": calibration_warning(engine.pool, engine.router),
                 "connections": state.connections, "live_episodes": len(engine.live),
                 "route_cache": cache.stats() if cache is not None else None,
                 "backend": engine.backend.stats() if hasattr(engine.backend, "stats") else None,
@@ -281,6 +296,13 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
         rec = await state.call(lambda: engine.end(episode_id))
         return EpisodeEnded(**rec.to_dict())
 
+    @app.post("/v1/pool/reload", dependencies=v1, responses={**ERRORS, 409: {"model": ErrorBody}})
+    async def reload_pool() -> dict[str, Any]:
+        """Load the pool again from its manifest and serve it; live episodes keep their experts."""
+        state.metrics.requests.labels("http", "reload").inc()
+        report = await state.reload()
+        return report
+
     @app.websocket("/")
     async def websocket_policy(ws: WebSocket) -> None:
         await serve_websocket(state, ws)
@@ -307,6 +329,27 @@ def _descriptions(expert: Any) -> dict[str, Any]:
     if hasattr(d, "model_dump"):
         d = d.model_dump()
     return {k: v for k, v in dict(d).items() if isinstance(v, str)}
+
+
+def _reload_on_sighup(state: ServerState) -> bool:
+    """SIGHUP reloads the pool (where the loop runs in the main thread, as under ``moira serve``)."""
+    loop = asyncio.get_running_loop()
+
+    async def reload() -> None:
+        try:
+            report = await state.reload()
+        except Exception as err:  # noqa: BLE001 - the old pool serves on; say why
+            print(f"moira serve: pool reload failed, the old pool serves on: {type(err).__name__}: {one_line(err)}",
+                  flush=True)
+            return
+        print(f"moira serve: pool reloaded (version {report['version']}; added {report['added'] or 'none'}, "
+              f"removed {report['removed'] or 'none'})", flush=True)
+
+    try:
+        loop.add_signal_handler(signal.SIGHUP, lambda: asyncio.ensure_future(reload()))
+    except (RuntimeError, ValueError, NotImplementedError, AttributeError):  # not the main thread, or no SIGHUP
+        return False
+    return True
 
 
 async def _reap_forever(state: ServerState) -> None:

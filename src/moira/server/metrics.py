@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client import CONTENT_TYPE_LATEST as CONTENT_TYPE  # noqa: N811
 
@@ -59,6 +59,10 @@ class ServerMetrics:
         self.infer = Histogram("moira_infer_seconds", "Batched forward pass a request took part in.", ["expert"],
                                buckets=_LATENCY_BUCKETS, registry=r)
         self.connections = Counter("moira_websocket_connections", "Websocket connections accepted.", registry=r)
+        self.reloads = Counter("moira_pool_reloads", "Pool reloads, by outcome.", ["outcome"], registry=r)
+        self.pool_version = Gauge("moira_pool_version", "The served pool's version (1, then one more per reload).",
+                                  registry=r)
+        self.pool_version.set(1)
         self._per_expert: dict[str, tuple[Any, Any, Any]] = {}
 
     def _children(self, expert: str) -> tuple[Any, Any, Any]:

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from moira import wire
-from moira.errors import AbstentionError, AdapterError, BackendError, InputError, UnknownNameError
+from moira.errors import AbstentionError, AdapterError, BackendError, ConfigError, InputError, UnknownNameError
 from moira.server.metrics import ServerMetrics
 from moira.server.scheduler import BatchStats, Scheduler
 from moira.types import OBS_PROMPT
@@ -74,7 +74,7 @@ def error_status(err: BaseException) -> int:
         return 404
     if isinstance(err, AbstentionError | wire.WireError):
         return 422 if isinstance(err, AbstentionError) else 400
-    if isinstance(err, InputError):
+    if isinstance(err, InputError | ConfigError):
         return 422
     if isinstance(err, AdapterError | BackendError):
         return 503
@@ -140,12 +140,39 @@ class ServerState:
         self._scheduler: Scheduler | None = None
         self._scheduler_lock = threading.Lock()
         self._conn_lock = threading.Lock()
-        meta = dict(engine.metadata())
+        # Set by build_app when the pool can be reloaded (``moira.server.reload``).
+        self.reloader: Any = None
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Recompute the metadata frame from the engine (after its pool changed)."""
+        config = self.config
+        meta = dict(self.engine.metadata())
         meta.update(server="moira", protocol="openpi-websocket", max_batch=config.max_batch,
                     max_frame_bytes=config.max_frame_bytes, max_prompt_chars=config.max_prompt_chars,
-                    token_required=config.token is not None)
+                    token_required=config.token is not None,
+                    pool_version=self.reloader.version if self.reloader is not None else 1)
         self.metadata = meta
         self.spec = dict(meta.get("observation") or {})
+
+    async def reload(self) -> dict[str, Any]:
+        """Reload the pool on the control worker; the metadata and metrics follow.
+
+        Raises:
+            ConfigError: the server cannot reload (no source), or the new pool cannot be served.
+        """
+        if self.reloader is None:
+            raise ConfigError("this server was built without its pool's source, so it cannot reload it; "
+                              "moira serve passes it")
+        try:
+            report = await self.call(self.reloader.reload)
+        except Exception:
+            self.metrics.reloads.labels("failed").inc()
+            raise
+        self.refresh()
+        self.metrics.reloads.labels("ok").inc()
+        self.metrics.pool_version.set(self.reloader.version)
+        return report
 
     @property
     def scheduler(self) -> Scheduler:
