@@ -40,6 +40,7 @@ nav:
   - Guides:
       - Your own pool: pools.md
       - Serving robots: serving.md
+      - Ray Serve: ray.md
       - Command line: cli.md
       - Python: python.md
       - Built-in pools: builtin-pools.md
@@ -65,5 +66,6 @@ nav:
       - Encoders: api/encoders.md
       - Tasks: api/tasks.md
       - Engine and serving: api/engine.md
+      - Server and Ray Serve: api/server.md
       - Client: api/client.md
       - Records and errors: api/types.md

@@ -70,7 +70,8 @@ def serve_on_ray(settings: RaySettings, host: str, port: int, address: str | Non
 
     Args:
         settings: the application's options.
-        host, port: where Serve's HTTP proxy listens (robots connect there).
+        host: where Serve's HTTP proxy listens (robots connect there).
+        port: its port.
         address: an existing cluster's address (``ray start --head`` printed it); None: a local one.
         deployments: per deployment (``MoiraIngress``, ``ExpertReplica``), Serve options.
         num_cpus: CPUs of a local cluster (None: Ray's own count).

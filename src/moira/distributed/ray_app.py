@@ -226,9 +226,10 @@ def build(args: Mapping[str, Any] | None = None, ingress: Mapping[str, Any] | No
 
     Args:
         args: ``RaySettings`` fields (a config file's ``args``).
-        ingress, experts: deployment options (``num_replicas``, ``autoscaling_config``,
-            ``ray_actor_options``, ...) for each deployment; a config file's ``deployments``
-            entries override them the way Serve applies them.
+        ingress: ``MoiraIngress``'s deployment options (``num_replicas``, ``autoscaling_config``,
+            ``ray_actor_options``, ...); a config file's ``deployments`` entry overrides them the way
+            Serve applies it.
+        experts: ``ExpertReplica``'s deployment options, likewise.
     """
     s = RaySettings(**dict(args or {}))
     replicas = ExpertReplica.options(**dict(experts or {})).bind(s.model_dump())

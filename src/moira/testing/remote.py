@@ -68,18 +68,16 @@ class StubRemote:
         self.url = f"ws://127.0.0.1:{self.server.socket.getsockname()[1]}"
 
     def _answer_when_due(self) -> bool:
-        """Wait for the reply's time; False when the server stops first (a hung one never answers)."""
-        while not self.release.wait(0.05):
-            if self._stopping.is_set():
-                return False
-        t0 = time.monotonic()
-        while True:
-            delay = self.delay_s
-            if self._stopping.is_set():
-                return False
-            if delay is not None and time.monotonic() - t0 >= delay:
-                return True
-            time.sleep(0.005)
+        """Wait for the reply's time; False when the server stops first (a hung one never answers).
+        Blocking waits, no polling: the stub may share a process with a load generator."""
+        self.release.wait()
+        if self._stopping.is_set():
+            return False
+        delay = self.delay_s
+        if delay is None:
+            self._stopping.wait()
+            return False
+        return not self._stopping.wait(delay)
 
     def stop(self) -> None:
         self._stopping.set()
