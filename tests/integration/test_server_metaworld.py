@@ -132,3 +132,53 @@ def test_sighup_reloads_the_pool_of_a_running_server(tmp_path):
     assert "pool reloaded (version 2; added ['mw_sweep']" in srv.output
     assert health["pool_version"] == 2 and again["episode_id"] == first["episode_id"]
     assert again["expert"] == first["expert"] == "mw_articulate" and out["expert"] == "mw_sweep"
+
+
+def test_batch_invariant_server_gives_sixteen_robots_bitwise_the_same_actions():
+    """16 robots send one (prompt, observation) again and again while others come and go with other
+    experts and observations, so each request lands in batches of varying size and composition; with
+    --batch-invariant every reply's actions are bitwise the same."""
+    import threading
+
+    import numpy as np
+
+    from moira.client import WebsocketClient
+    from moira.server.process import ServerProcess
+
+    state = np.random.default_rng(3).uniform(-1, 1, size=39).astype(np.float32)
+    prompt = "open the door by pulling its handle"
+    others = ["press the button on the front of the box", "pick up the puck and place it at the goal",
+              "reach the goal position with the gripper"]
+    got: list[bytes] = []
+    errors: list[BaseException] = []
+    with ServerProcess(["--pool", "metaworld", "--batch-invariant"]) as srv:
+        start = threading.Barrier(24)
+
+        def probe() -> None:
+            try:
+                with WebsocketClient("127.0.0.1", srv.port, timeout=60) as ws:
+                    start.wait(60)
+                    for _ in range(15):
+                        got.append(ws.infer({"observation/state": state, "prompt": prompt})["actions"].tobytes())
+            except BaseException as err:  # noqa: BLE001
+                errors.append(err)
+
+        def other(k: int) -> None:
+            rng = np.random.default_rng(k)
+            try:
+                with WebsocketClient("127.0.0.1", srv.port, timeout=60) as ws:
+                    start.wait(60)
+                    for i in range(int(rng.integers(5, 25))):
+                        ws.infer({"observation/state": rng.uniform(-1, 1, 39).astype(np.float32),
+                                  "prompt": others[(k + i) % 3]})
+            except BaseException as err:  # noqa: BLE001
+                errors.append(err)
+
+        threads = [threading.Thread(target=probe) for _ in range(16)] + [threading.Thread(target=other, args=(k,))
+                                                                           for k in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(180)
+    assert not errors and len(got) == 16 * 15
+    assert len(set(got)) == 1  # bitwise: the property the option promises
