@@ -71,6 +71,15 @@ def _adapter_findings(pool: ExpertPool, where: str, ref: Any) -> list[Finding]:
 def _weights_findings(pool: ExpertPool) -> list[Finding]:
     out: list[Finding] = []
     bb = pool.manifest.backbone
+    adapters = [e.id for e in pool if e.adapter is not None]
+    if adapters and (bb is None or bb.path is None or bb.kind != "metaworld-mlp"):
+        kind = bb.kind if bb is not None else None
+        out.append(Finding("error", "backbone", (
+            f"experts {', '.join(adapters)} are adapters on backbone {kind!r}, which `moira serve` cannot build "
+            "(the built-in kind with weights is 'metaworld-mlp', with backbone.path and backbone.config); serve "
+            "adapters of another backbone as `policy: {kind: lerobot, path: <policy folder>, adapter: <adapter>}` "
+            "(docs/lerobot.md) or behind a policy server (`policy: {kind: remote, url: ...}`)" if kind else
+            f"experts {', '.join(adapters)} have adapters but the pool names no backbone to put them on")))
     if bb is not None and bb.path is not None:
         f = _resolve(pool, bb.path)
         if not f.is_file():

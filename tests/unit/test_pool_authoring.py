@@ -4,6 +4,7 @@ and `pools check` finds everything to fix in one go."""
 
 import copy
 import hashlib
+import shutil
 import json
 from pathlib import Path
 
@@ -37,9 +38,20 @@ def test_pools_show_round_trips_for_every_builtin_pool(name, columns, tmp_path):
     # A narrow terminal must not fold a line: the output is YAML, not a rendering of it.
     res = CliRunner().invoke(app, ["pools", "show", name], env={"COLUMNS": columns})
     assert res.exit_code == 0, _err(res)
-    out = tmp_path / "f.yaml"
+    out = tmp_path / "f.yaml"  # another folder than the pool's: its weights must still be found
     out.write_text(res.stdout)
-    assert load_pool(out).manifest == load_pool(name).manifest
+    got, want = load_pool(out), load_pool(name)
+    assert [got.adapter_path(e) for e in got.ids] == [want.adapter_path(e) for e in want.ids]
+    bb, wb = got.manifest.backbone, want.manifest.backbone
+    if wb is not None and wb.path is not None:
+        assert got.root / bb.path == (want.root / wb.path).resolve()
+    paths = {"backbone": None, "experts": None}
+    assert got.manifest.model_copy(update=paths) == want.manifest.model_copy(update=paths)
+    assert [e.model_copy(update={"adapter": None}) for e in got] == [e.model_copy(update={"adapter": None}) for e in want]
+    # --as-written: the manifest verbatim (it loads back the same beside the pool's own file)
+    res = CliRunner().invoke(app, ["pools", "show", name, "--as-written"], env={"COLUMNS": columns})
+    out.write_text(res.stdout)
+    assert load_pool(out).manifest == want.manifest
 
 
 def test_the_schema_holds_every_shipped_and_example_pool():
@@ -104,7 +116,9 @@ def _where(found, level):
 def test_check_of_the_template_names_the_missing_adapters_and_calibration(tmp_path):
     pool = load_pool(write_template(tmp_path))
     found = check_pool(pool, make_test_router("embedding", pool))
-    assert _where(found, "error") == {"experts.pick_place.adapter", "experts.wipe.adapter", "experts.generalist.adapter"}
+    assert _where(found, "error") == {"backbone", "experts.pick_place.adapter", "experts.wipe.adapter",
+                                      "experts.generalist.adapter"}
+    assert "'my-vla', which `moira serve` cannot build" in next(f.message for f in found if f.where == "backbone")
     assert _where(found, "warning") == {"calibration"}
     assert "moira calibrate --pool" in next(f.message for f in found if f.where == "calibration")
 
@@ -129,17 +143,18 @@ def test_check_finds_every_problem_at_once(tmp_path):
     path.write_text(yaml.safe_dump(data))
     pool = load_pool(path)
     found = check_pool(pool, make_test_router("embedding", pool))
-    assert _where(found, "error") == {"experts.drawer.adapter.sha256", "experts.generalist.adapter"}
+    assert _where(found, "error") == {"experts.drawer.adapter.sha256", "experts.generalist.adapter", "backbone"}
     assert _where(found, "warning") == {"experts.drawer.examples", "experts.bowl.examples", "experts.drawer.tasks",
                                         "experts.bowl.descriptions.simple", "experts", "in-scope texts", "calibration"}
     assert "bowl has no adapter" in next(f.message for f in found if f.where == "experts")
     assert "needs at least 19" in next(f.message for f in found if f.where == "in-scope texts")
     assert [f.level for f in found] == sorted((f.level for f in found), key=("error", "warning", "note").index)
-    # The right sha256 and the right adapter folder clear those two errors.
+    # The right sha256 and the right adapter folder clear those two errors (adapters with no backbone to
+    # put them on stay one).
     data["experts"][0]["adapter"]["sha256"] = sha
     _peft_folder(tmp_path / "adapters" / "missing")
     path.write_text(yaml.safe_dump(data))
-    assert _where(check_pool(load_pool(path)), "error") == set()
+    assert _where(check_pool(load_pool(path)), "error") == {"backbone"}
 
 
 def test_check_finds_a_calibration_made_on_other_texts(tmp_path, monkeypatch):
@@ -163,9 +178,14 @@ def test_pools_check_exits_1_with_every_finding_and_0_when_clean(tmp_path, monke
     path = write_template(tmp_path)
     res = CliRunner().invoke(app, ["pools", "check", str(path)])
     assert res.exit_code == 1
-    assert "3 error(s), 1 warning(s)" in res.stdout and res.stdout.count("experts.") == 3
-    for eid in ("pick_place", "wipe", "generalist"):
-        _peft_folder(tmp_path / "adapters" / eid)
+    assert "4 error(s), 1 warning(s)" in res.stdout and res.stdout.count("experts.") == 3
+    # Weights that serve: the built-in Meta-World backbone and three of its adapters.
+    mw = load_pool("metaworld")
+    data = yaml.safe_load(path.read_text())
+    data["backbone"] = {**mw.to_dict()["backbone"], "path": str(mw.root / mw.manifest.backbone.path)}
+    for e, src in zip(data["experts"], ("mw_grasp", "mw_articulate", "mw_generalist"), strict=True):
+        shutil.copytree(mw.adapter_path(src), tmp_path / "adapters" / e["id"])
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
     assert CliRunner().invoke(app, ["calibrate", "--pool", str(path)]).exit_code == 0
     res = CliRunner().invoke(app, ["pools", "check", str(path), "--json"])
     assert res.exit_code == 0, res.stdout
@@ -183,7 +203,8 @@ def test_pools_show_notes_a_pool_without_calibration_on_stderr_only(tmp_path):
     path = write_template(tmp_path)
     res = CliRunner().invoke(app, ["pools", "show", str(path)])
     assert res.exit_code == 0 and "has no calibration" in _err(res)
-    assert load_pool(_write(tmp_path / "f.yaml", res.stdout)).manifest == load_pool(path).manifest
+    got = load_pool(_write(tmp_path / "f.yaml", res.stdout))
+    assert [got.adapter_path(e) for e in got.ids] == [load_pool(path).adapter_path(e) for e in got.ids]
 
 
 def _write(path, text):

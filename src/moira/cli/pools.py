@@ -3,7 +3,7 @@
 \b
 Examples:
     moira pools list
-    moira pools show metaworld > my-pool.yaml      # valid YAML: loads back as the same pool
+    moira pools show metaworld > my-pool.yaml      # valid YAML: loads back as the same pool, from any folder
     moira pools init my-pool                       # my-pool/pool.yaml, a commented three-expert template
     moira pools schema > pool.schema.json          # the manifest's JSON Schema, for editors
     moira pools check my-pool/pool.yaml            # everything to fix before serving
@@ -51,22 +51,53 @@ def pools_list(json: JsonOpt = False) -> None:
     Console().print(t)
 
 
-def show_yaml(pool) -> str:
-    """A pool's manifest as YAML that loads back as the same manifest (``pools show``)."""
+def show_yaml(pool, as_written: bool = False) -> str:
+    """A pool's manifest as YAML that loads back as the same pool (``pools show``): with its weights'
+    paths made absolute, so the file loads and serves from any folder (``as_written``: the manifest
+    verbatim, its relative paths relative to the pool's folder)."""
     import yaml
 
     head = f"# pool {pool.name} (moira pools show), from {pool.source}"
+    data = pool.to_dict() if as_written else absolute_paths(pool)
     if pool.root is not None:
-        head += f"\n# relative paths below are relative to {pool.root}"
+        head += (f"\n# relative paths below are relative to {pool.root}" if as_written else
+                 f"\n# the weights' paths below are absolute (they were relative to {pool.root})")
     # Plain text on stdout, never through rich: a terminal's width must not fold a line of YAML.
-    body = yaml.safe_dump(pool.to_dict(), sort_keys=False, allow_unicode=True, width=float("inf"))
+    body = yaml.safe_dump(data, sort_keys=False, allow_unicode=True, width=float("inf"))
     return f"{head}\n{body}"
+
+
+def absolute_paths(pool) -> dict:
+    """The manifest with every relative weights path (backbone, adapters, LeRobot policies) resolved
+    against the pool's folder."""
+    data = pool.to_dict()
+    if pool.root is None:
+        return data
+
+    def fix(ref: dict | None, key: str = "path") -> None:
+        if ref and ref.get(key) and not Path(ref[key]).is_absolute():
+            ref[key] = str((pool.root / ref[key]).resolve())
+
+    fix(data.get("backbone"))
+    for e in data["experts"]:
+        fix(e.get("adapter"))
+        pol = e.get("policy")
+        if pol and pol.get("kind") == "lerobot":
+            fix(pol)
+            fix(pol.get("adapter"))
+    return data
 
 
 @app.command("show")
 @handle_errors
-def pools_show(pool: PoolArg, json: JsonOpt = False) -> None:
-    """Print a pool's manifest (experts, descriptions, tasks, calibration) as YAML that loads back as the same pool."""
+def pools_show(
+    pool: PoolArg,
+    json: JsonOpt = False,
+    as_written: Annotated[bool, typer.Option("--as-written", help="Keep relative paths as the manifest has them "
+                                             "(relative to the pool's folder) instead of making them absolute.")] = False,
+) -> None:
+    """Print a pool's manifest (experts, descriptions, tasks, calibration) as YAML that loads back as the same
+    pool from any folder (the weights' paths made absolute)."""
     from moira.experts import load_pool
 
     p = load_pool(pool)
@@ -74,9 +105,9 @@ def pools_show(pool: PoolArg, json: JsonOpt = False) -> None:
         err_console.print(f"note: pool {p.name!r} has no calibration: its routers never abstain; `moira pools check` "
                           "says what to run", markup=False, highlight=False, soft_wrap=True)
     if json:
-        print_json(p.to_dict())
+        print_json(p.to_dict() if as_written else absolute_paths(p))
         return
-    sys.stdout.write(show_yaml(p))
+    sys.stdout.write(show_yaml(p, as_written=as_written))
     sys.stdout.flush()
 
 
