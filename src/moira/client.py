@@ -97,7 +97,10 @@ class WebsocketClient:
         try:
             return self._ws.recv(timeout=timeout)
         except TimeoutError:
-            raise ServerError(f"{self.uri}: no {what} within {timeout:g} s") from None
+            # The late reply would answer the next request: the connection is of no more use.
+            self._ws.close()
+            raise ServerError(f"{self.uri}: no {what} within {timeout:g} s; the connection is closed (its late "
+                              f"reply would answer the next request): open a new client") from None
         except ConnectionClosed as err:
             raise ServerError(f"{self.uri} closed the connection ({err})") from None
 
@@ -110,7 +113,12 @@ class WebsocketClient:
             ServerError: the server answered with another error (and closed the connection), or no
                 reply came within ``timeout``.
         """
-        self._ws.send(wire.packb(obs))
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            self._ws.send(wire.packb(obs))
+        except ConnectionClosed as err:
+            raise ServerError(f"{self.uri}: the connection is closed ({err}); open a new client") from None
         reply = self._recv(self.timeout, "reply")
         if isinstance(reply, str):
             raise (RefusedError if reply.startswith("AbstentionError:") else ServerError)(reply)

@@ -10,7 +10,8 @@ exits non-zero, without a traceback.
     ├── UnknownNameError        a registry lookup failed ("did you mean ...")
     ├── MissingDependencyError  an optional package or a bundled model package is not installed
     ├── BackendError            a model backend failed at run time
-    │   └── EndpointError       an HTTP endpoint (OpenAI-compatible LM server) is unreachable or answered badly
+    │   ├── EndpointError       an HTTP endpoint (OpenAI-compatible LM server) is unreachable or answered badly
+    │   └── CapacityError       a limit is reached (live episodes, a one-episode policy in use): try again later
     └── AdapterError            an adapter file is missing, corrupt or does not fit its backbone
 """
 
@@ -68,6 +69,11 @@ class BackendError(MoiraError, RuntimeError):
 
 class EndpointError(BackendError):
     """An HTTP endpoint is unreachable or answered with something we cannot use."""
+
+
+class CapacityError(BackendError):
+    """A limit is reached (the live episodes a server holds, a policy that serves one episode at a
+    time): nothing is wrong with the request; try again later (HTTP 503, websocket close 1013)."""
 
 
 class AdapterError(MoiraError, ValueError):

@@ -142,6 +142,30 @@ def test_each_episode_has_its_own_policy_state_and_a_stateful_policy_serves_one_
     assert pool.ids  # (the pool's experts are the backend's)
 
 
+def test_a_request_whose_episode_ended_before_it_ran_fails_and_leaks_no_policy_state():
+    """plan -> end (a robot gone, the reaper) -> run: the row must not begin the ended episode again,
+    which would hold a one-episode policy for a dead episode (every later episode refused) or leak
+    a remote connection."""
+    from moira.engine import PolicyBackend
+
+    class OneEpisode:
+        def infer(self, obs):
+            return {"actions": np.zeros((4, 2), np.float32)}
+
+        def reset(self):
+            pass
+
+    pool = tiny_pool()
+    eng = Engine(_router(), PolicyBackend({e: OneEpisode() for e in pool.ids}))
+    eng.start(DRAWER, episode_id="gone")
+    plan = eng.plan({"gone": fake_observation()})
+    eng.end("gone")
+    with pytest.raises(Exception, match="has no state on expert 'drawer'"):
+        eng.run(plan.jobs)
+    eng.start(DRAWER, episode_id="next")  # the one-episode policy is free
+    assert eng.infer({"next": fake_observation()})["next"].expert == "drawer"
+
+
 def test_ended_episodes_records_stay_readable_in_a_bounded_log(backend):
     eng = Engine(_router(), backend, max_records=2)
     for eid in "abc":

@@ -284,3 +284,43 @@ def test_a_slow_or_hung_remote_delays_only_its_own_robots(hung):
         sch.close()
         stub.stop()
         engine.backend.close()
+
+
+def test_one_robots_refused_request_or_ended_episode_does_not_take_the_remote_down_for_others():
+    """Only an unreachable, hung or closing server marks a remote expert down; a refusal of one
+    request, or an episode ended while its reply was pending, fails that request alone."""
+    pytest.importorskip("websockets")
+    from websockets.sync.server import serve
+
+    from moira import wire
+    from moira.policies.remote import RemoteExpertError, RemotePolicy
+
+    def handler(ws):
+        ws.send(wire.packb({"action_horizon": 4}))
+        for msg in ws:
+            if wire.unpackb(msg)["prompt"] == "refuse me":
+                ws.send("AbstentionError: no expert fits 'refuse me'")
+            elif wire.unpackb(msg)["prompt"] == "hold":
+                time.sleep(1.0)
+                return
+            else:
+                ws.send(wire.packb({"actions": np.ones((4, 2), np.float32)}))
+
+    server = serve(handler, "127.0.0.1", 0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        remote = RemotePolicy(f"ws://127.0.0.1:{server.socket.getsockname()[1]}", timeout_s=5, expert_id="far")
+        a, b = remote.session(), remote.session()
+        assert b.infer(fake_observation(prompt="fine"))["actions"].shape == (4, 2)
+        with pytest.raises(RemoteExpertError, match="refused the request: AbstentionError"):
+            a.infer(fake_observation(prompt="refuse me"))
+        assert b.infer(fake_observation(prompt="fine"))["actions"].shape == (4, 2)  # not "not retried for ..."
+        c = remote.session()
+        c.submit(fake_observation(prompt="hold"))
+        threading.Timer(0.2, c.close).start()  # the episode ends while its reply is pending
+        with pytest.raises(RemoteExpertError, match="episode ended before the reply came"):
+            c.result()
+        assert remote._down is None
+        assert b.infer(fake_observation(prompt="fine"))["actions"].shape == (4, 2)
+    finally:
+        server.shutdown()

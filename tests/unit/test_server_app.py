@@ -479,6 +479,57 @@ def test_live_episodes_over_the_limit_and_episodes_per_connection_are_refused():
             assert "limit of 2 episodes" in text and code == 1008
 
 
+def test_the_episode_limit_holds_under_concurrent_starts_and_a_robot_changing_its_instruction_keeps_its_place():
+    from concurrent.futures import ThreadPoolExecutor
+
+    import httpx
+    from websockets.sync.client import connect
+
+    engine, _ = make_engine()
+    app = build_app(engine, ServerConfig(max_episodes=2))
+    with running(app) as port:
+        def start(k):
+            return httpx.post(f"http://127.0.0.1:{port}/v1/episodes", json={"instruction": DRAWER, "episode_id": f"e{k}"},
+                              timeout=30).status_code
+
+        with ThreadPoolExecutor(16) as ex:
+            codes = list(ex.map(start, range(40)))
+        assert codes.count(201) == 2 and codes.count(503) == 38 and len(engine.live) == 2
+        for eid in list(engine.live):
+            httpx.delete(f"http://127.0.0.1:{port}/v1/episodes/{eid}", timeout=30)
+
+        def robot(k):
+            with connect(f"ws://127.0.0.1:{port}", open_timeout=30) as ws:
+                ws.recv(timeout=30)
+                ws.send(wire.packb(obs((k, 2, 3), DRAWER)))
+                first = ws.recv(timeout=30)
+                if isinstance(first, str):
+                    return "refused" if "limit of 2 live episodes" in first else first
+                for prompt in (BOWL, DRAWER, BOWL):  # at the limit, changing its instruction takes its own place
+                    ws.send(wire.packb(obs((k, 2, 3), prompt)))
+                    reply = ws.recv(timeout=30)
+                    if isinstance(reply, str):
+                        return reply
+                time.sleep(0.5)  # hold the episode while the others try
+                return "served"
+
+        with ThreadPoolExecutor(20) as ex:
+            outcomes = list(ex.map(robot, range(20)))
+        assert outcomes.count("served") == 2 and outcomes.count("refused") == 18, outcomes
+
+
+def test_a_live_episodes_record_keeps_its_first_and_latest_decisions():
+    engine, _ = make_engine()
+    engine = Engine(engine.router, engine.backend, max_decisions=8)
+    with TestClient(build_app(engine)) as c:
+        c.post("/v1/episodes", json={"instruction": DRAWER, "episode_id": "talkative"})
+        for k in range(30):
+            c.post("/v1/episodes/talkative/act", json={"observation": {STATE: [1, 2, 3], "prompt": f"{BOWL} {k}"}})
+        rec = c.get("/v1/episodes/talkative").json()
+    assert len(rec["decisions"]) == 8 and rec["decisions_dropped"] == 23
+    assert rec["decisions"][0]["instruction"] == DRAWER and rec["decisions"][-1]["instruction"] == f"{BOWL} 29"
+
+
 def test_abandoned_episodes_are_reaped():
     engine, _ = make_engine()
     with TestClient(build_app(engine, ServerConfig(episode_timeout_s=0.05, reap_every_s=0.02))) as c:

@@ -114,3 +114,34 @@ def test_http_client(port):
         assert info.value.status == 404
     with HttpClient(f"http://127.0.0.1:{port}") as anonymous, pytest.raises(ServerError, match="HTTP 401"):
         anonymous.experts()
+
+
+def test_a_reply_that_comes_too_late_never_answers_the_next_request():
+    """Old gap: after a timeout the connection stayed open, so the next infer() got the previous
+    observation's late reply and a robot would execute actions computed for another state."""
+    import threading
+    import time
+
+    import numpy as np
+    from websockets.sync.server import serve
+
+    from moira import wire
+    from moira.client import ServerError, WebsocketClient
+
+    def handler(ws):
+        ws.send(wire.packb({"pool": "slow"}))
+        for k, msg in enumerate(ws):
+            if k == 0:
+                time.sleep(0.6)  # the first reply is late
+            ws.send(wire.packb({"actions": np.full((1, 1), wire.unpackb(msg)["n"], np.float32)}))
+
+    server = serve(handler, "127.0.0.1", 0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        with WebsocketClient("127.0.0.1", server.socket.getsockname()[1], timeout=0.2) as robot:
+            with pytest.raises(ServerError, match="no reply within 0.2 s; the connection is closed"):
+                robot.infer({"n": 1})
+            with pytest.raises(ServerError):  # never reply #1 for observation #2
+                robot.infer({"n": 2})
+    finally:
+        server.shutdown()

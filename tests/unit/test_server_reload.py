@@ -171,7 +171,7 @@ def test_a_reload_that_fails_leaves_the_old_pool_serving_and_says_why(fleet, tmp
     unchanged()
     other = [{**e, "adapter": "adapters/cup"} if e["id"] == "drawer" else e for e in fleet.data["experts"]]
     fleet.write({**fleet.data, "experts": other})  # a live expert's weights changed under it
-    with pytest.raises(Exception, match=r"other weights .*live episodes run on \['drawer'\]"):
+    with pytest.raises(Exception, match=r"\['drawer'\] .* other weights than the ones served, and live episodes run"):
         reloader.reload()
     unchanged()
 
@@ -187,3 +187,82 @@ def test_an_expert_that_leaves_the_pool_is_kept_while_an_episode_runs_on_it(flee
     assert "bowl" in engine.backend.expert_ids and "generalist" not in engine.backend.expert_ids
     assert engine.infer({"on-bowl": {STATE: np.zeros(3, np.float32)}})["on-bowl"].expert == "bowl"
     assert engine.route([DRAWER])[0].expert_id == "drawer" and engine.pool.ids == ["drawer"]
+
+
+def _served_equals(engine, reference, expert, adapter_of):
+    """The served expert's actions are those of reference adapter ``adapter_of``."""
+    state = np.float32([0.2, -0.1, 0.4])
+    with torch.inference_mode():
+        x = torch.from_numpy(state[None])
+        served = engine.backend.regime.infer(x, expert)
+        want = reference.infer(x, adapter_of)
+    return bool(torch.allclose(served, want, atol=1e-6))
+
+
+def test_an_expert_kept_for_its_episode_goes_when_the_episode_ends_and_comes_back_with_its_new_weights(fleet):
+    engine = _engine(fleet)
+    reference = fleet.reference()
+    reloader = PoolReloader(engine, PoolSource(str(fleet.root / "pool.yaml"), make_router=_router))
+    engine.start(BOWL, episode_id="on-bowl")
+    fleet.write({**fleet.data, "experts": [e for e in fleet.data["experts"] if e["id"] != "bowl"]})
+    assert reloader.reload()["kept_for_live_episodes"] == ["bowl"]
+    engine.end("on-bowl")
+    assert reloader.collect() == ["bowl"] and "bowl" not in engine.backend.expert_ids and not reloader.pending
+    # bowl comes back with other weights (the cup adapter): served with those, not with its old ones
+    back = [*fleet.data["experts"]]
+    back[1] = {**back[1], "adapter": "adapters/cup"}
+    fleet.write({**fleet.data, "experts": back})
+    assert reloader.reload()["added"] == ["bowl"]
+    assert _served_equals(engine, reference, "bowl", "cup")
+
+
+def test_an_idle_expert_whose_weights_changed_is_served_with_the_new_ones(fleet):
+    engine = _engine(fleet)
+    reference = fleet.reference()
+    reloader = PoolReloader(engine, PoolSource(str(fleet.root / "pool.yaml"), make_router=_router))
+    assert _served_equals(engine, reference, "bowl", "bowl")
+    changed = [{**e, "adapter": "adapters/cup"} if e["id"] == "bowl" else e for e in fleet.data["experts"]]
+    fleet.write({**fleet.data, "experts": changed})
+    report = reloader.reload()
+    assert report["replaced"] == ["bowl"] and report["added"] == []
+    assert _served_equals(engine, reference, "bowl", "cup")
+
+
+def test_an_episode_begun_while_adapters_load_keeps_its_leaving_expert(fleet):
+    """Old race: who runs on what was read before the new adapters loaded; an episode begun meanwhile
+    on an expert about to leave had it dropped from under it."""
+    from moira.engine import fixed_decision
+
+    engine = _engine(fleet)
+    reloader = PoolReloader(engine, PoolSource(str(fleet.root / "pool.yaml"), make_router=_router))
+    real = engine.backend.add_experts
+
+    def slow_add(pool, ids):
+        engine.begin("late", fixed_decision(BOWL, "bowl"))  # routed by the old router meanwhile
+        real(pool, ids)
+
+    engine.backend.add_experts = slow_add
+    data = {**fleet.data, "experts": [*[e for e in fleet.data["experts"] if e["id"] != "bowl"],
+                                      {**CUP_EXPERT, "adapter": "adapters/cup"}]}
+    fleet.write(data)
+    report = reloader.reload()
+    assert report["kept_for_live_episodes"] == ["bowl"] and "bowl" in engine.backend.expert_ids
+    assert engine.infer({"late": {STATE: np.zeros(3, np.float32)}})["late"].expert == "bowl"
+
+
+def test_a_reload_whose_swap_fails_puts_back_exactly_what_was_served(fleet, monkeypatch):
+    engine = _engine(fleet)
+    reference = fleet.reference()
+    reloader = PoolReloader(engine, PoolSource(str(fleet.root / "pool.yaml"), make_router=_router))
+    changed = [{**e, "adapter": "adapters/cup"} if e["id"] == "bowl" else e for e in fleet.data["experts"]]
+    fleet.write({**fleet.data, "experts": [*changed, {**CUP_EXPERT, "adapter": "adapters/cup"}]})
+
+    def broken_swap(router, fallback=None):
+        raise RuntimeError("swap failed")
+
+    monkeypatch.setattr(engine, "swap", broken_swap)
+    with pytest.raises(RuntimeError, match="swap failed"):
+        reloader.reload()
+    assert set(engine.backend.expert_ids) == {"drawer", "bowl", "generalist"}
+    assert "cup" not in engine.backend.expert_ids and reloader.version == 1
+    assert _served_equals(engine, reference, "bowl", "bowl")  # its old weights, put back

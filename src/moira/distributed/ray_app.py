@@ -100,7 +100,8 @@ class ExpertReplica:
         self._loaded: dict[str, _Loaded] = {}
         self.loads = 0
         # Instructions whose text features were computed here (their embeddings sit in the backend's cache).
-        self._warmed: LRU[str, bool] = LRU(65_536, weight=len, max_weight=s.cache_bytes)
+        # (Keyed and valued by the text itself: an entry weighs its length.)
+        self._warmed: LRU[str, str] = LRU(65_536, weight=len, max_weight=s.cache_bytes)
         self._worker = Worker(f"moira-replica-{self.id}", self._serve, s.replica_max_batch)
         async def load(expert_id: str) -> _Loaded:  # a function of its own: Serve keeps its cache on it
             return await self._load(expert_id)
@@ -136,15 +137,9 @@ class ExpertReplica:
         with self._lock:
             hit = expert in self._loaded
         adapter = await self.adapter(expert)
-        flat = [o for r in requests for o in r]
-        # New instructions' text features, computed before the batch that needs them (not inside it,
-        # where a long prompt's encoder pass would hold up every expert's requests).
-        prompts = sorted({str(o["prompt"]) for o in flat})
-        new = [p for p in prompts if not self._warmed.take([p])]
-        if new:
-            await asyncio.get_running_loop().run_in_executor(None, self.backend.warm, new)
-            self._warmed.put(dict.fromkeys(new, True))
-        with adapter:
+        with adapter:  # held from here on: an eviction meanwhile waits for this request
+            flat = [o for r in requests for o in r]
+            await self.warm(flat)
             fut: concurrent.futures.Future = concurrent.futures.Future()
             self._worker.put((expert, flat, fut))
             chunks = await asyncio.wrap_future(fut)
@@ -156,6 +151,18 @@ class ExpertReplica:
                         "loaded": loaded})
             k += len(r)
         return out
+
+    async def warm(self, observations: list[dict[str, Any]]) -> list[str]:
+        """Compute the text features of the observations' new instructions (in a thread, before the
+        batch that needs them, not inside it, where a long prompt's encoder pass would hold up every
+        expert's requests); the instructions that were new."""
+        prompts = sorted({str(o["prompt"]) for o in observations})
+        held = self._warmed.take(prompts)
+        new = [p for p in prompts if p not in held]
+        if new:
+            await asyncio.get_running_loop().run_in_executor(None, self.backend.warm, new)
+            self._warmed.put({p: p for p in new})
+        return new
 
     def _serve(self, items: list[tuple[str, list[dict[str, Any]], concurrent.futures.Future]]) -> None:
         """Whatever is queued, of any experts, in one forward pass; a failing batch per item."""

@@ -53,7 +53,7 @@ import numpy as np
 
 from moira.engine.backends import BatchRowErrors, ExpertBackend
 from moira.engine.route_cache import RouteCache
-from moira.errors import AbstentionError, BackendError, ConfigError, InputError, UnknownNameError
+from moira.errors import AbstentionError, BackendError, CapacityError, ConfigError, InputError, UnknownNameError
 from moira.lru import LRU
 from moira.routers.base import Router, check_instruction
 from moira.types import OBS_PROMPT, RouteDecision
@@ -63,6 +63,8 @@ __all__ = ["Engine", "EpisodeRecord", "Job", "Plan", "StepResult", "fixed_decisi
 #: How many ended episodes' records the engine keeps readable, and the memory they may take.
 DEFAULT_MAX_RECORDS = 10_000
 DEFAULT_RECORDS_BYTES = 64 * 1024 * 1024
+#: The decisions one live episode's record keeps (its first and its latest).
+DEFAULT_MAX_DECISIONS = 64
 
 
 def _prompt_of(obs: Any) -> Any:
@@ -129,6 +131,8 @@ class EpisodeRecord:
     expert: str | None = None
     # Caller-supplied labels (task, condition, ...), kept as given.
     meta: dict[str, Any] = field(default_factory=dict)
+    # Decisions left out between the first and the latest ones (``Engine(max_decisions=...)``).
+    decisions_dropped: int = 0
 
     @property
     def decision(self) -> dict[str, Any]:
@@ -213,6 +217,10 @@ class Engine:
             episode's actions are bitwise the same whatever else its batch holds.
         max_records: how many ended episodes' records stay readable (``record``).
         records_bytes: the most memory those records may take.
+        max_episodes: the most live episodes at once (None: no limit); one more is refused with
+            ``CapacityError`` (a server's limit, checked atomically when an episode begins).
+        max_decisions: the decisions a live episode's record keeps (its first and its latest ones:
+            a client re-prompting one episode forever must not grow its record forever).
 
     Raises:
         ConfigError: an expert the router can choose is not served by the backend.
@@ -223,6 +231,7 @@ class Engine:
         fallback: str | None = None, validate: bool = True, route_cache: int = 0,
         route_cache_bytes: int | None = None, batch_invariant: bool = False,
         max_records: int = DEFAULT_MAX_RECORDS, records_bytes: int = DEFAULT_RECORDS_BYTES,
+        max_episodes: int | None = None, max_decisions: int = DEFAULT_MAX_DECISIONS,
     ):
         self.backend = backend
         self._router = router
@@ -244,6 +253,10 @@ class Engine:
             raise InputError(f"route_cache must be 0 (off) or a number of instructions, got {route_cache}")
         if max_records < 1 or records_bytes < 1:
             raise InputError(f"max_records and records_bytes must be at least 1, got {max_records} and {records_bytes}")
+        if (max_episodes is not None and max_episodes < 1) or max_decisions < 2:
+            raise InputError(f"max_episodes must be at least 1 (or None) and max_decisions at least 2, got "
+                             f"{max_episodes} and {max_decisions}")
+        self.max_episodes, self.max_decisions = max_episodes, int(max_decisions)
         opts = {} if route_cache_bytes is None else {"max_bytes": route_cache_bytes}
         self.route_cache = RouteCache(route_cache, **opts) if route_cache else None
         self.batch_invariant = bool(batch_invariant)
@@ -290,6 +303,11 @@ class Engine:
         """Ids of the live episodes."""
         with self._lock:
             return list(self._episodes)
+
+    def experts_in_use(self) -> set[str]:
+        """The experts live episodes run on (one snapshot, under the lock)."""
+        with self._lock:
+            return {ep.decision.expert_id for ep in self._episodes.values()}
 
     def decision(self, episode_id: str) -> RouteDecision:
         """The current decision of a live episode."""
@@ -395,8 +413,17 @@ class Engine:
             self._begin(eid, decision, meta)
         return decision
 
-    def _begin(self, eid: str, d: RouteDecision, meta: Mapping[str, Any] | None) -> _Episode:
-        """Make a live episode with decision ``d`` (lock held)."""
+    def _begin(self, eid: str, d: RouteDecision, meta: Mapping[str, Any] | None, replaces: str | None = None) -> _Episode:
+        """Make a live episode with decision ``d`` (lock held); ``replaces`` ends first.
+
+        Raises:
+            CapacityError: the engine holds ``max_episodes`` live episodes already.
+        """
+        if replaces is not None and replaces in self._episodes:
+            self.end(replaces)
+        if self.max_episodes is not None and eid not in self._episodes and len(self._episodes) >= self.max_episodes:
+            raise CapacityError(f"the server holds its limit of {self.max_episodes} live episodes; end one "
+                                f"(DELETE /v1/episodes/ID) or try again later")
         rec = EpisodeRecord(eid, [self._decision_row(d, 0)], 0, 0, started_s=time.time(),
                             expert=d.expert_id, meta=dict(meta or {}))
         self.backend.begin(eid, d.expert_id)
@@ -482,7 +509,7 @@ class Engine:
             return text if ep is None or text != ep.decision.instruction else None
 
     def plan(self, requests: Mapping[str, Mapping[str, Any]], decisions: Mapping[str, RouteDecision] | None = None,
-             brokered: bool = False, checked: bool = False) -> Plan:
+             brokered: bool = False, checked: bool = False, replaces: Mapping[str, str] | None = None) -> Plan:
         """Route what needs routing, begin or re-route episodes, and list the queries to make.
 
         Args:
@@ -491,6 +518,9 @@ class Engine:
                 (``decide``'s); the others are routed in one call.
             brokered: ``step``'s rule (query only at re-planning points) instead of ``infer``'s.
             checked: the observations were already checked by the backend.
+            replaces: new episode id → a live episode it takes the place of (a websocket robot's new
+                instruction): that one ends as the new one begins, in one step, so a robot changing
+                its instruction at ``max_episodes`` keeps its place.
 
         Raises:
             InputError: a bad observation or prompt (nothing is changed).
@@ -504,7 +534,8 @@ class Engine:
             given = dict(decisions or {})
             routed = self._route_prompts({e: o for e, o in requests.items() if e not in given})
             routed.update(given)
-            eps = {eid: self._episode_for(eid, obs, routed.get(eid)) for eid, obs in requests.items()}
+            swaps = dict(replaces or {})
+            eps = {eid: self._episode_for(eid, obs, routed.get(eid), swaps.get(eid)) for eid, obs in requests.items()}
             jobs, ready = [], {}
             now = time.perf_counter()
             for eid, ep in eps.items():
@@ -659,7 +690,8 @@ class Engine:
                 todo[eid] = text
         return dict(zip(todo, self.route(list(todo.values())), strict=True)) if todo else {}
 
-    def _episode_for(self, eid: str, obs: Mapping[str, Any], decision: RouteDecision | None = None) -> _Episode:
+    def _episode_for(self, eid: str, obs: Mapping[str, Any], decision: RouteDecision | None = None,
+                     replaces: str | None = None) -> _Episode:
         prompt = _prompt_of(obs)
         ep = self._episodes.get(eid)
         if ep is None:
@@ -667,7 +699,7 @@ class Engine:
                 raise UnknownNameError("live episode", str(eid), self._episodes)
             if decision is None:
                 decision = self.route([check_instruction(prompt)])[0]
-            return self._begin(eid, decision, None)
+            return self._begin(eid, decision, None, replaces=replaces)
         if prompt is not None and not _same_prompt(ep, prompt):
             text = check_instruction(prompt)
             if text != ep.decision.instruction:
@@ -683,8 +715,12 @@ class Engine:
         ep.chunk, ep.pos = None, 0  # the old chunk was planned for the old instruction
         ep.pending_route_ms += d.latency_ms
         ep.routed = True
-        ep.record.decisions.append(self._decision_row(d, ep.record.steps))
-        ep.record.expert = d.expert_id
+        rec = ep.record
+        rec.decisions.append(self._decision_row(d, rec.steps))
+        if len(rec.decisions) > self.max_decisions:  # keep the first and the latest ones
+            del rec.decisions[1]
+            rec.decisions_dropped += 1
+        rec.expert = d.expert_id
 
     @staticmethod
     def _with_prompt(obs: Mapping[str, Any], ep: _Episode) -> dict[str, Any]:

@@ -33,13 +33,13 @@ from typing import Any
 import numpy as np
 
 from moira.engine.backends import Backend, BatchRowErrors
-from moira.errors import BackendError, InputError, UnknownNameError
+from moira.errors import BackendError, CapacityError, InputError, UnknownNameError
 from moira.policies.base import Policy
 
 __all__ = ["ExpertBusyError", "PolicyBackend"]
 
 
-class ExpertBusyError(BackendError):
+class ExpertBusyError(CapacityError):
     """A policy that keeps state for one episode is serving another episode."""
 
 
@@ -114,15 +114,19 @@ class PolicyBackend(Backend):
                 close()
 
     def _serving(self, episode_id: str | None, expert_id: str) -> Any:
-        """The object serving this row: the episode's own session, or (no episode) the policy."""
+        """The object serving this row: the episode's own session, or (no episode) the policy.
+
+        Never begins one here: a row whose episode has no state on this expert ended meanwhile (a
+        robot gone, the reaper), and beginning it again would leak its session or hold a one-episode
+        policy for a dead episode.
+        """
         if episode_id is None:
             return self._policy(expert_id)
         with self._lock:
             held = self._sessions.get(episode_id)
         if held is None or held[0] != expert_id:
-            self.begin(episode_id, expert_id)
-            with self._lock:
-                held = self._sessions[episode_id]
+            raise BackendError(f"episode {episode_id!r} has no state on expert {expert_id!r}: it ended (or was "
+                               f"re-routed) before its request was served")
         return held[1]
 
     # -- serving -------------------------------------------------------------------------------------

@@ -13,10 +13,11 @@ connection, and one robot's new episode never resets another's.
 
 **Every wait is bounded.** Connecting, the metadata frame and each reply have ``timeout_s``; frames
 above ``max_frame_bytes`` are refused. A server that is down, slow, gone or answering badly fails the
-requests of *its* expert with :class:`RemoteExpertError` naming the expert and the URL. For
-``retry_after_s`` after a failure every session of that expert fails at once (a hung server would
-otherwise hold each request for ``timeout_s`` again); then the next request connects again (a
-restarted server is picked up).
+requests of *its* expert with :class:`RemoteExpertError` naming the expert and the URL. When the
+server itself is unreachable, hung or gone, every session of that expert fails at once for
+``retry_after_s`` (a hung server would otherwise hold each request for ``timeout_s`` again); then the
+next request connects again (a restarted server is picked up). A refusal of one request, a bad reply,
+or an episode ended while its reply was pending fails that request alone.
 
 Usage::
 
@@ -96,9 +97,12 @@ class RemotePolicy:
         """A new episode's connection (opened at its first request)."""
         return RemoteSession(self)
 
-    def _fail(self, reason: str) -> RemoteExpertError:
-        with self._lock:
-            self._down = (time.monotonic() + self.retry_after_s, reason)
+    def _fail(self, reason: str, down: bool = True) -> RemoteExpertError:
+        """The error for one failed request; ``down``: the server itself is unreachable or hung, so
+        every session of this expert fails at once for ``retry_after_s``."""
+        if down:
+            with self._lock:
+                self._down = (time.monotonic() + self.retry_after_s, reason)
         return RemoteExpertError(self.expert_id, self.url, reason)
 
     def _check_down(self) -> None:
@@ -149,10 +153,15 @@ class RemoteSession:
         self._ws: Any = None
         self._deadline = 0.0
         self._pending = False
+        # This side closed the connection (the episode ended): a pending reply's failure says so and
+        # is no sign that the server is down.
+        self._closed_here = False
 
-    def _fail(self, reason: str) -> RemoteExpertError:
+    def _fail(self, reason: str, down: bool = True) -> RemoteExpertError:
+        """Drop the connection; ``down`` marks the whole expert down for a while (the server is
+        unreachable, hung or gone), else only this request fails (a refusal, a bad reply)."""
         self._drop()
-        return self.remote._fail(reason)
+        return self.remote._fail(reason, down=down and not self._closed_here)
 
     def _drop(self) -> None:
         ws, self._ws = self._ws, None
@@ -196,13 +205,17 @@ class RemoteSession:
         except PayloadTooBig:
             raise self._fail(f"the {what} exceeds the limit of {self.remote.max_frame_bytes} bytes") from None
         except ConnectionClosed as err:
+            if self._closed_here:
+                raise self._fail(f"the episode ended before the {what} came") from None
             if err.rcvd is not None and err.rcvd.code == 1009:
-                raise self._fail(f"the {what} exceeds the limit of {self.remote.max_frame_bytes} bytes") from None
+                raise self._fail(f"the {what} exceeds the limit of {self.remote.max_frame_bytes} bytes", down=False) from None
             raise self._fail(f"the server closed the connection ({err})") from None
         except (OSError, AttributeError) as err:  # AttributeError: closed from another thread meanwhile
+            if self._closed_here:
+                raise self._fail(f"the episode ended before the {what} came") from None
             raise self._fail(f"connection lost ({err})") from None
-        if isinstance(frame, str):
-            raise self._fail(f"the server refused the request: {frame}")
+        if isinstance(frame, str):  # the server is up and answered: this request alone failed
+            raise self._fail(f"the server refused the request: {frame}", down=False)
         return frame
 
     def _decode(self, frame: bytes, what: str) -> Any:
@@ -211,7 +224,7 @@ class RemoteSession:
         try:
             return wire.unpackb(frame, max_bytes=self.remote.max_frame_bytes)
         except wire.WireError as err:
-            raise self._fail(f"the {what} is not a msgpack-numpy frame ({err})") from None
+            raise self._fail(f"the {what} is not a msgpack-numpy frame ({err})", down=False) from None
 
     def submit(self, obs: Mapping[str, Any]) -> None:
         """Send one observation (connecting first when needed); its reply is due within ``timeout_s``."""
@@ -242,9 +255,9 @@ class RemoteSession:
             arr = None
         if arr is None or arr.ndim != 2:
             got = "no 'actions'" if actions is None else "no numbers" if arr is None else arr.shape
-            raise self._fail(f"the reply holds no (H, A) action chunk (got {got})")
+            raise self._fail(f"the reply holds no (H, A) action chunk (got {got})", down=False)
         if not np.isfinite(arr).all():
-            raise self._fail("the reply's actions hold NaN or infinite values")
+            raise self._fail("the reply's actions hold NaN or infinite values", down=False)
         out = dict(reply)
         out["actions"] = arr
         out.setdefault("policy_timing", {})["roundtrip_ms"] = (time.monotonic() - t0) * 1e3
@@ -259,6 +272,8 @@ class RemoteSession:
         self._drop()
 
     def close(self) -> None:
+        """End the episode's connection (a pending ``result`` fails without marking the expert down)."""
+        self._closed_here = True
         self._drop()
 
 

@@ -255,7 +255,6 @@ def build_app(engine: Any, config: ServerConfig | None = None, source: PoolSourc
         eid = body.episode_id or f"http-{uuid.uuid4().hex[:16]}"
         if eid in engine.live:
             raise _Conflict(f"episode {eid!r} is live; end it first or pick another id")
-        state.check_episode_room()
         if body.expert_id is not None:
             if body.expert_id not in engine.backend.expert_ids:
                 raise UnknownNameError("expert of this server", body.expert_id, engine.backend.expert_ids)
@@ -362,6 +361,11 @@ async def _reap_forever(state: ServerState) -> None:
             continue
         if ended:
             log.info("ended %d abandoned episode(s): %s", len(ended), [r.episode_id for r in ended])
+        if state.reloader is not None and state.reloader.pending:
+            try:  # experts that left the pool go once no episode runs on them
+                await state.call(state.reloader.collect)
+            except Exception:  # noqa: BLE001
+                log.exception("dropping experts that left the pool failed")
 
 
 # -- running it ---------------------------------------------------------------------------------------

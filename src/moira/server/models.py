@@ -76,6 +76,7 @@ class EpisodeEnded(BaseModel):
     ended_s: float | None
     expert: str | None
     meta: dict[str, Any]
+    decisions_dropped: int = Field(0, description="Decisions left out between the first and the latest ones.")
 
 
 class ExpertInfo(BaseModel):

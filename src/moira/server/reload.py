@@ -7,12 +7,14 @@
 2. the router is rebuilt over the new pool, with its calibration (``make_router``);
 3. the new experts' adapters are loaded into the running regime (``add_experts``: all or none);
 4. the engine swaps to the new router and pool (the route cache is emptied: no old decision answers);
-5. experts that left the pool are dropped when no live episode runs on them (kept until then).
+5. experts that left the pool are dropped once no live episode runs on them (kept until then);
+6. an expert whose weights changed (same id, another adapter) is served with the new weights when
+   no live episode runs on it; while one does, the reload is refused.
 
 Live episodes keep their expert and no connection drops: an episode holds its decision, and its
-expert stays served. Any failure before the swap leaves the old pool serving exactly as before and
-is answered with its reason (a manifest that does not validate, a bad adapter, an expert whose
-adapter changed under a live episode). Each successful reload bumps the pool's ``version``
+expert stays served. Any failure leaves the old pool serving exactly as before and is answered with
+its reason (a manifest that does not validate, a bad adapter, another backbone, an expert whose
+weights changed under a live episode). Each successful reload bumps the pool's ``version``
 (``/healthz``, ``/metrics``).
 
 Usage::
@@ -68,6 +70,11 @@ def _adapter_key(spec: Any) -> tuple:
 class PoolReloader:
     """Reloads one engine's pool from its source (see the module docstring).
 
+    It keeps what the backend serves for each of the pool's experts (adapter path and sha256, or the
+    policy block), so an expert whose weights changed is never taken for one already served, and the
+    experts that left the pool while an episode ran on them, which go once none does (``collect``:
+    at every reload and from the server's reaper).
+
     Args:
         engine: the served ``Engine``.
         source: where the pool came from.
@@ -79,6 +86,28 @@ class PoolReloader:
         self.fingerprint = engine.pool.fingerprint()
         self.last: dict[str, Any] | None = None
         self._lock = threading.Lock()
+        served = set(engine.backend.expert_ids)
+        # Expert id → what the backend serves under it (only the pool's own experts are tracked).
+        self._served: dict[str, tuple] = {e.id: _adapter_key(e) for e in engine.pool if e.id in served}
+        self._backbone = _backbone_key(engine.pool)
+        # Experts that left the pool and still serve a live episode.
+        self.pending: set[str] = set()
+
+    def collect(self) -> list[str]:
+        """Drop the experts that left the pool once no live episode runs on them; the ones dropped."""
+        with self._lock:
+            return self._collect()
+
+    def _collect(self) -> list[str]:
+        if not self.pending:
+            return []
+        gone = sorted(self.pending - self.engine.experts_in_use())
+        if gone:
+            self.engine.backend.remove_experts(gone)
+            self.pending -= set(gone)
+            for e in gone:
+                self._served.pop(e, None)
+        return gone
 
     def reload(self) -> dict[str, Any]:
         """Load the pool again and serve it; a report of what changed.
@@ -89,39 +118,69 @@ class PoolReloader:
         """
         with self._lock:
             t0 = time.perf_counter()
-            engine = self.engine
-            old = engine.pool
+            engine, backend = self.engine, self.engine.backend
+            self._collect()
             new = self.source.load(self.source.ref)
+            if _backbone_key(new) != self._backbone:
+                raise ConfigError(f"pool {new.name!r} names another backbone than the one served; a new backbone "
+                                  f"needs a restart of the server")
             router = self.source.make_router(self.source.router, new)
-            served = set(engine.backend.expert_ids)
+            served = set(backend.expert_ids)
             added = [e for e in new.ids if e not in served]
-            removed = [e for e in old.ids if e not in new.ids]
-            in_use = {engine.decision(e).expert_id for e in engine.live}
-            changed = [e for e in new.ids if e in old.ids and _adapter_key(new[e]) != _adapter_key(old[e])]
-            if changed:
-                live = sorted(set(changed) & in_use)
-                raise ConfigError(
-                    f"expert(s) {sorted(changed)} of pool {new.name!r} have other weights than the ones served"
-                    + (f" (and live episodes run on {live})" if live else "")
-                    + "; give a retrained adapter a new expert id (moira pools add-expert), or restart the server")
+            changed = [e for e in new.ids if e in self._served and _adapter_key(new[e]) != self._served[e]]
+            untracked = [e for e in new.ids if e in served and e not in self._served]
+            if untracked:
+                raise ConfigError(f"expert id(s) {untracked} are served already, but not as experts of this pool "
+                                  f"(the backbone alone?); give them other ids")
+            live = sorted(set(changed) & engine.experts_in_use())
+            if live:
+                raise ConfigError(f"expert(s) {live} of pool {new.name!r} have other weights than the ones served, and "
+                                  f"live episodes run on them; reload once they end, or give the new weights a new "
+                                  f"expert id (moira pools add-expert)")
             if new.fallback is not None and new.fallback not in served and new.fallback not in added:
                 raise ConfigError(f"the new fallback {new.fallback!r} is not an expert the server can serve")
-            if added:
-                engine.backend.add_experts(new, added)
+            old = engine.pool
+            # Replaced experts go first (their new weights in their place), then the new ones; any
+            # failure puts back exactly what was served.
+            replaced: list[str] = []
             try:
-                engine.swap(router, fallback=new.fallback)
-            except BaseException:
+                for e in changed:
+                    backend.remove_experts([e])
+                    try:
+                        backend.add_experts(new, [e])
+                    except BaseException:
+                        backend.add_experts(old, [e])
+                        raise
+                    replaced.append(e)
                 if added:
-                    engine.backend.remove_experts(added)
+                    backend.add_experts(new, added)
+                try:
+                    engine.swap(router, fallback=new.fallback)
+                except BaseException:
+                    if added:
+                        backend.remove_experts(added)
+                    raise
+            except BaseException:
+                for e in reversed(replaced):
+                    backend.remove_experts([e])
+                    backend.add_experts(old, [e])
                 raise
-            drop = [e for e in removed if e not in in_use and e in served]
-            if drop:
-                engine.backend.remove_experts(drop)
+            for e in [*changed, *added]:
+                self._served[e] = _adapter_key(new[e])
+            # Who runs on what, now that no new episode can pick an expert that left.
+            removed = [e for e in old.ids if e not in new.ids and e in self._served]
+            self.pending |= set(removed)
+            dropped = self._collect()
             self.version += 1
             self.fingerprint = new.fingerprint()
             self.last = {
                 "version": self.version, "fingerprint": self.fingerprint, "pool": new.name, "router": router.name,
-                "experts": new.ids, "added": added, "removed": removed,
-                "kept_for_live_episodes": sorted(set(removed) & in_use), "ms": (time.perf_counter() - t0) * 1e3,
+                "experts": new.ids, "added": added, "replaced": changed, "removed": removed, "dropped": dropped,
+                "kept_for_live_episodes": sorted(self.pending), "ms": (time.perf_counter() - t0) * 1e3,
             }
             return dict(self.last)
+
+
+def _backbone_key(pool: Any) -> Any:
+    bb = pool.manifest.backbone
+    return None if bb is None else bb.model_dump(mode="json")

@@ -104,6 +104,8 @@ class _Request:
     obs: Mapping[str, Any]
     future: Slot
     t_submit: float = field(default_factory=time.perf_counter)
+    # A live episode this one takes the place of as it begins (``Engine.plan``'s ``replaces``).
+    replaces: str | None = None
 
 
 @dataclass
@@ -260,10 +262,15 @@ class Scheduler:
         self._submit(_Request(episode_id, obs, fut))
         return fut
 
-    def infer_async(self, episode_id: str, obs: Mapping[str, Any]) -> asyncio.Future:
-        """``infer`` for a coroutine: an asyncio future of the running loop."""
+    def infer_async(self, episode_id: str, obs: Mapping[str, Any], replaces: str | None = None) -> asyncio.Future:
+        """``infer`` for a coroutine: an asyncio future of the running loop.
+
+        Args:
+            replaces: a live episode this one takes the place of when it begins (a robot's new
+                instruction), in one step with the beginning.
+        """
         slot = _LoopSlot(asyncio.get_running_loop())
-        self._submit(_Request(episode_id, obs, slot))
+        self._submit(_Request(episode_id, obs, slot, replaces=replaces))
         return slot.future
 
     def route_async(self, text: str) -> asyncio.Future:
@@ -364,7 +371,8 @@ class Scheduler:
         """Plan the request's query and queue it on its lane."""
         try:
             plan = self.engine.plan({req.episode_id: req.obs}, None if decision is None else {req.episode_id: decision},
-                                    checked=self.checked)
+                                    checked=self.checked,
+                                    replaces={req.episode_id: req.replaces} if req.replaces else None)
         except Exception as err:  # noqa: BLE001 - the request's own error (unknown episode, busy expert, ...)
             self._answer(req, err=err)
             return

@@ -17,11 +17,7 @@ from moira.server.metrics import ServerMetrics
 from moira.server.scheduler import BatchStats, Scheduler
 from moira.types import OBS_PROMPT
 
-__all__ = ["LimitError", "ServerConfig", "ServerState", "check_prompt", "error_status", "observation_from_json", "one_line"]
-
-
-class LimitError(BackendError):
-    """The server is at one of its limits (connections, live episodes); try again later (503)."""
+__all__ = ["ServerConfig", "ServerState", "check_prompt", "error_status", "observation_from_json", "one_line"]
 
 
 @dataclass(frozen=True)
@@ -134,6 +130,8 @@ class ServerState:
 
     def __init__(self, engine: Any, config: ServerConfig):
         self.engine, self.config = engine, config
+        if getattr(engine, "max_episodes", 0) is None:  # the limit is the engine's, checked as episodes begin
+            engine.max_episodes = config.max_episodes
         self.metrics = ServerMetrics(getattr(engine, "route_cache", None))
         self.connections = 0
         self.batch_stats = BatchStats()
@@ -202,13 +200,6 @@ class ServerState:
     def disconnect(self) -> None:
         with self._conn_lock:
             self.connections -= 1
-
-    def check_episode_room(self) -> None:
-        """Refuse a new episode when the server holds its limit of live episodes."""
-        n = len(self.engine.live)
-        if n >= self.config.max_episodes:
-            raise LimitError(f"the server holds its limit of {self.config.max_episodes} live episodes; end one "
-                             f"(DELETE /v1/episodes/ID) or try again later")
 
     def token_ok(self, header: str | None) -> bool:
         token = self.config.token

@@ -27,8 +27,8 @@ from fastapi.responses import PlainTextResponse
 from starlette.websockets import WebSocketDisconnect
 
 from moira import wire
-from moira.errors import AbstentionError, AdapterError, BackendError, InputError, MoiraError, UnknownNameError
-from moira.server.state import LimitError, ServerState, one_line
+from moira.errors import AbstentionError, AdapterError, BackendError, CapacityError, InputError, MoiraError, UnknownNameError
+from moira.server.state import ServerState, one_line
 from moira.types import OBS_PROMPT
 
 __all__ = ["serve_websocket"]
@@ -50,22 +50,29 @@ class _Connection:
         self.episode: str | None = None  # the live episode's id
         self.prompt: str | None = None  # its instruction, as sent
 
-    def next_episode(self, prompt: str) -> str:
-        """A new prompt: the live episode ends and a new id is given (the engine routes it)."""
+    def next_episode(self, prompt: str) -> str | None:
+        """A new prompt: a new episode id (the engine routes it); the live episode's id, which the new
+        one replaces as it begins (in one step, so a robot at the server's limit keeps its place)."""
         limit = self.state.config.max_episodes_per_connection
         if self.count >= limit:
             raise InputError(f"this connection has started its limit of {limit} episodes; open a new connection")
-        self.end()
-        self.state.check_episode_room()
+        old = self.episode
         self.count += 1
         self.episode, self.prompt = f"{self.id}-{self.count}", prompt
-        return self.episode
+        return old
+
+    def drop(self, episode_id: str | None) -> None:
+        """End an episode of this connection if it is still live (its replacement was refused)."""
+        if episode_id is not None:
+            try:
+                self.state.engine.end(episode_id)
+            except UnknownNameError:  # ended already
+                pass
 
     def end(self) -> None:
+        """End the live episode now (its record is kept)."""
         eid, self.episode, self.prompt = self.episode, None, None
-        if eid is not None:
-            engine = self.state.engine
-            self.state.scheduler.call(lambda: engine.end(eid) if eid in engine.live else None)
+        self.drop(eid)
 
 
 async def serve_websocket(state: ServerState, ws: WebSocket) -> None:
@@ -113,12 +120,17 @@ async def _serve(state: ServerState, ws: WebSocket, conn: _Connection) -> None:
                 raise wire.WireError("expected a binary msgpack frame, got a text frame")
             obs = state.check(wire.unpackb(data, max_bytes=state.config.max_frame_bytes))
             prompt = obs.get(OBS_PROMPT)
+            replaced = None
             if prompt is not None and (conn.episode is None or prompt.strip() != conn.prompt):
-                conn.next_episode(prompt.strip())
+                replaced = conn.next_episode(prompt.strip())
             elif conn.episode is None:
                 raise InputError(f"the first observation of an episode must carry a {OBS_PROMPT!r} (the instruction)")
             try:
-                res = await state.scheduler.infer_async(conn.episode, obs)
+                try:
+                    res = await state.scheduler.infer_async(conn.episode, obs, replaces=replaced)
+                except BaseException:
+                    conn.drop(replaced)  # the robot moved on: its old episode ends whatever became of the new one
+                    raise
             except UnknownNameError as err:
                 if err.name == conn.episode:
                     conn.episode = None
@@ -157,7 +169,7 @@ def _close_code(err: MoiraError) -> int:
         return _CLOSE_TOO_BIG
     if isinstance(err, wire.WireError):
         return _CLOSE_DATA
-    if isinstance(err, LimitError):
+    if isinstance(err, CapacityError):
         return _CLOSE_TRY_LATER
     if isinstance(err, AdapterError | BackendError):
         return _CLOSE_INTERNAL
