@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import random
 import threading
+import time
 
 import pytest
 import torch
@@ -199,4 +200,58 @@ def test_threaded_stress_every_output_is_the_experts_own(setup, lru_size):
     # Memory stays bounded: at most lru_size adapters plus one in flight and one spare.
     biggest = max(lay.file_bytes for lay in regime.layouts.values() if lay is not None)
     assert regime.stats().extra["host_buffer_bytes"] <= (lru_size + 2) * biggest
+    regime.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_prefetch_reading_while_its_expert_is_removed_files_nothing(setup, monkeypatch):
+    """A removal waits for a read of its expert in flight, and its bytes go with it: when the id comes
+    back with other weights of the same layout, those are served, not the stale bytes (which would
+    pass the header check)."""
+    backbone, adapters, x, refs = setup
+    regime = make_regime("disk-swap", copy.deepcopy(backbone), adapters, lru_size=3)
+    _check(regime, x, refs, "a")
+    gate = _Gate(monkeypatch)
+    fut = regime.prefetch("d")
+    assert gate.paused.wait(WAIT_S), "the prefetch thread never started reading"
+    remover = threading.Thread(target=regime.remove_expert, args=("d",))
+    remover.start()  # waits for the read in flight
+    time.sleep(0.1)
+    gate.release.set()
+    remover.join(WAIT_S)
+    fut.result(timeout=WAIT_S)
+    assert "d" not in regime._buffers.lru and "d" not in regime.expert_ids
+    with pytest.raises(Exception, match="unknown expert"):
+        regime.prefetch("d")
+    regime.add_expert("d", adapters["e"])  # the id back, with other weights of the same layout
+    torch.testing.assert_close(regime.infer(x, "d"), refs["e"], atol=ATOL, rtol=0)
+    regime.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_prefetch_that_checked_its_expert_just_before_the_removal_reads_nothing(setup):
+    """The reviewer's interleaving: prefetch looks its expert up (without the regime lock), the
+    expert is removed completely, then the prefetch registers its read: it used to read the removed
+    layout and file its bytes, which a re-registration of the id with other weights then served."""
+    backbone, adapters, x, refs = setup
+    regime = make_regime("disk-swap", copy.deepcopy(backbone), adapters, lru_size=3)
+    _check(regime, x, refs, "a")
+
+    def remove_meanwhile() -> None:
+        t = threading.Thread(target=regime.remove_expert, args=("d",))
+        t.start()
+        t.join(WAIT_S)
+
+    hooked = _HookedLock(regime._cache_lock, 1, remove_meanwhile)
+    regime._cache_lock = hooked
+    hooked.armed = True
+    try:
+        with pytest.raises(Exception, match="unknown expert"):
+            regime.prefetch("d")  # the removal runs between its check and its read's registration
+    finally:
+        hooked.armed = False
+        regime._cache_lock = hooked._lock
+    assert hooked.fired and "d" not in regime._buffers.lru and not regime._buffers.reads
+    regime.add_expert("d", adapters["e"])
+    torch.testing.assert_close(regime.infer(x, "d"), refs["e"], atol=ATOL, rtol=0)
     regime.close()

@@ -91,6 +91,9 @@ class DiskSwapRegime(RegimeBase):
         self._pool: ThreadPoolExecutor | None = None
         self._closing = False
         self.prefetches = 0
+        # Experts removed at run time (guarded by the buffer lock): a prefetch of one, started before
+        # its removal, files nothing, and no new prefetch of it starts.
+        self._gone: set[str] = set()
 
     @property
     def lru_size(self) -> int:
@@ -108,6 +111,9 @@ class DiskSwapRegime(RegimeBase):
 
     # -- registration ----------------------------------------------------------------------------
     def _register(self, expert_id: str, layout: AdapterLayout | None) -> None:
+        if getattr(self, "_cache_lock", None) is not None:  # (after construction: an expert added at run time)
+            with self._cache_lock:
+                self._gone.discard(expert_id)
         if layout is None:
             return  # the bare backbone needs no slots and no checksum
         self._plans.clear()
@@ -122,9 +128,10 @@ class DiskSwapRegime(RegimeBase):
             self._digests[expert_id] = sha256_file(layout.weights)
 
     def _unregister(self, expert_id: str) -> None:
-        # A prefetch of it still reading files its bytes first (it takes only the buffer lock), then
-        # they are dropped with the rest; the layers stay wrapped (they add nothing while empty).
+        # A prefetch of it still reading sees it gone and files nothing (it takes only the buffer
+        # lock); the layers stay wrapped (they add nothing while empty).
         with self._cache_lock:
+            self._gone.add(expert_id)
             fut = self._buffers.reads.get(expert_id)
         if fut is not None:
             try:
@@ -227,10 +234,16 @@ class DiskSwapRegime(RegimeBase):
         self._check_known(expert_id)
         if self.lru_size == 0:
             raise InputError("prefetch needs a host LRU; build the disk-swap regime with lru_size >= 1")
-        layout = self.layouts[expert_id]
         with self._cache_lock:
             if self._closing:
                 raise InputError(f"the {self.name} regime was closed; build a new one to serve experts")
+            # Looked up again under the buffer lock: an expert removed (or replaced) since the check
+            # above is not read with its old layout.
+            layout = self.layouts.get(expert_id) if expert_id not in self._gone else None
+            if expert_id in self._gone or expert_id not in self.layouts:
+                from moira.errors import UnknownNameError
+
+                raise UnknownNameError(f"expert of the {self.name} regime", expert_id, self.layouts)
             running = self._buffers.reads.get(expert_id)
             if running is not None:
                 return running
@@ -258,7 +271,10 @@ class DiskSwapRegime(RegimeBase):
             fut.set_exception(err)
             return
         with self._cache_lock:
-            self._buffers.finish_read(expert_id, None if self._closing else buf)
+            stale = self._closing or expert_id in self._gone or self.layouts.get(expert_id) is not layout
+            self._buffers.finish_read(expert_id, None if stale else buf)
+            if stale:
+                self._buffers.give_spare(buf)
         fut.set_result(None)
 
     # -- accounting -------------------------------------------------------------------------------
