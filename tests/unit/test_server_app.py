@@ -693,6 +693,27 @@ def test_requests_that_arrive_while_a_lane_computes_form_its_next_batch():
         sch.close()
 
 
+def test_a_request_whose_caller_went_away_is_never_computed_and_frees_its_episode():
+    engine, policies, backend = _gated_engine(slow_expert="drawer")
+    engine.start(DRAWER, episode_id="busy")
+    engine.start(DRAWER, episode_id="gone")
+    sch = Scheduler(engine)
+    try:
+        first = sch.infer("busy", obs((0, 1, 1)))
+        assert backend.entered.wait(10)  # the lane is busy with "busy"
+        abandoned = sch.infer("gone", obs((5, 1, 1)))
+        assert abandoned.cancel()  # the robot disconnected before its turn
+        backend.gate.set()
+        first.result(timeout=10)
+        again = sch.infer("gone", obs((6, 1, 1))).result(timeout=10)  # its episode is not stuck
+        np.testing.assert_array_equal(again.chunk, expected(policies, "drawer", np.float32([6, 1, 1])))
+        assert ["gone"] in backend.calls and all(c != ["gone", "gone"] for c in backend.calls)
+        assert sum(c.count("gone") for c in backend.calls) == 1  # the cancelled one was never run
+    finally:
+        backend.gate.set()
+        sch.close()
+
+
 def test_observations_the_server_checked_are_not_checked_again_in_the_engine():
     engine, _ = make_engine()
     seen = []

@@ -132,7 +132,7 @@ def run_ray_bench(cfg: RayBenchConfig, progress: Progress | None = None) -> dict
                 for n in cfg.clients:
                     acc: dict[str, dict[str, list[float]]] = {"ray": {"lat": [], "rate": []},
                                                               "single": {"lat": [], "rate": []}}
-                    req0, hit0, _ = _counts(_health(port))
+                    req0, hit0, reps0 = _counts(_health(port))
                     errors = 0
                     for rnd in range(cfg.rounds):
                         for target, p in (("ray", port), ("single", single.port)):
@@ -143,14 +143,19 @@ def run_ray_bench(cfg: RayBenchConfig, progress: Progress | None = None) -> dict
                     req1, hit1, reps = _counts(_health(port))
                     for target in ("ray", "single"):
                         a = acc[target]
-                        row = {"server": target, "expert_replicas": n_rep if target == "ray" else None, "clients": n,
+                        # A single-process row is the one measured beside this part's Ray rows (``beside``).
+                        row = {"server": target, "expert_replicas": n_rep if target == "ray" else None,
+                               "beside": n_rep, "clients": n,
                                "steps_per_s": float(np.median(a["rate"])), "steps_per_s_rounds": a["rate"],
                                "p50_ms": _pct(a["lat"], 50) if a["lat"] else None,
                                "p99_ms": _pct(a["lat"], 99) if a["lat"] else None, "replies": len(a["lat"])}
                         if target == "ray":
+                            # Loads during this row's phase (the replicas report running totals).
                             row.update(hit_share=(hit1 - hit0) / (req1 - req0) if req1 > req0 else None,
                                        expert_requests=req1 - req0, errors=errors,
-                                       replicas={k: {"loads": v["loads"], "loaded": v["loaded"]} for k, v in reps.items()})
+                                       replicas={k: {"loads": v["loads"] - reps0.get(k, {}).get("loads", 0),
+                                                     "loads_total": v["loads"], "loaded": v["loaded"]}
+                                                 for k, v in reps.items()})
                         rows.append(row)
                     r, s = rows[-2], rows[-1]
                     say(f"  {n} robot(s): Ray p50 {r['p50_ms']:.2f} ms, {r['steps_per_s']:.0f} steps/s, hit share "
@@ -179,15 +184,17 @@ def run_ray_bench(cfg: RayBenchConfig, progress: Progress | None = None) -> dict
 
 
 def summarise(rows: list[dict[str, Any]], cfg: RayBenchConfig) -> dict[str, Any]:
-    by = {(r["server"], r["expert_replicas"], r["clients"]): r for r in rows}
+    by = {(r["server"], r["beside"], r["clients"]): r for r in rows}
     out: dict[str, Any] = {}
     one = min(cfg.clients)
-    for n_rep in cfg.replicas:
-        ray_row, single = by.get(("ray", n_rep, one)), by.get(("single", None, one))
+    for n_rep in cfg.replicas:  # each Ray part against the single-process rows measured beside it
+        ray_row, single = by.get(("ray", n_rep, one)), by.get(("single", n_rep, one))
         if ray_row and single and ray_row["p50_ms"] is not None and single["p50_ms"] is not None:
             out[f"ray{n_rep}_one_robot_p50_over_single_ms"] = ray_row["p50_ms"] - single["p50_ms"]
+    # Placement's target holds where the replicas can hold every expert between them (the most replicas).
     shares = [r["hit_share"] for r in rows if r["server"] == "ray" and r["expert_replicas"] == max(cfg.replicas)
               and r["hit_share"] is not None]
+    out["experts_per_replica_capacity"] = {n: n * cfg.max_models_per_replica for n in cfg.replicas}
     if shares:
         out["hit_share_most_replicas_min"] = min(shares)
     out["errors"] = sum(r.get("errors", 0) for r in rows)
@@ -210,11 +217,12 @@ def markdown_table(result: dict[str, Any]) -> str:
     def f(v: Any, nd: int = 2) -> str:
         return "—" if v is None else f"{v:.{nd}f}"
 
-    lines = ["| server | expert replicas | robots | p50 ms | p99 ms | steps/s | hit share | adapter loads per replica |",
+    lines = ["| server | expert replicas | robots | p50 ms | p99 ms | steps/s | hit share | adapter loads per replica (this phase) |",
              "|---|---:|---:|---:|---:|---:|---:|---|"]
     for r in result["rows"]:
         loads = ", ".join(str(v["loads"]) for v in (r.get("replicas") or {}).values()) or "—"
-        lines.append(f"| {r['server']} | {r['expert_replicas'] or '—'} | {r['clients']} | {f(r['p50_ms'])} | "
+        lines.append(f"| {r['server'] if r['server'] == 'ray' else 'single (beside ' + str(r['beside']) + ')'} | "
+                     f"{r['expert_replicas'] or '—'} | {r['clients']} | {f(r['p50_ms'])} | "
                      f"{f(r['p99_ms'])} | {f(r['steps_per_s'], 0)} | {f(r.get('hit_share'), 3)} | {loads} |")
     lines += ["", "| target | value | goal | met |", "|---|---:|---|---|"]
     for k, t in result["targets"].items():
@@ -230,10 +238,9 @@ def plot_latency(result: dict[str, Any], path: Any) -> None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     series: dict[str, list[dict[str, Any]]] = {}
-    for r in result["rows"]:
-        label = "single process" if r["server"] == "single" else f"Ray, {r['expert_replicas']} expert replica(s)"
-        if r["server"] == "single" and label in series and any(x["clients"] == r["clients"] for x in series[label]):
-            continue  # measured once per Ray part; the first is drawn
+    for r in result["rows"]:  # every single-process series beside the Ray part it was measured with
+        label = (f"single process (beside {r['beside']} replica(s))" if r["server"] == "single"
+                 else f"Ray, {r['expert_replicas']} expert replica(s)")
         series.setdefault(label, []).append(r)
     for label, rs in series.items():
         rs = sorted(rs, key=lambda r: r["clients"])

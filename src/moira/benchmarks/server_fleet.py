@@ -7,8 +7,8 @@ remote expert that answers after ``remote_delay_s`` or never. One server process
 scenarios in turn (the built-in Meta-World pool plus one remote expert, ``far``, served by a stub
 openpi server in this process):
 
-* ``alone`` — one thinking robot;
-* ``idle`` — the same robot with ``idle`` connections open that never send;
+* ``alone`` — one thinking robot (``solo_factor`` times longer, for enough samples of its p99);
+* ``idle`` — the same robot with ``idle`` connections open that never send (likewise);
 * ``fleet`` — ``robots`` thinking robots;
 * ``group`` — ``group`` thinking robots, the baseline of:
 * ``group+big-prompts`` — the same robots and one sending a new prompt at the limit, back to back;
@@ -73,6 +73,10 @@ class FleetConfig:
     # scenarios (so the machine's other load falls on them alike); figures pool the rounds.
     duration_s: float = 15.0
     rounds: int = 3
+    # The one-robot scenarios (``alone``, ``idle``) run this many times longer: one robot makes ~6
+    # requests a second, and their p99 is a denominator of the targets (15 s would give ~90 samples,
+    # a p99 that is nearly the maximum).
+    solo_factor: int = 4
     # Idle connections in the ``idle`` scenario.
     idle: int = 8
     # Robots on the remote expert, its reply delay in the slow scenario, and its deadline.
@@ -89,7 +93,7 @@ class FleetConfig:
 
     def __post_init__(self) -> None:
         for name in ("robots", "group", "chunk", "remote_robots", "max_prompt_chars", "invariant_steps", "invariant_rounds",
-                     "rounds"):
+                     "rounds", "solo_factor"):
             if getattr(self, name) < 1:
                 raise InputError(f"{name} must be at least 1, got {getattr(self, name)}")
         if self.rate_hz <= 0 or self.duration_s <= 0 or self.remote_delay_s < 0 or self.remote_timeout_s <= 0:
@@ -190,7 +194,8 @@ def _big_prompt(limit: int) -> Callable[[], str]:
 
 async def _scenario(port: int, cfg: FleetConfig, well: list[str], logs: dict[str, _Log], idle: int = 0, big: bool = False,
                     remote: bool = False, seed: int = 0) -> None:
-    stop_at = time.perf_counter() + cfg.duration_s / cfg.rounds
+    solo = len(well) == 1 and not big and not remote
+    stop_at = time.perf_counter() + cfg.duration_s / cfg.rounds * (cfg.solo_factor if solo else 1)
     tasks = [asyncio.create_task(_robot(port, p, cfg, np.random.default_rng([cfg.seed, seed, i]), stop_at, logs["well"]))
              for i, p in enumerate(well)]
     tasks += [asyncio.create_task(_idle(port, stop_at)) for _ in range(idle)]

@@ -377,11 +377,18 @@ class Scheduler:
             self._answer(req, err=err)
             return
         job = plan.jobs[0]
-        if not self._lane(job.lane).put((job, req)):
+        try:
+            queued = self._lane(job.lane).put((job, req))
+        except BackendError as err:
+            self._answer(req, err=err)
+            return
+        if not queued:
             self._answer(req, err=BackendError("the server is shutting down"))
 
     def _lane(self, key: Hashable) -> Worker:
         with self._lock:
+            if self._closed:
+                raise BackendError("the server is shutting down")
             lane = self._lanes.get(key)
             if lane is None:
                 lane = self._lanes[key] = Worker(f"moira-lane-{len(self._lanes)}", self._serve_lane, self.max_batch,
