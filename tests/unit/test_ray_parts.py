@@ -71,16 +71,22 @@ class FakeHandle:
         self.outcomes, self.calls = list(outcomes), []
 
     def options(self, multiplexed_model_id):
-        self.model = multiplexed_model_id
-        return self
+        return _ModelHandle(self, multiplexed_model_id)
+
+
+class _ModelHandle:
+    """``handle.options(multiplexed_model_id=...)``: a copy bound to one model id."""
+
+    def __init__(self, parent, model):
+        self.parent, self.model = parent, model
 
     @property
     def infer(self):
         return self
 
     def remote(self, payload):
-        self.calls.append((self.model, len(payload)))
-        return _Resp(self.outcomes.pop(0))
+        self.parent.calls.append((self.model, len(payload)))
+        return _Resp(self.parent.outcomes.pop(0))
 
 
 def _reply(n):
@@ -97,6 +103,15 @@ def test_a_query_whose_replica_died_is_sent_again():
     out = backend.infer_batch(_obs(2), ["mw_push", "mw_push"])
     assert out.shape == (2, 4, 4) and handle.calls == [("mw_push", 2)] * 3
     assert backend.retries == 2 and backend.stats()["replicas"]["r1"]["requests"] == 2
+
+
+def test_each_experts_queries_carry_its_own_multiplexed_id():
+    handle = FakeHandle([_reply(1), _reply(2), _reply(1)])
+    backend = RayExpertBackend(handle, load_pool("metaworld"))
+    backend.infer_batch(_obs(1), ["mw_push"])
+    backend.infer_batch(_obs(2), ["mw_press", "mw_press"])
+    backend.infer_batch(_obs(1), ["mw_push"])
+    assert handle.calls == [("mw_push", 1), ("mw_press", 2), ("mw_push", 1)]
 
 
 def test_a_replica_that_fails_or_never_answers_fails_the_query_naming_the_expert():

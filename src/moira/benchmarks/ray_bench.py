@@ -110,6 +110,7 @@ def run_ray_bench(cfg: RayBenchConfig, progress: Progress | None = None) -> dict
     warm_states = rng.uniform(-1, 1, size=(n_max, 1, cfg.warmup_steps, 39)).astype(np.float32)
     prompts_all = [[texts[c % len(texts)]] for c in range(n_max)]
     rows: list[dict[str, Any]] = []
+    hops: list[dict[str, Any]] = []
     port = _free_port()
     env = {"MOIRA_NUM_THREADS": os.environ.get("MOIRA_NUM_THREADS", "1"), "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
     say(f"starting moira serve (single process) and a local Ray cluster ({cfg.num_cpus} CPUs)")
@@ -129,6 +130,7 @@ def run_ray_bench(cfg: RayBenchConfig, progress: Progress | None = None) -> dict
                 _run(_server_phase(port, warm_states, prompts_all))
                 _run(_server_phase(single.port, warm_states, prompts_all))
                 time.sleep(1.0)
+                hops.append(_hop_phase(serve, experts[0].id, states_all[0, 0], texts[0], cfg.steps, n_rep))
                 for n in cfg.clients:
                     acc: dict[str, dict[str, list[float]]] = {"ray": {"lat": [], "rate": []},
                                                               "single": {"lat": [], "rate": []}}
@@ -177,10 +179,26 @@ def run_ray_bench(cfg: RayBenchConfig, progress: Progress | None = None) -> dict
                         "transport": "websocket on 127.0.0.1; robots: asyncio in the benchmark's process; "
                                      "single-process server and Ray (proxy, ingress, replicas) in their own processes"},
         "rows": rows,
+        "hops": hops,
         "summary": summary,
         "targets": check_targets(summary),
         "wall_s": time.perf_counter() - t_start,
     }
+
+
+def _hop_phase(serve: Any, expert: str, states: np.ndarray, prompt: str, steps: int, n_rep: int) -> dict[str, Any]:
+    """Where one robot's extra milliseconds go: the same requests sent from this process straight to
+    the expert deployment's handle (no websocket, no proxy, no ingress), one at a time, as the
+    ingress sends them. What the websocket path costs beyond this is the proxy and the ingress."""
+    handle = serve.get_deployment_handle("ExpertReplica", app_name="moira").options(multiplexed_model_id=expert)
+    lat = []
+    for t in range(steps):
+        obs = [{"observation/state": states[t], "prompt": prompt}]
+        t0 = time.perf_counter()
+        handle.infer.remote(obs).result(timeout_s=60)
+        lat.append((time.perf_counter() - t0) * 1e3)
+    return {"expert_replicas": n_rep, "expert": expert, "calls": steps, "handle_p50_ms": float(np.median(lat)),
+            "handle_p99_ms": float(np.percentile(lat, 99))}
 
 
 def summarise(rows: list[dict[str, Any]], cfg: RayBenchConfig) -> dict[str, Any]:
@@ -224,6 +242,9 @@ def markdown_table(result: dict[str, Any]) -> str:
         lines.append(f"| {r['server'] if r['server'] == 'ray' else 'single (beside ' + str(r['beside']) + ')'} | "
                      f"{r['expert_replicas'] or '—'} | {r['clients']} | {f(r['p50_ms'])} | "
                      f"{f(r['p99_ms'])} | {f(r['steps_per_s'], 0)} | {f(r.get('hit_share'), 3)} | {loads} |")
+    if result.get("hops"):
+        lines += ["", "| expert replicas | one robot straight to the expert handle: p50 / p99 ms |", "|---:|---|"]
+        lines += [f"| {h['expert_replicas']} | {h['handle_p50_ms']:.2f} / {h['handle_p99_ms']:.2f} |" for h in result["hops"]]
     lines += ["", "| target | value | goal | met |", "|---|---:|---|---|"]
     for k, t in result["targets"].items():
         mark = {True: "met", False: "**missed**", None: "not measured"}[t["met"]]

@@ -303,8 +303,10 @@ def run_fleet_bench(cfg: FleetConfig, progress: Progress | None = None, keep_lat
                     ("group+slow-remote", dict(well=prompts[:cfg.group], remote=True)),
                     ("group+hung-remote", dict(well=prompts[:cfg.group], remote=True)),
                 ]
+                # Warm-up, untimed: every robot's instruction routed once (the route cache then answers
+                # episode starts, as for a fleet that repeats its instructions) and every adapter used.
                 warm = FleetConfig(**{**asdict(cfg), "duration_s": 3.0, "rounds": 1})
-                _run(_scenario(server.port, warm, prompts[:cfg.group], {"well": _Log([], []), "offender": _Log([], [])}))
+                _run(_scenario(server.port, warm, prompts[:cfg.robots], {"well": _Log([], []), "offender": _Log([], [])}))
                 logs = {name: {"well": _Log([], []), "offender": _Log([], [])} for name, _ in plan}
                 for rnd in range(cfg.rounds):
                     for k, (name, kw) in enumerate(plan):

@@ -52,6 +52,8 @@ class RayExpertBackend(Backend):
         # arrived), adapter loads so far, the adapters it holds.
         self._replicas: dict[str, dict[str, Any]] = {}
         self.retries = 0
+        # One handle per expert, its multiplexed id set once (``options`` copies the handle).
+        self._handles: dict[str, Any] = {}
 
     @property
     def expert_ids(self) -> list[str]:
@@ -89,7 +91,7 @@ class RayExpertBackend(Backend):
             if left <= 0:
                 raise BackendError(f"expert {expert_id!r}: no replica answered within {self.timeout_s:g} s")
             try:
-                resp = self.handle.options(multiplexed_model_id=expert_id).infer.remote(payload)
+                resp = self._handle(expert_id).infer.remote(payload)
                 reply = resp.result(timeout_s=left)
             except (rx.ActorDiedError, rx.ActorUnavailableError, rx.RayActorError):
                 # The replica went away mid-call: Serve replaces it; the same stateless query is sent again.
@@ -109,6 +111,13 @@ class RayExpertBackend(Backend):
             raise BackendError(f"expert {expert_id!r} returned chunks of shape {chunks.shape}; "
                                f"expected {(len(payload), self.horizon, self.action_dim)}")
         return chunks
+
+    def _handle(self, expert_id: str) -> Any:
+        with self._lock:
+            h = self._handles.get(expert_id)
+            if h is None:
+                h = self._handles[expert_id] = self.handle.options(multiplexed_model_id=expert_id)
+            return h
 
     def _record(self, reply: Mapping[str, Any], n: int) -> None:
         with self._lock:
