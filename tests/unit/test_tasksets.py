@@ -161,7 +161,7 @@ def test_registry_names_and_unknown():
     assert {"libero", "gr1", "metaworld"} <= set(catalog_names())
     # modules that register catalogues are imported on first lookup
     assert "metaworld" in catalog_names()
-    assert task_set_names() == catalog_names()
+    assert task_set_names() == [*catalog_names(), "routing-dev"]
     with pytest.raises(UnknownNameError, match="Did you mean 'libero'"):
         catalog("libro")
 
@@ -183,12 +183,12 @@ def test_register_catalog_and_load_task_set():
         pool = _pool({"reacher": ["reach-v3"], "pusher": []}, held={"pusher": ["push-v3"]})
         items = load_task_set("toy-mw", pool)
         assert items == [
-            TaskItem("reach the goal", "reacher", "reach-v3", "original"),
-            TaskItem("push the puck", "pusher", "push-v3", "original"),  # held-out tasks count too
+            TaskItem("reach the goal", "reacher", "reach-v3", "original", style="original"),
+            TaskItem("push the puck", "pusher", "push-v3", "original", style="original"),  # held-out tasks count too
         ]
         pert = load_task_set("toy-mw", pool, perturbed=True)
         assert [i.instruction for i in pert] == ["move to the goal", "go to the target", "shove the puck", "slide the puck"]
-        assert {i.variant for i in pert} == {"perturbed"}
+        assert {i.variant for i in pert} == {"perturbed"} and {i.style for i in pert} == {"plain"}
         catalog("toy-mw")
         assert len(calls) == 1  # cached
         with pytest.raises(InputError, match="LIBERO catalogue only"):
@@ -302,6 +302,31 @@ def test_jsonl_empty_and_missing_file(tmp_path: Path, pool2: ExpertPool):
         load_task_set(str(tmp_path / "missing.jsonl"), pool2)
 
 
+def test_jsonl_style_is_read_per_row(tmp_path: Path, pool2: ExpertPool):
+    p = _write(tmp_path, '{"instruction": "um put the bowl on the plate", "expert": "libero_goal", "style": "spoken"}\n'
+                         '{"instruction": "bowl to plate", "expert": "libero_goal", "style": "terse"}\n')
+    assert [it.style for it in load_jsonl_tasks(p, pool2)] == ["spoken", "terse"]
+
+
+def test_jsonl_unknown_style_names_the_value_and_the_styles(tmp_path: Path, pool2: ExpertPool):
+    p = _write(tmp_path, '{"instruction": "a", "expert": "libero_goal", "style": "plain"}\n'
+                         '{"instruction": "b", "expert": "libero_goal", "style": "shouted"}\n')
+    with pytest.raises(TaskSetError) as err:
+        load_jsonl_tasks(p, pool2)
+    msg = str(err.value)
+    assert f"{p}:2:" in msg and "'shouted'" in msg and "plain, spoken, noisy, terse, verbose" in msg
+
+
+def test_jsonl_style_on_some_rows_only_is_refused(tmp_path: Path, pool2: ExpertPool):
+    p = _write(tmp_path, '{"instruction": "a", "expert": "libero_goal", "style": "noisy"}\n'
+                         '{"instruction": "b", "expert": "libero_goal"}\n')
+    with pytest.raises(TaskSetError, match=rf"{p}:2: field 'style' is missing, but other rows have one"):
+        load_jsonl_tasks(p, pool2)
+    # A file without any style is fine: its rows have none.
+    q = _write(tmp_path, '{"instruction": "a", "expert": "libero_goal"}\n', "plain.jsonl")
+    assert [it.style for it in load_jsonl_tasks(q, pool2)] == [None]
+
+
 def test_jsonl_refuses_perturbed(tmp_path: Path, pool2: ExpertPool):
     p = _write(tmp_path, '{"instruction": "a", "expert": "libero_goal"}\n')
     with pytest.raises(InputError, match="apply to catalogues"):
@@ -324,8 +349,8 @@ def test_lerobot_v21(tmp_path: Path):
     pool = _pool({"gr1_arms_only": ["CanSort"], "gr1_arms_waist": ["PlacematToPlate"]})
     items = load_task_set(ds, pool)
     assert items == [
-        TaskItem("pick up the can and place it in the bin", "gr1_arms_only", "CanSort", "original"),
-        TaskItem("sort the blue can", "gr1_arms_only", "CanSort", "original"),
+        TaskItem("pick up the can and place it in the bin", "gr1_arms_only", "CanSort", "original", style="original"),
+        TaskItem("sort the blue can", "gr1_arms_only", "CanSort", "original", style="original"),
     ]
     # perturbed: the catalogue's rephrasings of the dataset's task
     pert = load_task_set(ds, pool, perturbed=True)
@@ -345,7 +370,7 @@ def test_lerobot_task_id_override_and_unknown_task(tmp_path: Path):
     pool = _pool({"w": ["CupToDrawer"]})
     with pytest.raises(TaskSetError, match=r"task 'my_data' \(from the folder name\) is not a task of pool 'toy'.*CupToDrawer"):
         load_task_set(ds, pool)
-    assert load_task_set(ds, pool, task_id="CupToDrawer") == [TaskItem("put the cup away", "w", "CupToDrawer", "original")]
+    assert load_task_set(ds, pool, task_id="CupToDrawer") == [TaskItem("put the cup away", "w", "CupToDrawer", "original", style="original")]
 
 
 def test_lerobot_v21_malformed(tmp_path: Path):

@@ -7,12 +7,13 @@ Usage::
     items = load_task_set("libero", load_pool("libero-spatial-goal"), perturbed=True)
 """
 
-from moira.tasks.catalog import TaskInfo, TaskItem, catalog, catalog_names, find_task, register_catalog
+from moira.tasks.catalog import STYLES, TaskInfo, TaskItem, catalog, catalog_names, find_task, register_catalog
 from moira.tasks.files import load_jsonl_tasks, load_lerobot_tasks, read_lerobot_tasks
 from moira.tasks.registry import LANGUAGES, default_task_set, load_task_set, task_set_names
 
 __all__ = [
     "LANGUAGES",
+    "STYLES",
     "TaskInfo",
     "TaskItem",
     "catalog",

@@ -22,7 +22,7 @@ import yaml
 from moira.errors import TaskSetError
 from moira.registry import Registry
 
-__all__ = ["CATALOGS", "TaskInfo", "TaskItem", "catalog", "catalog_names", "find_task", "register_catalog", "unregister_catalog"]
+__all__ = ["CATALOGS", "STYLES", "TaskInfo", "TaskItem", "catalog", "catalog_names", "find_task", "register_catalog", "unregister_catalog"]
 
 #: The package data folder (catalogue YAML files).
 DATA = resources.files("moira.tasks") / "data"
@@ -51,6 +51,14 @@ class TaskInfo:
     instruction_source: str = ""
 
 
+#: How an instruction is said (``TaskItem.style``, ``style`` in a task file): the benchmark's own string
+#: ("original"), or a rephrasing that is "plain" (different wording, same meaning), "spoken" (fillers,
+#: politeness, indirect or goal-stating forms), "noisy" (as a speech recogniser or a hurried typist
+#: delivers it: misspellings, homophones, dropped or doubled words), "terse" (2-5 words) or
+#: "verbose" (a longer request with context). The catalogues' hand-written rephrasings are "plain".
+STYLES: tuple[str, ...] = ("original", "plain", "spoken", "noisy", "terse", "verbose")
+
+
 @dataclass(frozen=True)
 class TaskItem:
     """One row to route: an instruction and the expert that should receive it."""
@@ -61,8 +69,15 @@ class TaskItem:
     expert: str
     # The task id the instruction belongs to (``--leave-one-out`` hides this task's examples).
     task: str | None
-    # Which string of the task this is: "original", "perturbed" or "bddl" (files: "original").
+    # Which string of the task this is: "original", "perturbed" or "bddl" (files: "original"; the
+    # blind development set: "blind").
     variant: str = "original"
+    # How it is said (one of ``STYLES``), or None where the task set does not say (a file without
+    # ``style``): routing evaluation reports macro-F1 and abstention per style.
+    style: str | None = None
+    # The half ("dev" or "test") where the task set fixes it (the blind set, ``moira.tasks.splits``);
+    # None: ``split_items``'s positional rule decides.
+    part: str | None = None
 
 
 # -- the catalogue registry ----------------------------------------------------------------------

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 from moira.errors import InputError, TaskSetError
 from moira.experts import ExpertPool
-from moira.tasks.catalog import TaskItem, find_task
+from moira.tasks.catalog import STYLES, TaskItem, find_task
 from moira.types import NonBlankStr
 
 __all__ = ["is_lerobot_dataset", "load_jsonl_tasks", "load_lerobot_tasks", "load_lerobot_task_set", "read_jsonl", "read_lerobot_tasks"]
@@ -28,6 +28,8 @@ class _TaskRow(BaseModel):
     instruction: NonBlankStr
     expert: NonBlankStr
     task: str | None = None
+    # How the instruction is said (one of ``STYLES``); every row or none.
+    style: str | None = None
 
 
 def _row_error(path: Path, line: int, err: ValidationError) -> TaskSetError:
@@ -61,14 +63,17 @@ def _jsonl_rows(text: str, path: Path) -> list[tuple[int, Any]]:
 
 
 def load_jsonl_tasks(path: str | Path, pool: ExpertPool) -> list[TaskItem]:
-    """Read a user's task file: one JSON object per line, ``{"instruction", "expert", "task"?}``.
+    """Read a user's task file: one JSON object per line, ``{"instruction", "expert", "task"?, "style"?}``.
 
     Blank lines are skipped. A ``.json`` file holding one JSON array of such objects is accepted too.
+    ``style`` (one of ``moira.tasks.STYLES``) lets routing evaluation report per style; a file gives
+    it on every row or on none (a row without it in a styled file would fall out of every style's
+    figures unseen).
 
     Raises:
         TaskSetError: the file is missing or empty, a line is not JSON, a field is missing or
-            empty, or an expert is not in ``pool``; the message names the file, the line, the
-            field and the value.
+            empty, an expert is not in ``pool``, a style is unknown, or only some rows have one;
+            the message names the file, the line, the field and the value.
     """
     path = Path(path)
     if not path.is_file():
@@ -99,7 +104,14 @@ def load_jsonl_tasks(path: str | Path, pool: ExpertPool) -> list[TaskItem]:
                 f"{path}:{n}: field 'expert': {row.expert!r} is not an expert of pool {pool.name!r} "
                 f"(experts: {', '.join(pool.ids)})"
             )
-        items.append(TaskItem(row.instruction, row.expert, row.task, "original"))
+        if row.style is not None and row.style not in STYLES:
+            raise TaskSetError(f"{path}:{n}: field 'style': {row.style!r} is not a style (styles: {', '.join(STYLES)})")
+        items.append(TaskItem(row.instruction, row.expert, row.task, "original", style=row.style))
+    styled = [it.style is not None for it in items]
+    if any(styled) and not all(styled):
+        first = next(n for (n, _), s in zip(rows, styled, strict=True) if not s)
+        raise TaskSetError(f"{path}:{first}: field 'style' is missing, but other rows have one: give every row a "
+                           f"style ({', '.join(STYLES)}) or none")
     return items
 
 def _lerobot_meta(dataset_dir: Path) -> Path | None:
@@ -225,5 +237,5 @@ def load_lerobot_task_set(dataset_dir: Path, pool: ExpertPool, task_id: str | No
         info = find_task(task)
         if info is None or not info.perturbed:
             raise InputError(f"{dataset}: no rephrasings exist for task {task!r}; drop --perturbed for a dataset")
-        return [TaskItem(t, expert, task, "perturbed") for t in info.perturbed]
-    return [TaskItem(text, expert, task, "original") for _, text in load_lerobot_tasks(dataset)]
+        return [TaskItem(t, expert, task, "perturbed", style="plain") for t in info.perturbed]
+    return [TaskItem(text, expert, task, "original", style="original") for _, text in load_lerobot_tasks(dataset)]

@@ -11,6 +11,7 @@ Usage::
     items = load_task_set("libero", pool, language="bddl")   # the .bddl ``(:language ...)`` strings
     items = load_task_set("my_tasks.jsonl", pool)            # {"instruction", "expert", "task"?} rows
     items = load_task_set("data/gr1_arms_only.CanSort", pool)  # a LeRobot dataset folder
+    items = load_task_set("routing-dev", pool)               # the blind set: five styles, fixed halves
 """
 
 from __future__ import annotations
@@ -29,8 +30,11 @@ LANGUAGES: tuple[str, ...] = ("task", "bddl")
 
 
 def task_set_names() -> list[str]:
-    """Names ``load_task_set`` accepts besides a file or dataset path (the catalogue names)."""
-    return catalog_names()
+    """Names ``load_task_set`` accepts besides a file or dataset path (the catalogue names and the
+    blind development set)."""
+    from moira.tasks.blind import BLIND_SET
+
+    return [*catalog_names(), BLIND_SET]
 
 
 def _fitting_catalogues(pool: ExpertPool) -> list[str]:
@@ -67,8 +71,10 @@ def load_task_set(
     """The rows to route, each with its ground-truth expert in ``pool``.
 
     Args:
-        name_or_path: a catalogue name (``libero``, ``gr1``, ...); a ``.jsonl`` / ``.json`` task
-            file; or a LeRobot dataset folder (with ``meta/tasks.jsonl`` or ``meta/tasks.parquet``).
+        name_or_path: a catalogue name (``libero``, ``gr1``, ...); ``routing-dev``, the blind
+            development set (``moira.tasks.blind``: its rows of the pool's tasks, each with its
+            style and fixed half); a ``.jsonl`` / ``.json`` task file (``style`` optional per row);
+            or a LeRobot dataset folder (with ``meta/tasks.jsonl`` or ``meta/tasks.parquet``).
         pool: the experts; a catalogue contributes every task the pool owns (trained and held out).
         perturbed: one row per hand-written rephrasing instead of the original instruction.
         language: ``task`` (the benchmark's instruction, default) or ``bddl`` (LIBERO's
@@ -88,6 +94,12 @@ def load_task_set(
         raise InputError("perturbed rephrasings exist for the task instructions only; drop language='bddl'")
     path = Path(name_or_path)
     key = str(name_or_path)
+    from moira.tasks.blind import BLIND_SET, load_blind_set
+
+    if key == BLIND_SET:
+        if perturbed or language != "task":
+            raise InputError(f"{BLIND_SET!r} is its own set of rephrasings: drop --perturbed and language='bddl'")
+        return load_blind_set(pool)
     if key not in CATALOGS:
         if path.suffix in {".jsonl", ".json"}:
             if perturbed or language != "task":
@@ -99,7 +111,7 @@ def load_task_set(
             return load_lerobot_task_set(path, pool, task_id, perturbed)
         if path.exists():
             raise TaskSetError(f"{path}: a task set must be a .jsonl/.json file or a LeRobot dataset folder")
-        raise UnknownNameError("task set", key, catalog_names())
+        raise UnknownNameError("task set", key, task_set_names())
     tasks = catalog(key)
     owned = [t for t in tasks if t.id in pool.task_owner]
     if not owned:
@@ -117,9 +129,10 @@ def load_task_set(
                     f"catalogue {key!r}: task {t.id!r} of pool {pool.name!r} has no rephrasings; "
                     "the perturbed set needs them for every task of the pool"
                 )
-            items.extend(TaskItem(text, expert, t.id, "perturbed") for text in t.perturbed)
+            items.extend(TaskItem(text, expert, t.id, "perturbed", style="plain") for text in t.perturbed)
         elif language == "bddl":
-            items.append(TaskItem(t.alt_instructions[0] if t.alt_instructions else t.instruction, expert, t.id, "bddl"))
+            items.append(TaskItem(t.alt_instructions[0] if t.alt_instructions else t.instruction, expert, t.id, "bddl",
+                                  style="original"))
         else:
-            items.append(TaskItem(t.instruction, expert, t.id, "original"))
+            items.append(TaskItem(t.instruction, expert, t.id, "original", style="original"))
     return items

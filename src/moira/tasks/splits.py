@@ -11,7 +11,17 @@ built-in test halves):
   1/2 and each half holds about half of every expert's rephrasings;
 - out-of-scope rows: within each kind, even positions are dev, odd positions test;
 - original instructions belong to both halves (they are the benchmark's strings, never tuned on
-  beyond what the experts' examples already are).
+  beyond what the experts' examples already are);
+- the **blind development set** (``moira.tasks.blind``, issue 22; rows carry ``part``, set by
+  ``blind_parts`` over the whole file before any pool filters it): number the tasks 0, 1, 2, ... in
+  order of first appearance in ``rephrasings.jsonl``; the k-th row (file order, from 0) of style s
+  of task j is dev when ``k + j + v`` is even (``v`` = 1 for the verbose style, else 0), test
+  otherwise. Each task's two plain, two spoken and two noisy rows fall one in each half, and its
+  single terse and verbose rows one in each (terse in the dev half for even j), so every task has
+  four rows in each half, each half holds 468 of the 936 rows, and every style of every task but
+  terse and verbose is in both. The set's out-of-scope rows follow the out-of-scope rule above
+  (within each kind, even positions dev). This rule was fixed and committed before any routing
+  result on the set was read.
 """
 
 from __future__ import annotations
@@ -24,7 +34,7 @@ from moira.errors import InputError, TaskSetError
 from moira.tasks.catalog import DATA, TaskInfo, TaskItem, read_data_yaml
 from moira.tasks.files import read_jsonl
 
-__all__ = ["PARTS", "OutOfScopeItem", "load_out_of_scope", "rephrasings_by_task", "split_items"]
+__all__ = ["PARTS", "OutOfScopeItem", "blind_parts", "load_out_of_scope", "rephrasings_by_task", "split_items"]
 
 #: The halves ``split_items`` and ``load_out_of_scope`` understand (``all``: no split).
 PARTS: tuple[str, ...] = ("dev", "test", "all")
@@ -44,6 +54,10 @@ def split_items(items: Sequence[TaskItem], part: str) -> list[TaskItem]:
     seen: dict[str | None, int] = {}
     out = []
     for it in items:
+        if it.part is not None:  # the task set fixed the row's half (the blind set)
+            if it.part == part:
+                out.append(it)
+            continue
         if it.variant != "perturbed":
             out.append(it)
             continue
@@ -70,6 +84,21 @@ def rephrasings_by_task(tasks: Sequence[TaskInfo], part: str) -> dict[str, tuple
     return {k: tuple(v) for k, v in out.items()}
 
 
+def blind_parts(rows: Sequence[tuple[str, str]]) -> list[str]:
+    """The half ("dev" / "test") of each row of the blind set, from its ``(task, style)`` pairs in
+    file order: the k-th row of style s of the j-th task (tasks numbered by first appearance) is dev
+    when ``k + j + v`` is even, ``v`` = 1 for "verbose" (the rule in this module's docstring)."""
+    task_pos: dict[str, int] = {}
+    seen: dict[tuple[str, str], int] = {}
+    out = []
+    for task, style in rows:
+        j = task_pos.setdefault(task, len(task_pos))
+        k = seen.get((task, style), 0)
+        seen[(task, style)] = k + 1
+        out.append("dev" if (k + j + (style == "verbose")) % 2 == 0 else "test")
+    return out
+
+
 @dataclass(frozen=True)
 class OutOfScopeItem:
     """One request no expert should take."""
@@ -85,13 +114,18 @@ BUILTIN_OOD = "out-of-scope"
 
 
 def load_out_of_scope(source: str | Path = BUILTIN_OOD, part: str = "all") -> list[OutOfScopeItem]:
-    """Out-of-scope rows from the built-in set (``"out-of-scope"``) or a file.
+    """Out-of-scope rows from the built-in set (``"out-of-scope"``), the blind development set's
+    (``"routing-dev"``: kinds chore, non_robot, near_miss) or a file.
 
     A file is YAML (``kind: [instruction, ...]``, like the built-in set), JSON Lines
     (``{"instruction": ..., "kind"?: ...}`` per line; an ``expert`` field must be absent or null) or
     plain text (one instruction per line). The split rule applies within each kind.
     """
     _check(part)
+    from moira.tasks.blind import BLIND_DATA, BLIND_SET
+
+    if str(source) == BLIND_SET:
+        source = Path(str(BLIND_DATA / "out_of_scope.jsonl"))
     if str(source) == BUILTIN_OOD:
         data = read_data_yaml(DATA / "out_of_scope.yaml", "the out-of-scope set")
         rows = [(str(k), str(x)) for k, v in data.items() for x in v]
