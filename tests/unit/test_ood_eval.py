@@ -41,6 +41,22 @@ def test_shares_and_auroc_of_a_threshold_that_separates_them(tmp_path):
     assert res.out_abstained == 0.0 and res.auroc == 1.0 and res.score_threshold is None
 
 
+def test_in_scope_abstention_is_reported_per_style(tmp_path):
+    ood = _ood_rows(tmp_path, ["tell me a joke"])
+    styled = [TaskItem(it.instruction, it.expert, it.task, "blind", style=s)
+              for it, s in zip(IN_SCOPE, ["noisy", "plain", "noisy"], strict=True)]
+    # a threshold between the rows' scores: find it from an uncalibrated run
+    sup = {r.instruction: r.support for r in evaluate_ood(_router(), styled, ood, progress=False).rows}
+    thr = (sup["open the top drawer"] + sup["put the black bowl on the plate"]) / 2
+    lo, hi = sorted([sup["open the top drawer"], sup["put the black bowl on the plate"]])
+    assert lo < hi  # the hashing encoder gives them different scores
+    res = evaluate_ood(_router(score_threshold=thr), styled, ood, progress=False)
+    by_row = {r.instruction: r.abstained for r in res.rows if r.expert is not None}
+    expect_noisy = (by_row["open the top drawer"] + by_row["put the black bowl on the plate"]) / 2
+    assert res.in_abstained_by_style == {"plain": float(by_row["close the bottom drawer"]), "noisy": expect_noisy}
+    assert evaluate_ood(_router(), IN_SCOPE, ood, progress=False).in_abstained_by_style == {}
+
+
 def test_plot_is_written(tmp_path):
     ood = _ood_rows(tmp_path, ["tell me a joke", "sing a song"])
     path = plot_ood(evaluate_ood(_router(score_threshold=0.5), IN_SCOPE, ood, progress=False), tmp_path / "ood.png")

@@ -101,3 +101,60 @@ def test_interval_table_shows_each_default_cell_with_its_interval():
     assert lines[0].endswith("| orig | orig LOO | pert test | pert test LOO |")
     assert lines[2] == "| p | 1.00 [1.00, 1.00] | – | – | 0.83 [0.70, 0.93] |"  # "other" rows never leak in
     assert lines[3] == "| q | 0.90 | – | – | – |"
+
+
+def _row(expert, predicted, style, abstained=False):
+    from moira.benchmarks.routing_eval import RoutingRow
+
+    return RoutingRow(instruction="x", expert=expert, predicted=predicted, task=None, variant="blind",
+                      confidence=1.0, abstained=abstained, flags=[], style=style)
+
+
+def test_style_scores_by_hand():
+    from moira.benchmarks.routing_eval import style_scores
+
+    rows = [_row("a", "a", "noisy"), _row("a", "b", "noisy", abstained=True), _row("b", "b", "noisy"),
+            _row("a", "a", "plain"), _row("b", "b", "plain", abstained=True), _row("b", "b", None)]
+    out = style_scores(rows, ["a", "b"])
+    assert list(out) == ["plain", "noisy"]  # STYLES order, unstyled rows in none
+    # noisy: a p=1 r=.5 f=2/3; b p=.5 r=1 f=2/3
+    assert out["noisy"].macro_f1 == pytest.approx(2 / 3) and out["noisy"].n == 3
+    assert out["noisy"].accuracy == pytest.approx(2 / 3)
+    assert (out["noisy"].abstained, out["noisy"].abstained_share) == (1, pytest.approx(1 / 3))
+    assert out["plain"].macro_f1 == 1.0 and out["plain"].abstained_share == 0.5
+
+
+def test_evaluate_routing_reports_each_style_and_none_for_unstyled_sets():
+    r = make_router("embedding", tiny_pool(), encoder=HashingEncoder(512), descriptions="examples", cache=False)
+    styled = [TaskItem(it.instruction, it.expert, it.task, "blind", style=s)
+              for it, s in zip(_items(), ["spoken", "terse", "spoken"], strict=True)]
+    res = evaluate_routing(r, styled, progress=False, bootstrap=0)
+    assert [row.style for row in res.rows] == ["spoken", "terse", "spoken"]
+    assert {k: v.n for k, v in res.by_style.items()} == {"spoken": 2, "terse": 1}
+    assert evaluate_routing(r, _items(), progress=False, bootstrap=0).by_style == {}
+    # abstention counted per style: every decision abstains at a threshold above any cosine
+    strict = make_router("embedding", tiny_pool(), encoder=HashingEncoder(512), descriptions="examples", cache=False,
+                         score_threshold=2.0)
+    res = evaluate_routing(strict, styled, progress=False, bootstrap=0)
+    assert all(v.abstained_share == 1.0 for v in res.by_style.values())
+
+
+def test_routing_table_reports_the_blind_set_by_style_beside_out_of_scope_by_kind(monkeypatch, tmp_path):
+    import moira.routers.embedding as emb
+    from moira.benchmarks.routing_table import BLIND_VARIANTS, run_table, style_table
+
+    # The hashing encoder stands in for MiniLM: what is checked is the table's arrangement, not MiniLM.
+    monkeypatch.setattr(emb, "default_encoder", lambda model=None: HashingEncoder(256))
+    test, test_loo = BLIND_VARIANTS[0], BLIND_VARIANTS[1]
+    assert (test.split, test.leave_one_out, test_loo.leave_one_out) == ("test", False, True)
+    res = run_table([], pools=("metaworld",), variants=(test, test_loo), out=tmp_path)
+    by = {c["variant"]: c for c in res["cells"]}
+    assert set(by) == {"blind test", "blind test LOO"}
+    for c in by.values():
+        assert list(c["by_style"]) == ["plain", "spoken", "noisy", "terse", "verbose"]
+        assert sum(s["n"] for s in c["by_style"].values()) == c["n"] == 200
+    assert set(by["blind test"]["ood"]["out_abstained_by_kind"]) == {"chore", "non_robot", "near_miss"}
+    assert "ood" not in by["blind test LOO"]  # out-of-scope rows have no task to hide
+    md = style_table(res)
+    assert "| metaworld blind test |" in md and "out-of-scope near_miss abstained" in md
+    assert "routing-dev" in (tmp_path / "table.md").read_text()

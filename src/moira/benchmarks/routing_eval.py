@@ -51,6 +51,20 @@ class RoutingRow(BaseModel):
     confidence: float
     abstained: bool
     flags: list[str]
+    # How the instruction is said (``moira.tasks.STYLES``), None where the task set does not say.
+    style: str | None = None
+
+
+class StyleScore(BaseModel):
+    """Routing figures of the rows of one style."""
+
+    n: int
+    # Macro-F1 over the experts that occur as ground truth among these rows (the router's own pick).
+    macro_f1: float
+    accuracy: float
+    # Rows abstained on (in-scope rows: lower is better), and their share of n.
+    abstained: int
+    abstained_share: float
 
 
 class RoutingResult(BaseModel):
@@ -71,7 +85,25 @@ class RoutingResult(BaseModel):
     confusion: Confusion
     latency_ms: Latency
     rows: list[RoutingRow]
+    # Style → the figures of its rows, in ``STYLES`` order; empty when no row has a style.
+    by_style: dict[str, StyleScore] = {}
     config: dict[str, Any] = {}
+
+
+def style_scores(rows: Sequence[RoutingRow], labels: Sequence[str]) -> dict[str, StyleScore]:
+    """Style → macro-F1, accuracy and abstention of the rows of that style (``STYLES`` order; rows
+    without a style are in none). Each style's macro-F1 averages over the experts its rows hold."""
+    from moira.tasks import STYLES
+
+    out: dict[str, StyleScore] = {}
+    for style in STYLES:
+        sub = [r for r in rows if r.style == style]
+        if not sub:
+            continue
+        macro, acc, _, _ = metrics([r.expert for r in sub], [r.predicted for r in sub], labels)
+        k = sum(r.abstained for r in sub)
+        out[style] = StyleScore(n=len(sub), macro_f1=macro, accuracy=acc, abstained=k, abstained_share=k / len(sub))
+    return out
 
 
 def metrics(
@@ -142,7 +174,7 @@ def evaluate_routing(
     rows = [
         RoutingRow(
             instruction=it.instruction, expert=it.expert, predicted=d.predicted_id, task=it.task,
-            variant=it.variant, confidence=d.confidence, abstained=d.abstained, flags=list(d.flags),
+            variant=it.variant, confidence=d.confidence, abstained=d.abstained, flags=list(d.flags), style=it.style,
         )
         for it, d in zip(items, decisions, strict=True)
     ]
@@ -151,7 +183,7 @@ def evaluate_routing(
         n=len(items), macro_f1=macro, macro_f1_ci=ci, accuracy=acc, abstained=sum(d.abstained for d in decisions),
         per_expert=per, confusion=conf,
         latency_ms=Latency(p50=float(np.percentile(lat, 50)), p95=float(np.percentile(lat, 95)), mean=float(lat.mean())),
-        rows=rows,
+        rows=rows, by_style=style_scores(rows, router.pool.ids),
     )
 
 
@@ -190,6 +222,8 @@ class OODRow(BaseModel):
     confidence: float
     abstained: bool
     predicted: str
+    # How an in-scope row is said (``moira.tasks.STYLES``; None for out-of-scope rows or unstyled sets).
+    style: str | None = None
 
 
 class OODResult(BaseModel):
@@ -213,6 +247,8 @@ class OODResult(BaseModel):
     auroc_confidence: float
     out_abstained_by_kind: dict[str, float]
     rows: list[OODRow]
+    # Share of in-scope rows abstained on, per style (``STYLES`` order; empty when no row has one).
+    in_abstained_by_style: dict[str, float] = {}
     config: dict[str, Any] = {}
 
 
@@ -245,13 +281,13 @@ def evaluate_ood(
     texts = [it.instruction for it in items] + [o.instruction for o in ood]
     decisions: list[RouteDecision] = []
     columns = (TextColumn("[bold]routing[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, disable=not progress, transient=True) as bar:
+    with Progress(*columns, disable=not progress, transient=True, console=Console(stderr=True)) as bar:
         job = bar.add_task(router.name, total=len(texts))
         for t in texts:
             decisions.append(router.route(t))
             bar.advance(job)
     rows = [OODRow(instruction=it.instruction, expert=it.expert, kind="in-scope", support=_support(d),
-                   confidence=d.confidence, abstained=d.abstained, predicted=d.predicted_id)
+                   confidence=d.confidence, abstained=d.abstained, predicted=d.predicted_id, style=it.style)
             for it, d in zip(items, decisions, strict=False)]
     rows += [OODRow(instruction=o.instruction, expert=None, kind=o.kind, support=_support(d),
                     confidence=d.confidence, abstained=d.abstained, predicted=d.predicted_id)
@@ -261,6 +297,11 @@ def evaluate_ood(
     conf = np.asarray([r.confidence for r in rows])
     out_rows = rows[len(items):]
     kinds = sorted({r.kind for r in out_rows})
+    from moira.tasks import STYLES
+
+    in_rows = rows[: len(items)]
+    by_style = {s: float(np.mean([r.abstained for r in in_rows if r.style == s])) for s in STYLES
+                if any(r.style == s for r in in_rows)}
     return OODResult(
         router=router.name, pool=router.pool.name, tasks=tasks_name, ood=ood_name, split=split,
         score_threshold=getattr(router, "score_threshold", None), n_in=len(items), n_out=len(ood),
@@ -268,7 +309,7 @@ def evaluate_ood(
         in_abstained=float(np.mean([r.abstained for r in rows[: len(items)]])),
         auroc=float(roc_auc_score(y, sup)), auroc_confidence=float(roc_auc_score(y, conf)),
         out_abstained_by_kind={k: float(np.mean([r.abstained for r in out_rows if r.kind == k])) for k in kinds},
-        rows=rows,
+        rows=rows, in_abstained_by_style=by_style,
     )
 
 

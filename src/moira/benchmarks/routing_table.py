@@ -1,8 +1,11 @@
 """The paper's Table 4 in our form: macro-F1 of router × mode × description kind, per pool, on
-original and perturbed instructions, plus leave-one-out rows for example-based routing.
+original and perturbed instructions, plus leave-one-out rows for example-based routing, and the
+blind development set (``routing-dev``) by style: macro-F1 and in-scope abstention per style, with
+and without leave-one-out, beside its out-of-scope requests' abstention by kind.
 
-Every cell is one ``evaluate_routing`` run, exactly what ``moira eval routing`` does; the table
-writer only arranges the results.
+Every cell is one ``evaluate_routing`` run, exactly what ``moira eval routing`` does (a blind cell
+without leave-one-out is also one ``evaluate_ood`` run, ``moira eval routing --ood routing-dev``);
+the table writer only arranges the results.
 """
 
 from __future__ import annotations
@@ -54,6 +57,8 @@ class Variant:
     perturbed: bool
     split: str
     leave_one_out: bool
+    # The task set (None: the pool's own catalogue; "routing-dev": the blind set, reported by style).
+    tasks: str | None = None
 
 
 #: The columns of the Markdown table, per pool. Rephrasings: the test half only (descriptions,
@@ -65,6 +70,10 @@ VARIANTS = (
     Variant("pert test LOO", True, "test", True),
 )
 DEV_VARIANTS = (Variant("pert dev", True, "dev", False), Variant("pert dev LOO", True, "dev", True))
+#: The blind set's halves, with and without leave-one-out; each cell carries its figures per style,
+#: and the cells without leave-one-out the out-of-scope abstention by kind of the same half.
+BLIND_VARIANTS = tuple(Variant(f"blind {split}{' LOO' if loo else ''}", False, split, loo, tasks="routing-dev")
+                       for split in ("test", "dev") for loo in (False, True))
 
 # Plain rows set the fusion weights to 0 explicitly: a pool whose default router is the embedding
 # router would otherwise lend them its manifest options (make_router's defaults rule).
@@ -109,14 +118,16 @@ def key_name(row: TableRow) -> str | None:
 
 
 def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | None = None,
-              variants: tuple[Variant, ...] = VARIANTS + DEV_VARIANTS, default_rows: bool = True) -> dict[str, Any]:
+              variants: tuple[Variant, ...] = VARIANTS + DEV_VARIANTS + BLIND_VARIANTS,
+              default_rows: bool = True) -> dict[str, Any]:
     """Evaluate every row on every pool × variant; write results.json and table.md.
 
     ``default_rows`` adds one row per pool: its recommended router (``make_router(None, pool)``),
     labelled "default".
     """
+    from moira.benchmarks.routing_eval import evaluate_ood
     from moira.routers import make_router
-    from moira.tasks.splits import split_items
+    from moira.tasks.splits import load_out_of_scope, split_items
 
     cells = []
     plan = [(row, p, v) for row in rows for p in pools for v in variants if row.pools is None or p in row.pools]
@@ -136,22 +147,31 @@ def run_table(rows: list[TableRow], pools: tuple[str, ...] = POOLS, out: Path | 
             key = (label, json.dumps(None if row is None else row.config, sort_keys=True), pool_name)
             if key not in routers:
                 routers[key] = make_router(None, pool) if row is None else make_router(row.router, pool, **row.config)
-            name = default_task_set(pool)
+            name = v.tasks or default_task_set(pool)
             items = split_items(load_task_set(name, pool, perturbed=v.perturbed), v.split)
             t0 = time.perf_counter()
             res = evaluate_routing(routers[key], items, leave_one_out=v.leave_one_out, tasks_name=name, progress=False)
-            cells.append({"row": label, "router": res.router, "config": None if row is None else row.config,
-                          "variant": v.key, "leave_one_out": v.leave_one_out, "pool": pool_name,
-                          "perturbed": v.perturbed, "split": v.split, "n": res.n,
-                          "macro_f1": res.macro_f1, "macro_f1_ci": res.macro_f1_ci, "accuracy": res.accuracy, "abstained": res.abstained,
-                          "latency_p50_ms": res.latency_ms.p50, "seconds": time.perf_counter() - t0})
+            cell = {"row": label, "router": res.router, "config": None if row is None else row.config,
+                    "variant": v.key, "leave_one_out": v.leave_one_out, "pool": pool_name, "tasks": name,
+                    "perturbed": v.perturbed, "split": v.split, "n": res.n,
+                    "macro_f1": res.macro_f1, "macro_f1_ci": res.macro_f1_ci, "accuracy": res.accuracy, "abstained": res.abstained,
+                    "latency_p50_ms": res.latency_ms.p50,
+                    "by_style": {k: sc.model_dump() for k, sc in res.by_style.items()}}
+            if v.tasks is not None and not v.leave_one_out:
+                o = evaluate_ood(routers[key], items, load_out_of_scope(v.tasks, v.split), tasks_name=name,
+                                 ood_name=v.tasks, split=v.split, progress=False)
+                cell["ood"] = {"out_abstained": o.out_abstained, "out_abstained_by_kind": o.out_abstained_by_kind,
+                               "in_abstained": o.in_abstained, "in_abstained_by_style": o.in_abstained_by_style,
+                               "score_threshold": o.score_threshold, "n_out": o.n_out}
+            cell["seconds"] = time.perf_counter() - t0
+            cells.append(cell)
             bar.advance(job)
     result = {"git_revision": git_revision(), "machine": platform.platform(), "pools": list(pools),
               "variants": [v.key for v in variants], "cells": cells}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps(result, indent=2))
-        (out / "table.md").write_text(markdown_table(result) + "\n" + interval_table(result))
+        (out / "table.md").write_text(markdown_table(result) + "\n" + interval_table(result) + "\n" + style_table(result))
     return result
 
 
@@ -188,6 +208,28 @@ def interval_table(result: dict[str, Any], row: str = "default") -> str:
             ci = c.get("macro_f1_ci") if c else None
             vals.append("–" if c is None else f"{c['macro_f1']:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""))
         lines.append(f"| {p} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def style_table(result: dict[str, Any], row: str = "default") -> str:
+    """``row``'s figures on the blind set, one line per pool × blind variant: macro-F1 / in-scope
+    abstention per style, then (without leave-one-out) the out-of-scope abstention by kind."""
+    from moira.tasks import STYLES
+
+    cells = [c for c in result["cells"] if c["row"] == row and c.get("tasks") == "routing-dev"]
+    if not cells:
+        return ""
+    styles = [s for s in STYLES if any(s in c["by_style"] for c in cells)]
+    kinds = sorted({k for c in cells for k in c.get("ood", {}).get("out_abstained_by_kind", {})})
+    lines = [f"| {row} router on routing-dev (macro-F1 / in-scope abstained) | "
+             + " | ".join(styles) + " | " + " | ".join(f"out-of-scope {k} abstained" for k in kinds) + " |",
+             "|---|" + "---:|" * (len(styles) + len(kinds))]
+    for c in cells:
+        vals = [f"{c['by_style'][s]['macro_f1']:.2f} / {c['by_style'][s]['abstained_share']:.0%}" if s in c["by_style"]
+                else "–" for s in styles]
+        by_kind = c.get("ood", {}).get("out_abstained_by_kind", {})
+        vals += [f"{by_kind[k]:.0%}" if k in by_kind else "–" for k in kinds]
+        lines.append(f"| {c['pool']} {c['variant']} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -6,6 +6,8 @@ Examples:
     moira route --pool libero-suites --router prompt --json "turn on the stove"
     moira eval routing --pool libero-suites --tasks libero --perturbed --plot confusion.png
     moira eval routing --pool gr1-embodiments --tasks my_tasks.jsonl --descriptions examples --leave-one-out
+    moira eval routing --pool metaworld --tasks routing-dev --split dev --leave-one-out    # macro-F1 per style
+    moira eval routing --pool metaworld --tasks routing-dev --split dev --ood routing-dev  # abstention per style and kind
     moira pools list
     moira pools show libero-suites --json
     moira bench routing --json
@@ -123,7 +125,7 @@ def eval_routing(
     pool: PoolOpt = "libero-suites",
     tasks: Annotated[
         str | None,
-        typer.Option(help="Catalogue name (libero, gr1, metaworld), a .jsonl task file, or a LeRobot dataset folder; default: the pool's catalogue."),
+        typer.Option(help="Catalogue name (libero, gr1, metaworld), routing-dev (the blind set, by style), a .jsonl task file, or a LeRobot dataset folder; default: the pool's catalogue."),
     ] = None,
     perturbed: Annotated[bool, typer.Option(help="Use the rephrased (perturbed) instructions.")] = False,
     language: Annotated[str, typer.Option(help="LIBERO instruction string: task (Task.language) | bddl.")] = "task",
@@ -138,7 +140,7 @@ def eval_routing(
     plot: Annotated[Path | None, typer.Option(help="Write the confusion matrix (with --ood: the score histogram) to this PNG.")] = None,
     ood: Annotated[
         str | None,
-        typer.Option(help="Out-of-scope rows (a .yaml/.jsonl/.txt file, or 'out-of-scope' for the built-in set): report abstention and AUROC instead of macro-F1."),
+        typer.Option(help="Out-of-scope rows (a .yaml/.jsonl/.txt file, 'out-of-scope' for the built-in set, 'routing-dev' for the blind set's): report abstention and AUROC instead of macro-F1."),
     ] = None,
     split: Annotated[str, typer.Option(help="Which half of the rephrasings and out-of-scope rows: dev | test | all.")] = "all",
     json: JsonOpt = False,
@@ -181,6 +183,13 @@ def eval_routing(
         f"macro-F1 [bold]{res.macro_f1:.3f}[/]{ci}  accuracy {res.accuracy:.3f}  n {res.n}  abstained {res.abstained}  "
         f"latency p50 {res.latency_ms.p50:.1f} ms  p95 {res.latency_ms.p95:.1f} ms"
     )
+    if res.by_style:
+        st = Table(title="by style")
+        for col in ("style", "n", "macro-F1", "accuracy", "abstained"):
+            st.add_column(col, justify="right" if col != "style" else "left")
+        for style, sc in res.by_style.items():
+            st.add_row(style, str(sc.n), f"{sc.macro_f1:.3f}", f"{sc.accuracy:.3f}", f"{sc.abstained} ({sc.abstained_share:.1%})")
+        con.print(st)
     wrong = [row for row in res.rows if row.predicted != row.expert]
     for row in wrong[:10]:
         con.print(f"  ✗ {row.instruction!r}: {row.expert} → {row.predicted}", highlight=False)
@@ -210,6 +219,8 @@ def _eval_ood(p, r, cfg, items, label, ood, split, plot, json) -> None:
               f"AUROC {res.auroc:.3f} (softmax confidence {res.auroc_confidence:.3f})")
     for k, v in res.out_abstained_by_kind.items():
         con.print(f"  {k}: {v:.1%} abstained")
+    for k, v in res.in_abstained_by_style.items():
+        con.print(f"  in-scope, {k}: {v:.1%} abstained")
     missed = [row for row in res.rows if row.expert is None and not row.abstained]
     for row in missed[:10]:
         con.print(f"  ✗ taken: {row.instruction!r} → {row.predicted} (score {row.support:.3f})", highlight=False)
