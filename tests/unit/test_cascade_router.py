@@ -12,6 +12,7 @@ from moira.errors import InputError
 from moira.experts import ExpertPool
 from moira.routers import make_router
 from moira.routers.cascade import CascadeRouter
+from moira.testing import tiny_pool
 from moira.testing.lm import KeywordLM, tiny_causal_lm
 
 from test_prompt_router import POOL, QUERIES
@@ -144,6 +145,9 @@ class _Stage:
         n = len(instructions)
         return np.tile(self.scores, (n, 1)), np.tile(self.probs, (n, 1)), [None] * n, [[] for _ in range(n)]
 
+    def prepare(self, instructions, exclude_tasks):
+        return list(instructions)
+
 
 def _with_stage(r, scores, probs):
     K = len(r.pool)
@@ -228,3 +232,20 @@ def test_threads_routing_through_one_cascade_with_a_tiny_sub_router_cache(pool):
         sys.setswitchinterval(interval)
     assert not errors and not wrong, (errors[:1], wrong[:3])
     assert len(r._subs) == 1
+
+
+def test_the_lm_reads_the_text_the_stage_embedded():
+    # A novel request with a typo: the stage corrects it and the LM is asked about the corrected text.
+    seen = []
+
+    class Recording(KeywordLM):
+        def continuation_logprobs(self, prefixes, continuation):
+            seen.append(continuation)
+            return super().continuation_logprobs(prefixes, continuation)
+
+    r = make_router("cascade", tiny_pool(), encoder=HashingEncoder(256), backend=Recording(), shortlist=2,
+                    embedding_descriptions="examples", gate_on="novelty", lm_weight=1.0,
+                    embedding_options={"novelty_threshold": 0.99, "normalize": True, "spelling": 2})
+    r.route("Hey robot, could you shut the botom drawer?")
+    assert seen and all("botom" not in c and "robot" not in c for c in seen)
+    assert any("shut the bottom drawer" in c for c in seen)

@@ -79,7 +79,8 @@ BLIND_VARIANTS = tuple(Variant(f"blind {split}{' LOO' if loo else ''}", False, s
 # router would otherwise lend them its manifest options (make_router's defaults rule).
 # Every row names every option (the probe's too), so none is lent by the manifest.
 PLAIN_OPTIONS = {"description_weight": 0.0, "template_weight": 0.0, "template_min_df": 3, "probe_c": None,
-                 "probe_augment": 0, "probe_template": True, "novelty_threshold": None, "novel_description_weight": None}
+                 "probe_augment": 0, "probe_template": True, "novelty_threshold": None, "novel_description_weight": None,
+                 "normalize": False, "spelling": 0, "spelling_real_words": 0.0, "lexical_weight": 0.0}
 EMBEDDING_ROWS = [
     TableRow("embedding", {"descriptions": "simple", **PLAIN_OPTIONS}),
     TableRow("embedding", {"descriptions": "abstract", **PLAIN_OPTIONS}),
@@ -113,7 +114,7 @@ def key_name(row: TableRow) -> str | None:
 
     c = row.config
     names = ("description_weight", "template_weight", "template_min_df", "probe_c", "probe_augment", "probe_template",
-             "novelty_threshold", "novel_description_weight")
+             "novelty_threshold", "novel_description_weight", "normalize", "spelling", "spelling_real_words", "lexical_weight")
     return embedding_name(c.get("descriptions", "simple"), **{k: c[k] for k in names if k in c})
 
 

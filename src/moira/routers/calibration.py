@@ -11,6 +11,15 @@ Prediction"): with in-scope calibration scores s_1 ≤ … ≤ s_n and k = ⌊α
 s_k. For a new in-scope instruction exchangeable with the calibration texts, P(score < s_k) ≤ α.
 With n < 1/α − 1 there is no such k: calibration refuses, naming how many texts it needs.
 
+**By style** (Mondrian, i.e. group-conditional, conformal prediction: Vovk, Gammerman & Shafer,
+2005, "Algorithmic Learning in a Random World", §4.5): the rows are grouped by how they are said
+(``moira.tasks.STYLES``: the examples are "original", the catalogue rephrasings "plain", the blind
+set's rows their own style), each group gets the rule's threshold, and the pool's threshold is the
+lowest of them, so that a spoken or mistyped request, which scores lower than a plain one, is not
+the one that abstains (a pooled quantile let a quarter of noisy requests abstain on the blind set).
+A group of fewer than 1/α − 1 rows has no k at α: it contributes its lowest score (k = 1, a
+promise of 1/(n + 1) for that group rather than α).
+
 The texts below are not such a sample, so here α is a target, not a guarantee: they mix three kinds
 of row, and each dev rephrasing of a task with examples appears twice (routed normally and with its
 task hidden, the second score usually the lower), so the rows are exchangeable neither with each
@@ -27,7 +36,11 @@ The in-scope texts (``in_scope_texts``):
   for a task no example shows is in scope too: without these rows a fifth of such requests
   abstained on the LIBERO dev half, and about a tenth with them, out-of-scope abstention unchanged;
   in-sample, since those dev requests are the rows added: the test half is the held-out check);
-  the test half is never read here.
+- the **dev half of the blind set** (``routing-dev``, ``moira.tasks.blind``) where it covers the
+  pool's tasks, routed normally (spoken, noisy, terse and verbose requests for trained tasks: the
+  rows that give those styles their groups; their copies with the task hidden are not added, which
+  would set the threshold by the rarest unseen-task request and let chores through);
+  the test halves are never read here.
 
 ``write_calibration`` puts the records into the manifest's ``calibration:`` list, keeping the rest
 of the file (comments included) as it is.
@@ -47,7 +60,7 @@ from moira.errors import InputError
 from moira.experts import ExpertPool
 
 __all__ = ["CALIBRATION_COMMENT", "calibrate_router", "conformal_threshold", "in_scope_texts", "render_calibration",
-           "write_calibration"]
+           "style_threshold", "write_calibration"]
 
 #: The comment written above a manifest's ``calibration:`` block.
 CALIBRATION_COMMENT = ("# Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below "
@@ -73,10 +86,32 @@ def conformal_threshold(scores: Sequence[float], alpha: float) -> float:
     return float(s[k - 1])
 
 
-def in_scope_texts(pool: ExpertPool, rephrasings: bool = True) -> tuple[list[tuple[str, str | None]], list[str]]:
-    """((instruction, task to hide) pairs, source labels) of the pool's in-scope calibration texts."""
+def style_threshold(scores: Sequence[float], styles: Sequence[str], alpha: float) -> tuple[float, dict[str, float]]:
+    """(the lowest per-style threshold, style → its threshold): the conformal rule within each
+    style's rows, k = max(1, ⌊alpha (n + 1)⌋) (module docstring, "By style")."""
+    if len(scores) != len(styles):
+        raise InputError(f"{len(scores)} scores for {len(styles)} styles")
+    if not 0.0 < alpha < 1.0:
+        raise InputError(f"alpha must be in (0, 1), got {alpha}")
+    if not len(scores):
+        raise InputError("no in-scope scores to calibrate on")
+    by: dict[str, list[float]] = {}
+    for x, st in zip(scores, styles, strict=True):
+        by.setdefault(st, []).append(float(x))
+    out = {}
+    for st, vals in by.items():
+        v = np.sort(np.asarray(vals))
+        out[st] = float(v[max(1, math.floor(alpha * (len(v) + 1))) - 1])
+    return min(out.values()), out
+
+
+def in_scope_texts(pool: ExpertPool, rephrasings: bool = True
+                   ) -> tuple[list[tuple[str, str | None]], list[str], list[str]]:
+    """((instruction, task to hide) pairs, source labels, each row's style) of the pool's in-scope
+    calibration texts."""
     rows: list[tuple[str, str | None]] = [(x.instruction, x.task) for e in pool for x in e.examples if x.task]
     sources = [f"{len(rows)} example instructions, each with its own task hidden"] if rows else []
+    styles = ["original"] * len(rows)
     if rephrasings:
         from moira.errors import TaskSetError
         from moira.tasks import default_task_set, load_task_set
@@ -95,10 +130,23 @@ def in_scope_texts(pool: ExpertPool, rephrasings: bool = True) -> tuple[list[tup
             if hidden:
                 rows += hidden
                 sources.append(f"{len(hidden)} of them again with their own task hidden")
+            styles += [it.style or "plain" for it in dev] + [it.style or "plain" for it in dev if it.task in shown]
+        from moira.tasks.blind import BLIND_SET
+
+        try:
+            blind = split_items(load_task_set(BLIND_SET, pool), "dev")
+        except TaskSetError:
+            blind = []
+        if blind:
+            rows += [(it.instruction, None) for it in blind]
+            styles += [str(it.style) for it in blind]
+            counts = {st: sum(it.style == st for it in blind) for st in dict.fromkeys(str(it.style) for it in blind)}
+            sources.append(f"{len(blind)} {BLIND_SET} rows (dev half: "
+                           + ", ".join(f"{n} {st}" for st, n in counts.items()) + ")")
     if not rows:
         raise InputError(f"pool {pool.name!r} has no in-scope texts to calibrate on (no examples with a task, "
                          "no catalogue rephrasings)")
-    return rows, sources
+    return rows, sources, styles
 
 
 def best_scores(router: Any, rows: Sequence[tuple[str, str | None]]) -> np.ndarray:
@@ -108,10 +156,14 @@ def best_scores(router: Any, rows: Sequence[tuple[str, str | None]]) -> np.ndarr
 
 
 def calibrate_router(router: Any, alpha: float = 0.05, rephrasings: bool = True) -> dict[str, Any]:
-    """The calibration record (``moira.experts.manifest.Calibration`` fields) of one router."""
-    rows, sources = in_scope_texts(router.pool, rephrasings=rephrasings)
+    """The calibration record (``moira.experts.manifest.Calibration`` fields) of one router: the
+    lowest of the per-style thresholds (module docstring); ``sources`` lists each style's."""
+    rows, sources, styles = in_scope_texts(router.pool, rephrasings=rephrasings)
     s = best_scores(router, rows)
-    thr = conformal_threshold(s, alpha)
+    conformal_threshold(s, alpha)  # refuses a pool with too few texts for alpha at all
+    thr, by_style = style_threshold(s, styles, alpha)
+    counts = {st: styles.count(st) for st in by_style}
+    sources = [*sources, "thresholds by style: " + ", ".join(f"{st} {t:.4f} (n {counts[st]})" for st, t in by_style.items())]
     return {"router": router.name, "model": router.model_name, "score_threshold": round(thr - 5e-5, 4),
             "alpha": alpha, "n": len(s), "sources": sources}
 

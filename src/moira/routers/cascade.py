@@ -264,9 +264,11 @@ class CascadeRouter(ScoringRouter):
                 flags[i] = [*emb_flags[i], "embedding-decided"]
                 continue
             groups.setdefault((tuple(sorted(int(k) for k in best)), exclude_tasks[i]), []).append(i)
+        # The LM reads what the stage embedded (fillers removed, spelling corrected, where the stage does).
+        texts = self.embedding.prepare(instructions, exclude_tasks) if groups else []
         for (members, ex), rows in groups.items():
             sub = self._sub(members)
-            _, p, r, f = sub.score_batch([instructions[i] for i in rows], [ex] * len(rows))
+            _, p, r, f = sub.score_batch([texts[i] for i in rows], [ex] * len(rows))
             cols = list(members)
             for j, i in enumerate(rows):
                 if self.lm_weight is None:

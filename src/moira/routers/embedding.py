@@ -6,7 +6,9 @@ and its best *template* similarity (rare words masked). An instruction no exampl
 (``novelty_threshold``: a task the expert was never shown) is flagged ``novel`` and may lean on the
 descriptions more (``novel_description_weight``). A linear probe over the same texts
 (``probe_c``, ``moira.routers.probe``) can pick the expert instead, for tasks no example covers;
-the fused score then stays the score that calibrated abstention thresholds.
+the fused score then stays the score that calibrated abstention thresholds. Before any of this an
+instruction can be normalised (``normalize``: fillers and polite frames removed) and spelling-corrected
+towards the pool's own vocabulary (``spelling``; ``moira.routers.normalize``).
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from moira.encoders import CachedEncoder, TextEncoder, default_encoder
 from moira.errors import InputError
 from moira.experts import DESCRIPTION_KINDS, ExpertPool
 from moira.routers.base import ScoringRouter, ThresholdOptions, register_router, softmax
+from moira.routers.lexical import CoverageIndex
+from moira.routers.normalize import SpellingCorrector, strip_fillers
 from moira.routers.probe import LinearProbe, slot_augment
 
 
@@ -33,14 +37,25 @@ TEMPLATE_MIN_DF = 3
 def embedding_name(descriptions: str, description_weight: float = 0.0, template_weight: float = 0.0,
                    template_min_df: int = TEMPLATE_MIN_DF, probe_c: float | None = None, probe_augment: int = 0,
                    probe_template: bool = True, novelty_threshold: float | None = None,
-                   novel_description_weight: float | None = None) -> str:
-    """The router's name, "embedding/all+d0.3+t1+m5+n0.85d2+p100a20s": each option that changes
-    decisions, only when in use (a calibration record is keyed by it). ``n0.85d2``: instructions
-    whose best example similarity is below 0.85 are novel and weigh descriptions by 2; ``s``: the
-    probe sees sentence embeddings only (``probe_template=False``)."""
-    tags = [f"d{description_weight:g}"] if description_weight else []
+                   novel_description_weight: float | None = None, normalize: bool = False, spelling: int = 0,
+                   spelling_real_words: float = 0.0, lexical_weight: float = 0.0) -> str:
+    """The router's name, "embedding/all+f+s2+d0.3+t1+m5+n0.85d2+p100a20s": each option that changes
+    decisions, only when in use (a calibration record is keyed by it). ``f``: fillers and polite
+    frames removed; ``s2``: words corrected towards the pool's vocabulary within 2 edits (``s2r10``:
+    real English words too, at a boost of 10);
+    ``w0.5``: 0.5 × the best word coverage (``moira.routers.lexical``) added;
+    ``n0.85d2``: instructions whose best example similarity is below 0.85 are novel and weigh
+    descriptions by 2; ``s`` after the probe's tag: the probe sees sentence embeddings only
+    (``probe_template=False``)."""
+    tags = ["f"] if normalize else []
+    if spelling:
+        tags.append(f"s{spelling}" + (f"r{spelling_real_words:g}" if spelling_real_words else ""))
+    if description_weight:
+        tags.append(f"d{description_weight:g}")
     if template_weight:
         tags.append(f"t{template_weight:g}")
+    if lexical_weight:
+        tags.append(f"w{lexical_weight:g}")
     uses_vocab = template_weight or (probe_c is not None and (probe_template or probe_augment))
     if uses_vocab and template_min_df != TEMPLATE_MIN_DF:
         tags.append(f"m{template_min_df}")
@@ -68,6 +83,11 @@ class EmbeddingOptions(ThresholdOptions):
     # compared with their rare words (objects) masked, so "pick up the X and place it in the basket"
     # matches its suite's shape whatever the object.
     template_weight: float = Field(default=0.0, ge=0.0)
+    # Weight of the expert's best word coverage over its live texts (``moira.routers.lexical``):
+    # the idf-weighted share of the instruction's words one of its texts contains, which holds for
+    # a terse "cream cheese in basket" where a sentence embedding drifts to a shared object, and is
+    # low for a request whose words no expert's text uses (a chore).
+    lexical_weight: float = Field(default=0.0, ge=0.0)
     # A word is in the template vocabulary when at least this many of the pool's examples use it;
     # higher masks more words (objects that recur in a few tasks of several experts too).
     template_min_df: int = Field(default=3, ge=1)
@@ -78,6 +98,18 @@ class EmbeddingOptions(ThresholdOptions):
     # with no example to go by, the expert's description is the better guide. Scores, which the
     # abstention thresholds are calibrated on, keep ``description_weight``.
     novel_description_weight: float | None = Field(default=None, ge=0.0)
+    # Remove fillers, greetings and polite frames before embedding
+    # (``moira.routers.normalize.strip_fillers``): "hey robot, could you open the window?" → "open the window".
+    normalize: bool = False
+    # Correct each word outside the pool's own vocabulary (its examples' and descriptions' words)
+    # to the nearest vocabulary word within this many edits (0: no correction; 1 for words of up to
+    # four letters, none below three): "the widow" → "the window".
+    spelling: int = Field(default=0, ge=0, le=3)
+    # How much more likely a pool word is than plain English in a request to these experts: a real
+    # English word is corrected to a vocabulary word when this × 0.01 per edit × the vocabulary
+    # word's English count exceeds its own (0: real words are never corrected; see
+    # ``moira.routers.normalize.SpellingCorrector``).
+    spelling_real_words: float = Field(default=0.0, ge=0.0)
     # Inverse L2 strength C of a logistic-regression probe fitted at load on the expert's texts
     # (``examples`` / ``all``; see ``moira.routers.probe``): when set, the probe's posterior picks
     # the expert and the fused score stays the score that calibrated abstention thresholds.
@@ -106,6 +138,8 @@ class EmbeddingRouter(ScoringRouter):
         description_weight, template_weight: fusion weights (see ``EmbeddingOptions``).
         novelty_threshold, novel_description_weight: the novelty test and the description weight
             of novel instructions' probabilities (see ``EmbeddingOptions``).
+        normalize, spelling: what is done to an instruction before it is embedded (see
+            ``EmbeddingOptions``); the decision keeps the instruction as it was given.
         template_min_df: how many examples must use a word for it to be a template word.
         probe_c, probe_augment, probe_template: the linear probe (``moira.routers.probe``); off
             when ``probe_c`` is None.
@@ -131,8 +165,18 @@ class EmbeddingRouter(ScoringRouter):
         probe_template: bool = True,
         novelty_threshold: float | None = None,
         novel_description_weight: float | None = None,
+        normalize: bool = False,
+        spelling: int = 0,
+        spelling_real_words: float = 0.0,
+        lexical_weight: float = 0.0,
     ):
         super().__init__(pool, threshold=threshold, top=top, score_threshold=score_threshold, calibrated=calibrated)
+        if not isinstance(spelling, int) or isinstance(spelling, bool) or not 0 <= spelling <= 3:
+            raise InputError(f"spelling is a number of edits from 0 (off) to 3, got {spelling!r}")
+        if not lexical_weight >= 0:
+            raise InputError(f"lexical_weight must be >= 0, got {lexical_weight!r}")
+        if not spelling_real_words >= 0:
+            raise InputError(f"spelling_real_words must be >= 0, got {spelling_real_words!r}")
         if description_weight < 0 or template_weight < 0:
             raise InputError(f"description_weight and template_weight must be >= 0, got {description_weight}, {template_weight}")
         if not isinstance(template_min_df, int) or template_min_df < 1:
@@ -159,6 +203,7 @@ class EmbeddingRouter(ScoringRouter):
         uses_examples = descriptions in ("examples", "all") and any(e.examples for e in pool)
         self.description_weight = description_weight if uses_examples else 0.0
         self.template_weight = template_weight if uses_examples else 0.0
+        self.lexical_weight = float(lexical_weight)
         self.template_min_df = template_min_df
         # The novelty test needs examples to be far from; with none, no instruction is novel.
         self.novelty_threshold = novelty_threshold if uses_examples else None
@@ -167,9 +212,13 @@ class EmbeddingRouter(ScoringRouter):
         self.probe_c = probe_c if uses_examples else None
         self.probe_augment = probe_augment if self.probe_c is not None else 0
         self.probe_template = bool(probe_template)
+        self.normalize = bool(normalize)
+        self.spelling = spelling
+        self.spelling_real_words = float(spelling_real_words) if spelling else 0.0
         self.name = embedding_name(descriptions, self.description_weight, self.template_weight, template_min_df,
                                    self.probe_c, self.probe_augment, self.probe_template, self.novelty_threshold,
-                                   self.novel_description_weight)
+                                   self.novel_description_weight, self.normalize, self.spelling,
+                                   self.spelling_real_words, self.lexical_weight)
         # One row per text; each row knows its expert (column in pool.ids) and its task (for LOO).
         rows, owner, task, backup, example = [], [], [], [], []
         for k, e in enumerate(pool):
@@ -203,6 +252,8 @@ class EmbeddingRouter(ScoringRouter):
         self._live: dict[str | None, np.ndarray] = {}
         self._templates: dict[str | None, tuple[frozenset[str], np.ndarray]] = {}
         self._probes: dict[str | None, LinearProbe | None] = {}
+        self._correctors: dict[str | None, SpellingCorrector] = {}
+        self._coverage: dict[str | None, CoverageIndex] = {}
         if self.probe_c is not None:
             self._probe(None)  # bad data fails at construction, not at the first query
 
@@ -298,7 +349,36 @@ class EmbeddingRouter(ScoringRouter):
             out[idx] = probe.predict_proba(feats)
         return out
 
+    def _coverage_index(self, exclude: str | None) -> CoverageIndex:
+        """Word coverage over the rows live with ``exclude`` hidden (cached per hidden task)."""
+        key = exclude if self._has_tasks else None
+        hit = self._coverage.get(key)
+        if hit is None:
+            hit = self._coverage[key] = CoverageIndex.build(self._rows, self._live_rows(key))
+        return hit
+
+    # -- normalisation ---------------------------------------------------------------------------
+    def _corrector(self, exclude: str | None) -> SpellingCorrector:
+        """The spelling corrector over the words of every description and every example of a task
+        other than ``exclude`` (cached): under leave-one-out the hidden task leaves no word behind."""
+        key = exclude if self._has_tasks else None
+        hit = self._correctors.get(key)
+        if hit is None:
+            texts = [t for e in self.pool for t in (e.descriptions.simple, e.descriptions.abstract)]
+            texts += [x.instruction for e in self.pool for x in e.examples if key is None or x.task != key]
+            hit = self._correctors[key] = SpellingCorrector.from_texts(texts, self.spelling, self.spelling_real_words)
+        return hit
+
+    def prepare(self, instructions, exclude_tasks) -> list[str]:
+        """The texts the router embeds: each instruction with fillers removed (``normalize``) and
+        spelling corrected towards the live vocabulary (``spelling``); unchanged when both are off."""
+        texts = [strip_fillers(t) for t in instructions] if self.normalize else list(instructions)
+        if self.spelling:
+            texts = [self._corrector(ex)(t) for t, ex in zip(texts, exclude_tasks, strict=True)]
+        return texts
+
     def score_batch(self, instructions, exclude_tasks):
+        instructions = self.prepare(instructions, exclude_tasks)
         q = self.encoder.encode(instructions)  # (N, D)
         scores, probs, raw, flags = self._score_batch(instructions, exclude_tasks, q)
         if self.probe_c is not None:
@@ -332,7 +412,8 @@ class EmbeddingRouter(ScoringRouter):
         sim = q @ self._emb.T  # (N, R)
         novel = self._novel(sim, exclude_tasks)
         flags = [["novel"] if n else [] for n in novel]
-        if self.description_weight or self.template_weight or self.novel_description_weight is not None:
+        if (self.description_weight or self.template_weight or self.lexical_weight
+                or self.novel_description_weight is not None):
             return self._fused(instructions, exclude_tasks, sim, novel, flags)
         if self._one_per_expert:
             return sim, softmax(sim, self.temperature), [None] * len(instructions), flags
@@ -357,6 +438,7 @@ class EmbeddingRouter(ScoringRouter):
         K = len(self.pool)
         neg = np.float32(-np.inf)
         tsim = self._template_sims(list(instructions), list(exclude_tasks)) if self.template_weight else None
+        lw = self.lexical_weight
         out = np.zeros((len(instructions), K), dtype=np.float32)
         # What the probabilities are computed from: the scores, except on novel rows.
         logits = out.copy()
@@ -374,6 +456,11 @@ class EmbeddingRouter(ScoringRouter):
                 t = np.full(K, neg, dtype=np.float32)
                 np.maximum.at(t, self._owner, np.where(live & ~desc, tsim[i], neg))
                 tmpl = self.template_weight * np.where(np.isneginf(t), 0.0, t)
+            if lw:
+                cov = self._coverage_index(ex).coverage(instructions[i])
+                c = np.full(K, neg, dtype=np.float32)
+                np.maximum.at(c, self._owner, np.where(live, cov, neg))
+                tmpl = tmpl + lw * np.where(np.isneginf(c), 0.0, c)
             out[i] = best + self.description_weight * d + tmpl
             logits[i] = best + ndw * d + tmpl if novel[i] and ndw is not None else out[i]
         return out, softmax(logits, self.temperature), [None] * len(instructions), flags
