@@ -6,6 +6,8 @@
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py novelty  # docs/results/routing-novelty-dev.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py strict   # docs/results/routing-strict-loo.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py paired   # docs/results/routing-paired.json
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust-dev      # docs/results/routing-robust-dev.json
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust-cascade  # docs/results/routing-robust-cascade-dev.json
 
 Every cell is what ``moira eval routing`` computes (``evaluate_routing`` / ``evaluate_ood``), except
 ``strict``'s, which route each hidden task with its own router and score all rows with the same
@@ -301,8 +303,141 @@ def paired() -> dict:
     return res
 
 
+# -- issue 22: instructions as people say them --------------------------------------------------
+#: The preparation grid (normalize, spelling, spelling_real_words) and each family's lexical weights.
+ROBUST_PREP = tuple((f, sp, rw) for sp, rw in ((0, 0.0), (2, 0.0), (2, 5.0), (2, 10.0)) for f in (False, True))
+ROBUST_LEXICAL = {"libero": (0.0, 0.5, 1.0, 2.0), "gr1": (0.0, 0.25, 0.5, 1.0), "metaworld": (0.0, 0.5, 1.0, 2.0)}
+ROBUST_FAMILIES = {"libero": ("libero-spatial-goal", "libero-suites"), "gr1": ("gr1-embodiments",),
+                   "metaworld": ("metaworld",)}
+#: The out-of-scope kinds whose abstention counts in the objective (near-misses are reported apart).
+ROBUST_OOD_KINDS = ("chore", "non_robot")
+
+
+def _stage_options(pool) -> tuple[str, dict]:
+    """The pool default's embedding router: its descriptions and options (a cascade's stage on LIBERO)."""
+    rt = pool.manifest.routing
+    if rt.router == "cascade":
+        return rt.options.get("embedding_descriptions") or rt.descriptions, dict(rt.options.get("embedding_options", {}))
+    return rt.descriptions, dict(rt.options)
+
+
+def robust_cells(router, pool, calibrate: bool = True) -> dict:
+    """Every dev cell of issue 22 for one router: the catalogue's originals and dev rephrasings (with
+    and without LOO; GR1's routers read no examples, so no LOO there), the blind set's dev half per
+    style with and without LOO, its out-of-scope dev rows by kind and in-scope abstention per style,
+    with the router calibrated the way ``moira calibrate`` would (``calibrate_router``)."""
+    from moira.routers.calibration import calibrate_router
+
+    if calibrate:
+        stage = getattr(router, "embedding", router)
+        router._score_threshold = calibrate_router(stage)["score_threshold"]
+    cat = default_task_set(pool)
+    blind = split_items(load_task_set("routing-dev", pool), "dev")
+    loo_ok = pool.name != "gr1-embodiments"
+    out = {"router": router.name, "score_threshold": router.score_threshold, "f1": {}, "by_style": {}}
+    for key, its, loo in (("orig", load_task_set(cat, pool), False), ("orig LOO", load_task_set(cat, pool), True),
+                          ("pert dev", items(pool, True, "dev"), False), ("pert dev LOO", items(pool, True, "dev"), True),
+                          ("blind dev", blind, False), ("blind dev LOO", blind, True)):
+        if loo and not loo_ok:
+            continue
+        res = evaluate_routing(router, its, leave_one_out=loo, progress=False, bootstrap=0)
+        if key.startswith("blind"):
+            out["by_style"][key] = {k: v.model_dump() for k, v in res.by_style.items()}
+            out["f1"].update({f"{key} {k}": v.macro_f1 for k, v in res.by_style.items()})
+        else:
+            out["f1"][key] = res.macro_f1
+    o = evaluate_ood(router, blind, load_out_of_scope("routing-dev", "dev"), progress=False)
+    out["ood_by_kind"] = o.out_abstained_by_kind
+    out["in_abstained_by_style"] = o.in_abstained_by_style
+    out["objective"] = (sum(out["f1"].values()) + sum(o.out_abstained_by_kind[k] for k in ROBUST_OOD_KINDS)
+                        - sum(o.in_abstained_by_style.values()))
+    return out
+
+
+def _robust_rank(total: float, opts: dict) -> tuple:
+    """Highest summed objective (to 1e-9), then the fewest and smallest changes."""
+    return (round(total, 9), -int(opts["normalize"]), -opts["spelling"], -opts["spelling_real_words"],
+            -opts["lexical_weight"])
+
+
+def robust_dev() -> dict:
+    """Dev-half choice of issue 22's preparation and word-coverage options, per family (the LIBERO
+    pools together: their cascade's MiniLM stage, which decides every non-novel request; GR1 and
+    Meta-World: the default embedding router). Objective per pool: the summed macro-F1 of every dev
+    cell (``robust_cells``) + the share of the blind set's dev chores and non-robot requests abstained
+    − the summed in-scope abstention per style; summed over the family's pools; ties to fewer changes.
+    Each grid point is calibrated on the pool's in-scope texts first. Nothing of a test half is read."""
+    res = {**header(), "criterion": _robust_rank.__doc__ + " Objective: see robust_dev's docstring.",
+           "grid": {"prep": ROBUST_PREP, "lexical": ROBUST_LEXICAL}, "cells": [], "chosen": {}}
+    for family, pools in ROBUST_FAMILIES.items():
+        best = None
+        ranked = []
+        for f, sp, rw in ROBUST_PREP:
+            for lw in ROBUST_LEXICAL[family]:
+                opts = {"normalize": f, "spelling": sp, "spelling_real_words": rw, "lexical_weight": lw}
+                total = 0.0
+                for pool_name in pools:
+                    pool = load_pool(pool_name)
+                    desc, base = _stage_options(pool)
+                    r = make_router("embedding", pool, descriptions=desc, calibrated=False, **{**base, **opts})
+                    t0 = time.perf_counter()
+                    cell = robust_cells(r, pool)
+                    total += cell["objective"]
+                    res["cells"].append({"family": family, "pool": pool_name, "options": opts, **cell,
+                                         "seconds": time.perf_counter() - t0})
+                    print(family, pool_name, r.name, f"objective {cell['objective']:.3f}",
+                          json.dumps({k: round(v, 3) for k, v in cell["f1"].items()}),
+                          json.dumps(cell["ood_by_kind"]), flush=True)
+                rank = _robust_rank(total, opts)
+                ranked.append((rank, opts, total))
+                if best is None or rank > best[0]:
+                    best = (rank, opts, total)
+        res["chosen"][family] = {"options": best[1], "objective": best[2],
+                                 "ranking": [{"options": o, "objective": t} for _, o, t in sorted(ranked, key=lambda x: x[0], reverse=True)]}
+        print("chosen", family, json.dumps(res["chosen"][family]["options"]), flush=True)
+    return res
+
+
+#: How many of the stage grid's best LIBERO points the cascade is run on (``robust_cascade``).
+ROBUST_CASCADE_TOP = 3
+
+
+def robust_cascade() -> dict:
+    """Second step for the LIBERO pools: the default cascade (SmolLM2-135M channel on novel requests,
+    power 8) with the ``ROBUST_CASCADE_TOP`` best stage options of routing-robust-dev.json, and with
+    the stage unchanged, on the same dev cells and objective; the highest summed objective is chosen."""
+    dev = json.loads((OUT / "routing-robust-dev.json").read_text())
+    cands = [c["options"] for c in dev["chosen"]["libero"]["ranking"][:ROBUST_CASCADE_TOP]]
+    none = {"normalize": False, "spelling": 0, "spelling_real_words": 0.0, "lexical_weight": 0.0}
+    if none not in cands:
+        cands.append(none)
+    res = {**header(), "stage_file_revision": dev["git_revision"], "candidates": cands, "cells": [], "chosen": None}
+    lm = MemoLM(make_backend(None))
+    best = None
+    for opts in cands:
+        total = 0.0
+        for pool_name in ROBUST_FAMILIES["libero"]:
+            pool = load_pool(pool_name)
+            base = dict(pool.manifest.routing.options["embedding_options"])
+            r = make_router(None, pool, calibrated=False, backend=lm, embedding_options={**base, **opts})
+            t0 = time.perf_counter()
+            cell = robust_cells(r, pool)
+            total += cell["objective"]
+            res["cells"].append({"pool": pool_name, "options": opts, **cell, "seconds": time.perf_counter() - t0})
+            print(pool_name, r.embedding.name, f"objective {cell['objective']:.3f}",
+                  json.dumps({k: round(v, 3) for k, v in cell["f1"].items()}), json.dumps(cell["ood_by_kind"]), flush=True)
+        rank = _robust_rank(total, opts)
+        if best is None or rank > best[0]:
+            best = (rank, opts, total)
+    res["chosen"] = {"options": best[1], "objective": best[2]}
+    print("chosen", json.dumps(res["chosen"]), flush=True)
+    return res
+
+
 FILES = {"strict": ("routing-strict-loo.json", strict), "novelty": ("routing-novelty-dev.json", novelty), "ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
-         "channel": ("routing-channel-suites.json", channel), "paired": ("routing-paired.json", paired)}
+         "channel": ("routing-channel-suites.json", channel), "paired": ("routing-paired.json", paired),
+         "robust-dev": ("routing-robust-dev.json", robust_dev),
+         "robust-cascade": ("routing-robust-cascade-dev.json", robust_cascade)}
 
 if __name__ == "__main__":
     if len(sys.argv) != 2 or sys.argv[1] not in FILES:
