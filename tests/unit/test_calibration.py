@@ -167,40 +167,46 @@ def test_style_threshold_is_the_lowest_per_style_conformal_threshold():
     plain = list(np.arange(1.0, 101.0))           # 100 rows: k = floor(0.05 * 101) = 5 -> 5.0
     noisy = list(np.arange(0.5, 20.5, 1.0))       # 20 rows: k = 1 -> 0.5
     terse = [3.0, 4.0, 9.0]                       # 3 rows: too few for alpha, k = 1 -> 3.0
-    thr, by = style_threshold(plain + noisy + terse, ["plain"] * 100 + ["noisy"] * 20 + ["terse"] * 3, 0.05)
+    thr, by = style_threshold(plain + noisy + terse, [("plain",)] * 100 + [("noisy",)] * 20 + [("terse",)] * 3, 0.05)
     assert by == {"plain": 5.0, "noisy": 0.5, "terse": 3.0} and thr == 0.5
-    # One style alone is the pooled rule.
+    # One group alone is the pooled rule; a row may be in two groups.
     s = list(np.random.default_rng(0).normal(size=60))
-    assert style_threshold(s, ["plain"] * 60, 0.1)[0] == conformal_threshold(s, 0.1)
-    with pytest.raises(InputError, match="3 scores for 2 styles"):
-        style_threshold([1.0, 2.0, 3.0], ["a", "b"], 0.05)
+    assert style_threshold(s, [("pooled",)] * 60, 0.1)[0] == conformal_threshold(s, 0.1)
+    thr, by = style_threshold([1.0, 2.0, 3.0], [("pooled", "plain"), ("pooled",), ("plain",)], 0.5)
+    assert by == {"pooled": 1.0, "plain": 1.0}
+    with pytest.raises(InputError, match="3 scores for 2 rows"):
+        style_threshold([1.0, 2.0, 3.0], [("a",), ("b",)], 0.05)
 
 
 def test_a_low_scoring_style_lowers_the_threshold_to_its_own():
     # Pooled, the 5 lowest of 100 rows are all "noisy" and set the threshold at the 5th; by style,
     # noisy's own 5th-of-20 threshold is lower: fewer noisy requests abstain.
     scores = [10.0 + i for i in range(80)] + [float(i) for i in range(20)]
-    styles = ["plain"] * 80 + ["noisy"] * 20
+    styles = [("plain",)] * 80 + [("noisy",)] * 20
     thr, by = style_threshold(scores, styles, 0.05)
     assert conformal_threshold(scores, 0.05) == 4.0 and thr == by["noisy"] == 0.0
 
 
 def test_in_scope_texts_add_the_blind_sets_dev_half_with_its_styles():
     pool = load_pool("metaworld")
-    rows, sources, styles = in_scope_texts(pool)
+    rows, sources, groups = in_scope_texts(pool)
     from moira.tasks import load_task_set
     from moira.tasks.splits import split_items
 
     blind = load_task_set("routing-dev", pool)
     dev = {it.instruction for it in split_items(blind, "dev")}
     test = {it.instruction for it in split_items(blind, "test")}
-    assert len(rows) == len(styles) and not {x for x, _ in rows} & test
-    added = [(x, t, st) for (x, t), st in zip(rows, styles, strict=True) if x in dev]
+    assert len(rows) == len(groups) and not {x for x, _ in rows} & test
+    added = [(x, t, g) for (x, t), g in zip(rows, groups, strict=True) if x in dev]
     assert len(added) == 200 and all(t is None for _, t, _ in added)
-    assert {st for *_, st in added} == {"plain", "spoken", "noisy", "terse", "verbose"}
-    assert styles[:46] == ["original"] * 46 and "routing-dev rows (dev half: " in sources[-1]
+    # in their style's group only: the pooled group is the rule before issue 22
+    assert {g for *_, g in added} == {(s,) for s in ("plain", "spoken", "noisy", "terse", "verbose")}
+    assert groups[:46] == [("pooled",)] * 46 and "routing-dev rows (dev half: " in sources[-1]
+    # rows routed with their task hidden are pooled only; normally routed rephrasings also "plain"
+    assert all(g == ("pooled",) for (_, t), g in zip(rows, groups, strict=True) if t is not None)
+    assert sum(g == ("pooled", "plain") for g in groups) == 50
     # A pool the blind set does not cover calibrates as before.
-    assert set(in_scope_texts(tiny_pool(), rephrasings=True)[2]) == {"original"}
+    assert set(in_scope_texts(tiny_pool(), rephrasings=True)[2]) == {("pooled",)}
 
 
 def test_in_scope_texts_hide_each_examples_own_task_and_add_the_dev_rephrasings():
@@ -208,14 +214,14 @@ def test_in_scope_texts_hide_each_examples_own_task_and_add_the_dev_rephrasings(
     assert rows == [("open the top drawer", "open-drawer"), ("close the bottom drawer", "close-drawer"),
                     ("put the black bowl on the plate", "bowl-plate")]
     assert "own task hidden" in sources[0]
-    rows, sources, styles = in_scope_texts(load_pool("libero-spatial-goal"))
+    rows, sources, groups = in_scope_texts(load_pool("libero-spatial-goal"))
     assert any("dev half" in s for s in sources) and sum(t is None for _, t in rows[:80]) == 30
     # The dev rephrasings come a second time with their task hidden (every LIBERO task has examples).
     again = rows[50:80]
     assert len(again) == 30 and all(t is not None for _, t in again)
     assert [x for x, _ in again] == [x for x, t in rows[20:50]]
     assert sources[2] == "30 of them again with their own task hidden"
-    assert styles[20:80] == ["plain"] * 60 and len(rows) == 80 + 80  # then the blind set's 80 dev rows
+    assert groups[20:50] == [("pooled", "plain")] * 30 and len(rows) == 80 + 80  # then the blind set's 80 dev rows
 
 
 @pytest.mark.parametrize("name", ["libero-spatial-goal", "metaworld"])
@@ -228,7 +234,7 @@ def test_in_scope_texts_read_no_test_half_rephrasing(name):
     dev = {(it.instruction, it.task) for it in split_items(items, "dev")}
     test = {it.instruction for it in split_items(items, "test")} - {it.instruction for it in split_items(items, "dev")}
     examples = {(x.instruction, x.task) for e in pool for x in e.examples if x.task}
-    rows, _, styles = in_scope_texts(pool)
+    rows, _, _ = in_scope_texts(pool)
     assert not {x for x, _ in rows} & test
     # Every row is an example (its task hidden) or a dev rephrasing (routed normally, or its task
     # hidden), or a row of the blind set's dev half (routed normally).

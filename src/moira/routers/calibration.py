@@ -12,13 +12,16 @@ s_k. For a new in-scope instruction exchangeable with the calibration texts, P(s
 With n < 1/α − 1 there is no such k: calibration refuses, naming how many texts it needs.
 
 **By style** (Mondrian, i.e. group-conditional, conformal prediction: Vovk, Gammerman & Shafer,
-2005, "Algorithmic Learning in a Random World", §4.5): the rows are grouped by how they are said
-(``moira.tasks.STYLES``: the examples are "original", the catalogue rephrasings "plain", the blind
-set's rows their own style), each group gets the rule's threshold, and the pool's threshold is the
-lowest of them, so that a spoken or mistyped request, which scores lower than a plain one, is not
-the one that abstains (a pooled quantile let a quarter of noisy requests abstain on the blind set).
-A group of fewer than 1/α − 1 rows has no k at α: it contributes its lowest score (k = 1, a
-promise of 1/(n + 1) for that group rather than α).
+2005, "Algorithmic Learning in a Random World", §4.5): besides the pooled rule over the rows below
+(group "pooled": what the threshold was before issue 22), each style of request *routed normally*
+(``moira.tasks.STYLES``: the catalogue's dev rephrasings are "plain", the blind set's dev rows their
+own style) is a group with its own threshold, and the pool's threshold is the lowest of them, so
+that a spoken or mistyped request for a trained task, which scores lower than a plain one, is not
+the one that abstains (with the pooled rule alone a quarter of the blind set's noisy dev requests
+abstained). Rows routed with their task hidden stay in the pooled group only: a group of them would
+set the threshold by the rarest unseen-task request and let chores through. A group of fewer than
+1/α − 1 rows has no k at α: it contributes its lowest score (k = 1, a promise of 1/(n + 1) for that
+group rather than α).
 
 The texts below are not such a sample, so here α is a target, not a guarantee: they mix three kinds
 of row, and each dev rephrasing of a task with examples appears twice (routed normally and with its
@@ -37,9 +40,8 @@ The in-scope texts (``in_scope_texts``):
   abstained on the LIBERO dev half, and about a tenth with them, out-of-scope abstention unchanged;
   in-sample, since those dev requests are the rows added: the test half is the held-out check);
 - the **dev half of the blind set** (``routing-dev``, ``moira.tasks.blind``) where it covers the
-  pool's tasks, routed normally (spoken, noisy, terse and verbose requests for trained tasks: the
-  rows that give those styles their groups; their copies with the task hidden are not added, which
-  would set the threshold by the rarest unseen-task request and let chores through);
+  pool's tasks, routed normally, in their style groups only (not in the pooled group, which stays
+  the rule before issue 22); their copies with the task hidden are not added;
   the test halves are never read here.
 
 ``write_calibration`` puts the records into the manifest's ``calibration:`` list, keeping the rest
@@ -59,7 +61,7 @@ import numpy as np
 from moira.errors import InputError
 from moira.experts import ExpertPool
 
-__all__ = ["CALIBRATION_COMMENT", "calibrate_router", "conformal_threshold", "in_scope_texts", "render_calibration",
+__all__ = ["CALIBRATION_COMMENT", "POOLED", "calibrate_router", "conformal_threshold", "in_scope_texts", "render_calibration",
            "style_threshold", "write_calibration"]
 
 #: The comment written above a manifest's ``calibration:`` block.
@@ -86,18 +88,20 @@ def conformal_threshold(scores: Sequence[float], alpha: float) -> float:
     return float(s[k - 1])
 
 
-def style_threshold(scores: Sequence[float], styles: Sequence[str], alpha: float) -> tuple[float, dict[str, float]]:
-    """(the lowest per-style threshold, style → its threshold): the conformal rule within each
-    style's rows, k = max(1, ⌊alpha (n + 1)⌋) (module docstring, "By style")."""
-    if len(scores) != len(styles):
-        raise InputError(f"{len(scores)} scores for {len(styles)} styles")
+def style_threshold(scores: Sequence[float], groups: Sequence[Sequence[str]], alpha: float
+                    ) -> tuple[float, dict[str, float]]:
+    """(the lowest group threshold, group → its threshold): the conformal rule within each group's
+    rows, k = max(1, ⌊alpha (n + 1)⌋) (module docstring, "By style"); a row may be in several groups."""
+    if len(scores) != len(groups):
+        raise InputError(f"{len(scores)} scores for {len(groups)} rows of groups")
     if not 0.0 < alpha < 1.0:
         raise InputError(f"alpha must be in (0, 1), got {alpha}")
     if not len(scores):
         raise InputError("no in-scope scores to calibrate on")
     by: dict[str, list[float]] = {}
-    for x, st in zip(scores, styles, strict=True):
-        by.setdefault(st, []).append(float(x))
+    for x, gs in zip(scores, groups, strict=True):
+        for g in gs:
+            by.setdefault(g, []).append(float(x))
     out = {}
     for st, vals in by.items():
         v = np.sort(np.asarray(vals))
@@ -105,13 +109,18 @@ def style_threshold(scores: Sequence[float], styles: Sequence[str], alpha: float
     return min(out.values()), out
 
 
+#: The group of the rows the pooled rule (before issue 22) is computed over.
+POOLED = "pooled"
+
+
 def in_scope_texts(pool: ExpertPool, rephrasings: bool = True
-                   ) -> tuple[list[tuple[str, str | None]], list[str], list[str]]:
-    """((instruction, task to hide) pairs, source labels, each row's style) of the pool's in-scope
-    calibration texts."""
+                   ) -> tuple[list[tuple[str, str | None]], list[str], list[tuple[str, ...]]]:
+    """((instruction, task to hide) pairs, source labels, each row's groups) of the pool's in-scope
+    calibration texts: ``POOLED`` for every row but the blind set's, and the style of every row
+    routed normally (module docstring)."""
     rows: list[tuple[str, str | None]] = [(x.instruction, x.task) for e in pool for x in e.examples if x.task]
     sources = [f"{len(rows)} example instructions, each with its own task hidden"] if rows else []
-    styles = ["original"] * len(rows)
+    groups: list[tuple[str, ...]] = [(POOLED,)] * len(rows)
     if rephrasings:
         from moira.errors import TaskSetError
         from moira.tasks import default_task_set, load_task_set
@@ -130,7 +139,7 @@ def in_scope_texts(pool: ExpertPool, rephrasings: bool = True
             if hidden:
                 rows += hidden
                 sources.append(f"{len(hidden)} of them again with their own task hidden")
-            styles += [it.style or "plain" for it in dev] + [it.style or "plain" for it in dev if it.task in shown]
+            groups += [(POOLED, it.style or "plain") for it in dev] + [(POOLED,)] * len(hidden)
         from moira.tasks.blind import BLIND_SET
 
         try:
@@ -139,14 +148,14 @@ def in_scope_texts(pool: ExpertPool, rephrasings: bool = True
             blind = []
         if blind:
             rows += [(it.instruction, None) for it in blind]
-            styles += [str(it.style) for it in blind]
+            groups += [(str(it.style),) for it in blind]
             counts = {st: sum(it.style == st for it in blind) for st in dict.fromkeys(str(it.style) for it in blind)}
             sources.append(f"{len(blind)} {BLIND_SET} rows (dev half: "
                            + ", ".join(f"{n} {st}" for st, n in counts.items()) + ")")
     if not rows:
         raise InputError(f"pool {pool.name!r} has no in-scope texts to calibrate on (no examples with a task, "
                          "no catalogue rephrasings)")
-    return rows, sources, styles
+    return rows, sources, groups
 
 
 def best_scores(router: Any, rows: Sequence[tuple[str, str | None]]) -> np.ndarray:
@@ -158,12 +167,12 @@ def best_scores(router: Any, rows: Sequence[tuple[str, str | None]]) -> np.ndarr
 def calibrate_router(router: Any, alpha: float = 0.05, rephrasings: bool = True) -> dict[str, Any]:
     """The calibration record (``moira.experts.manifest.Calibration`` fields) of one router: the
     lowest of the per-style thresholds (module docstring); ``sources`` lists each style's."""
-    rows, sources, styles = in_scope_texts(router.pool, rephrasings=rephrasings)
+    rows, sources, groups = in_scope_texts(router.pool, rephrasings=rephrasings)
     s = best_scores(router, rows)
-    conformal_threshold(s, alpha)  # refuses a pool with too few texts for alpha at all
-    thr, by_style = style_threshold(s, styles, alpha)
-    counts = {st: styles.count(st) for st in by_style}
-    sources = [*sources, "thresholds by style: " + ", ".join(f"{st} {t:.4f} (n {counts[st]})" for st, t in by_style.items())]
+    conformal_threshold(s[[POOLED in g for g in groups]], alpha)  # refuses a pool with too few texts for alpha
+    thr, by_group = style_threshold(s, groups, alpha)
+    counts = {g: sum(g in gs for gs in groups) for g in by_group}
+    sources = [*sources, "thresholds by group: " + ", ".join(f"{g} {t:.4f} (n {counts[g]})" for g, t in by_group.items())]
     return {"router": router.name, "model": router.model_name, "score_threshold": round(thr - 5e-5, 4),
             "alpha": alpha, "n": len(s), "sources": sources}
 
