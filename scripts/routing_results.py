@@ -26,6 +26,8 @@ from pathlib import Path
 
 os.environ.setdefault("MOIRA_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
+
 from moira.benchmarks.routing_eval import evaluate_ood, evaluate_routing, metrics  # noqa: E402
 from moira.benchmarks.routing_table import PLAIN_OPTIONS  # noqa: E402
 from moira.experts import load_pool  # noqa: E402
@@ -340,13 +342,13 @@ def robust_cells(router, pool, calibrate: bool = True) -> dict:
                           ("blind dev", blind, False), ("blind dev LOO", blind, True)):
         if loo and not loo_ok:
             continue
-        res = evaluate_routing(router, its, leave_one_out=loo, progress=False, bootstrap=0)
+        res = evaluate_routing(router, its, leave_one_out=loo, progress=False, bootstrap=0, batch=True)
         if key.startswith("blind"):
             out["by_style"][key] = {k: v.model_dump() for k, v in res.by_style.items()}
             out["f1"].update({f"{key} {k}": v.macro_f1 for k, v in res.by_style.items()})
         else:
             out["f1"][key] = res.macro_f1
-    o = evaluate_ood(router, blind, load_out_of_scope("routing-dev", "dev"), progress=False)
+    o = evaluate_ood(router, blind, load_out_of_scope("routing-dev", "dev"), progress=False, batch=True)
     out["ood_by_kind"] = o.out_abstained_by_kind
     out["in_abstained_by_style"] = o.in_abstained_by_style
     out["objective"] = (sum(out["f1"].values()) + sum(o.out_abstained_by_kind[k] for k in ROBUST_OOD_KINDS)
@@ -434,10 +436,183 @@ def robust_cascade() -> dict:
     return res
 
 
+#: The pool defaults before issue 22, every option named (no option of a newer manifest can leak in);
+#: their calibration records stay in the manifests under their own names.
+_STAGE_BEFORE = {**PLAIN_OPTIONS, "description_weight": 0.3, "template_weight": 1.0, "novelty_threshold": 0.9,
+                 "novel_description_weight": 2.0}
+PREVIOUS_DEFAULTS = {
+    "libero-spatial-goal": ("cascade", {"descriptions": "simple", "mode": "channel", "shortlist": 4, "gate_on": "novelty",
+                                        "lm_weight": 8.0, "embedding_descriptions": "all", "embedding_options": _STAGE_BEFORE}),
+    "libero-suites": ("cascade", {"descriptions": "simple", "mode": "channel", "shortlist": 4, "gate_on": "novelty",
+                                  "lm_weight": 8.0, "embedding_descriptions": "all", "embedding_options": _STAGE_BEFORE}),
+    "gr1-embodiments": ("embedding", {**PLAIN_OPTIONS, "descriptions": "simple"}),
+    "metaworld": ("embedding", {**PLAIN_OPTIONS, "descriptions": "all", "description_weight": 1.0, "template_weight": 1.0,
+                                "template_min_df": 5, "novelty_threshold": 0.8, "novel_description_weight": 2.0}),
+}
+#: Their shipped thresholds (checked, so a comparison never runs on a recalibrated "previous" router).
+PREVIOUS_THRESHOLDS = {"libero-spatial-goal": 1.4266, "libero-suites": 1.4846, "gr1-embodiments": 0.3292,
+                       "metaworld": 1.6598}
+
+
+def _pair(cond: str, kind: str, truth, a_ok, b_ok, a_val: float, b_val: float, extra: dict | None = None) -> dict:
+    from moira.benchmarks.stats import mcnemar_exact_p
+
+    only_new = sum(x and not y for x, y in zip(a_ok, b_ok, strict=True))
+    only_prev = sum(y and not x for x, y in zip(a_ok, b_ok, strict=True))
+    return {"condition": cond, "kind": kind, "n": len(a_ok), "new": a_val, "previous": b_val, "delta": a_val - b_val,
+            "only_new_right": only_new, "only_previous_right": only_prev, "mcnemar_p": mcnemar_exact_p(only_new, only_prev),
+            **(extra or {})}
+
+
+def robust() -> dict:
+    """Issue 22's table: every condition of every built-in pool, the default before issue 22 against
+    the current default on the same rows (test halves: the catalogue's rephrasings and the blind
+    set's, its out-of-scope rows, the built-in out-of-scope set; the originals, which have no
+    halves). Macro-F1 conditions: exact McNemar on the rows only one router routes right, and a 95%
+    interval of Δ macro-F1 that resamples tasks (the same draws for both). Abstention conditions:
+    McNemar on the rows only one router treats right (in-scope: not abstained; out-of-scope:
+    abstained). Holm over the conditions of each pool. Latency: both routers on the same test rows in
+    one process, in alternating order per row, p50 of each."""
+    from moira.benchmarks.stats import holm, macro_f1_difference_bootstrap
+    from moira.tasks import STYLES
+
+    res = {**header(), "test": robust.__doc__, "pools": {}, "cells": [], "latency": {}}
+    lm = make_backend(None)
+    for pool_name, (prev_name, prev_cfg) in PREVIOUS_DEFAULTS.items():
+        pool = load_pool(pool_name)
+        kw = {"backend": lm} if prev_name == "cascade" else {}
+        prev = make_router(prev_name, pool, **kw, **prev_cfg)
+        assert prev.score_threshold == PREVIOUS_THRESHOLDS[pool_name], (pool_name, prev.score_threshold)
+        new = make_router(None, pool, **({"backend": lm} if pool.manifest.routing.router == "cascade" else {}))
+        res["pools"][pool_name] = {"previous": prev.name, "new": new.name, "previous_threshold": prev.score_threshold,
+                                   "new_threshold": new.score_threshold}
+        print(pool_name, prev.name, "->", new.name, flush=True)
+        cat = default_task_set(pool)
+        blind = split_items(load_task_set("routing-dev", pool), "test")
+        cells = []
+        plans = [("originals", load_task_set(cat, pool), False), ("originals LOO", load_task_set(cat, pool), True),
+                 ("rephrasings test", items(pool, True, "test"), False),
+                 ("rephrasings test LOO", items(pool, True, "test"), True),
+                 ("blind test", blind, False), ("blind test LOO", blind, True)]
+        for key, its, loo in plans:
+            if loo and pool_name == "gr1-embodiments":
+                continue  # both GR1 defaults read descriptions only: LOO hides nothing
+            t0 = time.perf_counter()
+            a = evaluate_routing(new, its, leave_one_out=loo, progress=False, bootstrap=0)
+            b = evaluate_routing(prev, its, leave_one_out=loo, progress=False, bootstrap=0)
+            groups = [(key, list(range(len(its))))] if not key.startswith("blind") else [
+                (f"{key} {st}", [i for i, it in enumerate(its) if it.style == st]) for st in STYLES
+                if any(it.style == st for it in its)]
+            for cond, idx in groups:
+                truth = [its[i].expert for i in idx]
+                pa, pb = [a.rows[i].predicted for i in idx], [b.rows[i].predicted for i in idx]
+                fa, fb = metrics(truth, pa, pool.ids)[0], metrics(truth, pb, pool.ids)[0]
+                d, lo, hi = macro_f1_difference_bootstrap(truth, pa, pb, [its[i].task for i in idx], pool.ids)
+                cells.append(_pair(cond, "macro-F1", truth, [x == t for x, t in zip(pa, truth, strict=True)],
+                                   [x == t for x, t in zip(pb, truth, strict=True)], fa, fb, {"delta_ci": [lo, hi]}))
+                if not loo and key != "originals":
+                    ka = [a.rows[i].abstained for i in idx]
+                    kb = [b.rows[i].abstained for i in idx]
+                    cells.append(_pair(f"{cond}: in-scope abstained", "abstained (in scope, lower is better)", truth,
+                                       [not x for x in ka], [not x for x in kb], float(np.mean(ka)), float(np.mean(kb))))
+                print(pool_name, cond, json.dumps({k: cells[-1][k] for k in ("new", "previous", "only_new_right",
+                                                                             "only_previous_right", "mcnemar_p")}), flush=True)
+            res.setdefault("rows", {})[f"{pool_name}/{key}"] = [
+                {"instruction": it.instruction, "task": it.task, "style": it.style, "expert": it.expert,
+                 "new": ra.predicted, "previous": rb.predicted, "new_abstained": ra.abstained,
+                 "previous_abstained": rb.abstained} for it, ra, rb in zip(its, a.rows, b.rows, strict=True)]
+            print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
+        for ood_name, ood_rows, label in (("routing-dev", load_out_of_scope("routing-dev", "test"), "blind out-of-scope"),
+                                          ("out-of-scope", load_out_of_scope("out-of-scope", "test"), "built-in out-of-scope")):
+            da = [new.route(o.instruction).abstained for o in ood_rows]
+            db = [prev.route(o.instruction).abstained for o in ood_rows]
+            for kind in sorted({o.kind for o in ood_rows}):
+                idx = [i for i, o in enumerate(ood_rows) if o.kind == kind]
+                cells.append(_pair(f"{label} test: {kind}", "abstained (out of scope, higher is better)", None,
+                                   [da[i] for i in idx], [db[i] for i in idx], float(np.mean([da[i] for i in idx])),
+                                   float(np.mean([db[i] for i in idx]))))
+                print(pool_name, cells[-1]["condition"], cells[-1]["new"], cells[-1]["previous"], flush=True)
+            res["rows"][f"{pool_name}/{ood_name}"] = [{"instruction": o.instruction, "kind": o.kind, "new_abstained": x,
+                                                      "previous_abstained": y} for o, x, y in zip(ood_rows, da, db, strict=True)]
+        for cell, p in zip(cells, holm([c["mcnemar_p"] for c in cells]), strict=True):
+            cell["mcnemar_p_holm"] = p
+            cell["pool"] = pool_name
+        res["cells"] += cells
+        # Latency: the same test rows, both routers, alternating which goes first.
+        texts = [it.instruction for it in items(pool, True, "test") + blind]
+        lat = {"new": [], "previous": []}
+        for i, t in enumerate(texts):
+            order = (("new", new), ("previous", prev)) if i % 2 == 0 else (("previous", prev), ("new", new))
+            for name, r in order:
+                lat[name].append(r.route(t).latency_ms)
+        res["latency"][pool_name] = {"n": len(texts), "new_p50_ms": float(np.percentile(lat["new"], 50)),
+                                     "previous_p50_ms": float(np.percentile(lat["previous"], 50)),
+                                     "new_p95_ms": float(np.percentile(lat["new"], 95)),
+                                     "previous_p95_ms": float(np.percentile(lat["previous"], 95)),
+                                     "ratio_p50": float(np.percentile(lat["new"], 50) / np.percentile(lat["previous"], 50))}
+        print(pool_name, "latency", json.dumps(res["latency"][pool_name]), flush=True)
+    return res
+
+
+def robust_markdown(res: dict) -> str:
+    """The results page's table from ``routing-robust.json``: one line per pool × condition."""
+    lines = ["| pool | condition | n | previous | new | Δ [95%, tasks resampled] | only new / only previous right | "
+             "McNemar p (Holm) |", "|---|---|---:|---:|---:|---|---:|---:|"]
+    for c in res["cells"]:
+        pct = not c["kind"].startswith("macro")
+        fmt = (lambda x: f"{x:.0%}") if pct else (lambda x: f"{x:.2f}")
+        ci = f" [{c['delta_ci'][0]:+.2f}, {c['delta_ci'][1]:+.2f}]" if c.get("delta_ci") else ""
+        delta = f"{c['delta'] * 100:+.0f} pts" if pct else f"{c['delta']:+.2f}"
+        p, ph = c["mcnemar_p"], c["mcnemar_p_holm"]
+        sig = "**" if ph < 0.05 else ""
+        lines.append(f"| {c['pool']} | {c['condition']} | {c['n']} | {fmt(c['previous'])} | {fmt(c['new'])} | "
+                     f"{delta}{ci} | {c['only_new_right']} / {c['only_previous_right']} | {p:.2g} ({sig}{ph:.2g}{sig}) |")
+    lat = ["| pool | rows | previous p50 ms | new p50 ms | ratio | previous p95 ms | new p95 ms |",
+           "|---|---:|---:|---:|---:|---:|---:|"]
+    for pool, v in res["latency"].items():
+        lat.append(f"| {pool} | {v['n']} | {v['previous_p50_ms']:.1f} | {v['new_p50_ms']:.1f} | {v['ratio_p50']:.2f} | "
+                   f"{v['previous_p95_ms']:.0f} | {v['new_p95_ms']:.0f} |")
+    return "\n".join(lines) + "\n\n" + "\n".join(lat) + "\n"
+
+
+def robust_plot(res: dict, path: Path) -> Path:
+    """Macro-F1 and in-scope abstention per style (blind test half, no LOO), previous against new, per pool."""
+    from moira.benchmarks.plotting import pyplot, save_figure
+    from moira.tasks import STYLES
+
+    plt = pyplot()
+    pools = list(res["pools"])
+    styles = [s for s in STYLES if s != "original"]
+    fig, axes = plt.subplots(2, len(pools), figsize=(3.6 * len(pools), 6.2), sharey="row")
+    by = {(c["pool"], c["condition"]): c for c in res["cells"]}
+    x = np.arange(len(styles))
+    for j, pool in enumerate(pools):
+        for i, (suffix, label) in enumerate((("", "macro-F1 (trained tasks)"), (": in-scope abstained", "in-scope abstained"))):
+            ax = axes[i][j]
+            cs = [by.get((pool, f"blind test {s}{suffix}")) for s in styles]
+            for k, (who, colour) in enumerate((("previous", "#999999"), ("new", "#1f77b4"))):
+                ax.bar(x + (k - 0.5) * 0.38, [c[who] if c else 0 for c in cs], 0.38, label=f"{who} default", color=colour)
+            ax.set_xticks(x, styles, rotation=30)
+            if i == 0:
+                ax.set_title(pool, fontsize=10)
+                ax.set_ylim(0.6, 1.02)
+                ax.axhline(0.97, color="black", lw=0.8, ls="--")
+            else:
+                ax.set_ylim(0, 0.35)
+                ax.axhline(0.05, color="black", lw=0.8, ls="--")
+            if j == 0:
+                ax.set_ylabel(label)
+    axes[0][0].legend(fontsize=8, loc="lower left")
+    fig.suptitle("blind set, test half: previous vs new default (dashed: issue 22 targets)", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 FILES = {"strict": ("routing-strict-loo.json", strict), "novelty": ("routing-novelty-dev.json", novelty), "ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
          "channel": ("routing-channel-suites.json", channel), "paired": ("routing-paired.json", paired),
          "robust-dev": ("routing-robust-dev.json", robust_dev),
-         "robust-cascade": ("routing-robust-cascade-dev.json", robust_cascade)}
+         "robust-cascade": ("routing-robust-cascade-dev.json", robust_cascade),
+         "robust": ("routing-robust.json", robust)}
 
 if __name__ == "__main__":
     if len(sys.argv) != 2 or sys.argv[1] not in FILES:
@@ -450,3 +625,7 @@ if __name__ == "__main__":
     out["load_average_end"] = load_average()
     (OUT / name).write_text(json.dumps(out, indent=2) + "\n")
     print(f"→ {OUT / name}")
+    if sys.argv[1] == "robust":
+        (OUT / "routing-robust-table.md").write_text(robust_markdown(out))
+        robust_plot(out, OUT.parent / "routing-robust-styles.png")
+        print(f"→ {OUT / 'routing-robust-table.md'}, {OUT.parent / 'routing-robust-styles.png'}")

@@ -158,3 +158,12 @@ def test_routing_table_reports_the_blind_set_by_style_beside_out_of_scope_by_kin
     md = style_table(res)
     assert "| metaworld blind test |" in md and "out-of-scope near_miss abstained" in md
     assert "routing-dev" in (tmp_path / "table.md").read_text()
+
+
+def test_batched_evaluation_makes_the_same_decisions():
+    r = make_router("embedding", tiny_pool(), encoder=HashingEncoder(512), descriptions="examples", cache=False)
+    for loo in (False, True):
+        one = evaluate_routing(r, _items(), leave_one_out=loo, progress=False, bootstrap=0)
+        many = evaluate_routing(r, _items(), leave_one_out=loo, progress=False, bootstrap=0, batch=True)
+        assert [x.predicted for x in one.rows] == [x.predicted for x in many.rows]
+        assert [x.confidence for x in one.rows] == pytest.approx([x.confidence for x in many.rows], abs=1e-5)

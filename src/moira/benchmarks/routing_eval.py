@@ -138,6 +138,7 @@ def evaluate_routing(
     tasks_name: str = "",
     progress: bool = True,
     bootstrap: int = 2000,
+    batch: bool = False,
 ) -> RoutingResult:
     """Route every item and score the decisions.
 
@@ -148,6 +149,8 @@ def evaluate_routing(
         tasks_name: the task set's name, for the record.
         progress: draw a progress bar (on stderr).
         bootstrap: replicates of the macro-F1 interval, tasks resampled within each expert (0: none).
+        batch: route all items in one ``route_batch`` call (the same decisions; each latency is then
+            a share of the batch's, not what one robot waits): for grids over many configurations.
     """
     if bootstrap < 0:
         raise InputError(f"bootstrap must be >= 0 replicates, got {bootstrap}")
@@ -160,7 +163,11 @@ def evaluate_routing(
     # Progress goes to stderr so that `--json` on stdout stays one clean object.
     with Progress(*columns, disable=not progress, transient=True, console=Console(stderr=True)) as bar:
         job = bar.add_task(router.name, total=len(items))
-        for it in items:
+        if batch:
+            decisions = router.route_batch([it.instruction for it in items],
+                                           [it.task if leave_one_out else None for it in items])
+            bar.advance(job, len(items))
+        for it in items if not batch else ():
             decisions.append(router.route(it.instruction, exclude_task=it.task if leave_one_out else None))
             bar.advance(job)
     y_true = [it.expert for it in items]
@@ -265,6 +272,7 @@ def evaluate_ood(
     ood_name: str = "",
     split: str = "all",
     progress: bool = True,
+    batch: bool = False,
 ) -> OODResult:
     """Route in-scope ``items`` and out-of-scope rows (``OutOfScopeItem``) and score abstention.
 
@@ -272,6 +280,7 @@ def evaluate_ood(
         router: any registered router (its abstention as configured: calibrated by default).
         items: in-scope rows with their true expert.
         ood: out-of-scope rows (``moira.tasks.splits.load_out_of_scope``).
+        batch: route every row in one ``route_batch`` call (the same decisions).
     """
     from sklearn.metrics import roc_auc_score
 
@@ -283,7 +292,10 @@ def evaluate_ood(
     columns = (TextColumn("[bold]routing[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, disable=not progress, transient=True, console=Console(stderr=True)) as bar:
         job = bar.add_task(router.name, total=len(texts))
-        for t in texts:
+        if batch:
+            decisions = router.route_batch(texts)
+            bar.advance(job, len(texts))
+        for t in texts if not batch else ():
             decisions.append(router.route(t))
             bar.advance(job)
     rows = [OODRow(instruction=it.instruction, expert=it.expert, kind="in-scope", support=_support(d),
