@@ -182,9 +182,10 @@ def test_a_low_scoring_style_lowers_the_threshold_to_its_own():
     # Pooled, the 5 lowest of 100 rows are all "noisy" and set the threshold at the 5th; by style,
     # noisy's own 5th-of-20 threshold is lower: fewer noisy requests abstain.
     scores = [10.0 + i for i in range(80)] + [float(i) for i in range(20)]
-    styles = [("plain",)] * 80 + [("noisy",)] * 20
+    styles = [("pooled",)] * 80 + [("noisy",)] * 20
     thr, by = style_threshold(scores, styles, 0.05)
     assert conformal_threshold(scores, 0.05) == 4.0 and thr == by["noisy"] == 0.0
+    assert by["pooled"] == 13.0  # floor(0.05 * 81) = 4th of the 80 pooled rows: the pooled rule alone
 
 
 def test_in_scope_texts_add_the_blind_sets_dev_half_with_its_styles():

@@ -50,8 +50,12 @@ def test_real_words_change_only_when_far_rarer_than_the_pool_word():
     assert c("open the widow") == "open the window"      # window is 27 x commoner: 5 * 0.01 * 27 > 1
     assert c("close the dour") == "close the door"
     assert c("put the blok on the shelf") == "put the block on the shelf"
-    # "onto" is one edit from "into" and rarer, but far too common to be a slip
-    assert en["onto"] > REAL_WORD_MAX_COUNT and c("put the bowl onto the drawer") == "put the bowl onto the drawer"
+    # "onto" is one edit from "into" and 17 x rarer (at a boost of 10 that would be a slip), but far
+    # too common a word to be one
+    bold = SpellingCorrector.from_texts(VOCAB, max_edit=2, real_word_boost=10.0)
+    assert 10.0 * 0.01 * en["into"] / en["onto"] > 1 and en["onto"] > REAL_WORD_MAX_COUNT
+    assert bold("put the bowl onto the drawer") == "put the bowl onto the drawer"
+    assert bold("open the widow") == "open the window"
     # words of three letters never change by a real-word rule; two letters never change at all
     assert c("put the bowl in the drawer") == "put the bowl in the drawer"
     assert max_edit_for("in", 2) == 0 and max_edit_for("lit", 2) == 1 and max_edit_for("plait", 2) == 2
