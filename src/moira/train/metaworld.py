@@ -77,12 +77,19 @@ DESCRIPTIONS: dict[str, dict[str, str]] = {
 # similarity; an instruction no example comes within cosine 0.8 of (novel: a task no specialist was
 # shown) weighs the description by 2 (docs/results/routing-novelty-dev.json). Training writes it, so a
 # rebuild never silently changes the default router; the comment is written above it.
+# Issue 22 added the instruction's preparation (fillers and polite frames removed, spelling corrected
+# towards the pool's vocabulary, real words at a boost of 10) and 2 x the best word coverage
+# (docs/results/routing-robust.md, chosen on the dev halves of the catalogue and the blind set).
 ROUTING: dict[str, Any] = {"router": "embedding", "descriptions": "all",
                            "options": {"description_weight": 1.0, "template_weight": 1.0, "template_min_df": 5,
-                                       "novelty_threshold": 0.8, "novel_description_weight": 2.0}}
+                                       "novelty_threshold": 0.8, "novel_description_weight": 2.0,
+                                       "normalize": True, "spelling": 2, "spelling_real_words": 10.0,
+                                       "lexical_weight": 2.0}}
 ROUTING_COMMENT = ("# Chosen on the dev half (README): MiniLM over descriptions and trained instructions, plus 1.0 x "
                    "description and 1.0 x template similarity, template words used by >= 5 examples; an instruction "
-                   "no example comes within cosine 0.8 of weighs the description by 2.")
+                   "no example comes within cosine 0.8 of weighs the description by 2. Issue 22 "
+                   "(docs/results/routing-robust.md): fillers and polite frames removed, spelling corrected towards "
+                   "the pool's vocabulary (real words at a boost of 10), 2 x the best word coverage added.")
 # Calibrated abstention of the shipped pool, as `moira calibrate --pool metaworld [--router prompt]`
 # computed it. The thresholds depend only on the examples and descriptions training writes (from the
 # catalogue) and on the catalogue's dev rephrasings, so a rebuild keeps them; rerun `moira calibrate`
@@ -96,6 +103,12 @@ CALIBRATION: list[dict[str, Any]] = [
      "n": 142, "sources": list(_CALIBRATION_SOURCES)},
     {"router": "embedding/all+d1+t1+m5", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.6598, "alpha": 0.05,
      "n": 142, "sources": list(_CALIBRATION_SOURCES)},
+    # Issue 22's default, calibrated by style (moira.routers.calibration) with the blind set's dev half.
+    {"router": "embedding/all+f+s2r10+d1+t1+w2+m5+n0.8d2", "model": "st:all-MiniLM-L6-v2", "score_threshold": 1.9536,
+     "alpha": 0.05, "n": 342, "sources": [
+         *_CALIBRATION_SOURCES, "200 routing-dev rows (dev half: 50 plain, 50 spoken, 50 noisy, 25 verbose, 25 terse)",
+         "thresholds by group: pooled 2.1463 (n 142), plain 2.3338 (n 100), spoken 2.1757 (n 50), noisy 2.1769 (n 50), "
+         "verbose 1.9536 (n 25), terse 2.5098 (n 25)"]},
 ]
 # Decisions whose top probability is below this abstain to the generalist; 0: never by default.
 CONFIDENCE_THRESHOLD = 0.0

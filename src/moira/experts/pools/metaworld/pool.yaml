@@ -12,7 +12,7 @@ backbone:
     hidden: 256
     horizon: 4
 fallback: mw_generalist
-# Chosen on the dev half (README): MiniLM over descriptions and trained instructions, plus 1.0 x description and 1.0 x template similarity, template words used by >= 5 examples; an instruction no example comes within cosine 0.8 of weighs the description by 2.
+# Chosen on the dev half (README): MiniLM over descriptions and trained instructions, plus 1.0 x description and 1.0 x template similarity, template words used by >= 5 examples; an instruction no example comes within cosine 0.8 of weighs the description by 2. Issue 22 (docs/results/routing-robust.md): fillers and polite frames removed, spelling corrected towards the pool's vocabulary (real words at a boost of 10), 2 x the best word coverage added.
 routing:
   router: embedding
   descriptions: all
@@ -22,6 +22,10 @@ routing:
     template_min_df: 5
     novelty_threshold: 0.8
     novel_description_weight: 2.0
+    normalize: true
+    spelling: 2
+    spelling_real_words: 10.0
+    lexical_weight: 2.0
 confidence_threshold: 0.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
@@ -52,6 +56,18 @@ calibration:
   - 46 example instructions, each with its own task hidden
   - 50 metaworld rephrasings (dev half)
   - 46 of them again with their own task hidden
+- router: embedding/all+f+s2r10+d1+t1+w2+m5+n0.8d2
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.9536
+  alpha: 0.05
+  n: 342
+  sources:
+  - 46 example instructions, each with its own task hidden
+  - 50 metaworld rephrasings (dev half)
+  - 46 of them again with their own task hidden
+  - '200 routing-dev rows (dev half: 50 plain, 50 spoken, 50 noisy, 25 verbose, 25 terse)'
+  - 'thresholds by group: pooled 2.1463 (n 142), plain 2.3338 (n 100), spoken 2.1757 (n 50), noisy 2.1769 (n 50), verbose
+    1.9536 (n 25), terse 2.5098 (n 25)'
 experts:
 - id: mw_articulate
   name: Articulated open/close specialist
