@@ -100,8 +100,9 @@ def test_unreachable_lm_endpoint(runner, pool_file):
 MANIFEST_TYPOS = [
     pytest.param({"routing": {"router": "embedding", "options": {"temprature": 0.05}}},
                  "routing.options.temprature: unknown option 'temprature' of router 'embedding'. "
-                 "Did you mean 'temperature'? Allowed: cache, calibrated, description_weight, model, novel_description_weight, novelty_threshold, "
-                 "probe_augment, probe_c, probe_template, score_threshold, temperature, template_min_df, template_weight, "
+                 "Did you mean 'temperature'? Allowed: cache, calibrated, description_weight, lexical_weight, model, "
+                 "normalize, novel_description_weight, novelty_threshold, probe_augment, probe_c, probe_template, "
+                 "score_threshold, spelling, spelling_real_words, temperature, template_min_df, template_weight, "
                  "threshold, top.",
                  id="routing-option-typo"),
     pytest.param({"routing": {"router": "embedding", "options": {"temperature": "low"}}},

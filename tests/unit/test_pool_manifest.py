@@ -104,9 +104,9 @@ MW_CONFIG = {"state_dim": 39, "action_dim": 4, "text_dim": 384, "text_proj": 64,
 TYPOS = [
     pytest.param({"routing": {"router": "embedding", "options": {"temprature": 0.05}}},
                  ["routing.options.temprature", "unknown option 'temprature' of router 'embedding'",
-                  "Did you mean 'temperature'?", ("Allowed: cache, calibrated, description_weight, model, novel_description_weight, novelty_threshold, "
-                   "probe_augment, probe_c, probe_template, score_threshold, temperature, template_min_df, "
-                   "template_weight, threshold, top.")],
+                  "Did you mean 'temperature'?", ("Allowed: cache, calibrated, description_weight, lexical_weight, model, normalize, "
+                   "novel_description_weight, novelty_threshold, probe_augment, probe_c, probe_template, score_threshold, "
+                   "spelling, spelling_real_words, temperature, template_min_df, template_weight, threshold, top.")],
                  id="option-typo"),
     pytest.param({"routing": {"router": "embedding", "options": {"temperature": "cold"}}},
                  ["routing.options.temperature", "valid number", "(got 'cold')"], id="option-wrong-type"),
