@@ -19,7 +19,11 @@ backbone:
 # novel descriptions in an earlier exploration on the same dev cells. Zero-shot: nothing is fitted to
 # the texts. The linear probe (probe_c: 100, template_min_df: 5: logistic regression fitted at load
 # on these texts) is an option (README routing table), not the default: a fitted classifier is not
-# the zero-shot router MoIRA promises.
+# the zero-shot router MoIRA promises. Issue 22 (chosen on the dev halves of the catalogue and the
+# blind set, docs/results/routing-robust.md): before MiniLM reads an instruction, fillers, greetings
+# and polite frames are removed and every word outside the pool's vocabulary that is not English is
+# corrected towards it (within 2 edits); the SmolLM2 stage reads the same text; and 2 x the expert's
+# best word coverage (idf-weighted share of the instruction's words one of its texts holds) is added.
 routing:
   router: cascade
   descriptions: simple
@@ -34,6 +38,9 @@ routing:
       template_weight: 1.0
       novelty_threshold: 0.9
       novel_description_weight: 2.0
+      normalize: true
+      spelling: 2
+      lexical_weight: 2.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
 - router: prompt/channel/simple+x6
@@ -63,15 +70,6 @@ calibration:
   - 20 example instructions, each with its own task hidden
   - 30 libero rephrasings (dev half)
   - 30 of them again with their own task hidden
-- router: cascade/channel/simple/m2/novelty/l8
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.4266
-  alpha: 0.05
-  n: 80
-  sources:
-  - 20 example instructions, each with its own task hidden
-  - 30 libero rephrasings (dev half)
-  - 30 of them again with their own task hidden
 - router: embedding/all+d0.3+t1+n0.9d2
   model: st:all-MiniLM-L6-v2
   score_threshold: 1.4266
@@ -81,6 +79,30 @@ calibration:
   - 20 example instructions, each with its own task hidden
   - 30 libero rephrasings (dev half)
   - 30 of them again with their own task hidden
+- router: cascade/channel/simple/m2/novelty/l8
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.7757
+  alpha: 0.05
+  n: 160
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
+  - 30 of them again with their own task hidden
+  - '80 routing-dev rows (dev half: 20 plain, 20 spoken, 20 noisy, 10 terse, 10 verbose)'
+  - 'thresholds by group: pooled 2.0650 (n 80), plain 2.2155 (n 50), spoken 1.8857 (n 20), noisy 1.8726 (n 20), terse 1.9254
+    (n 10), verbose 1.7757 (n 10)'
+- router: embedding/all+f+s2+d0.3+t1+w2+n0.9d2
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.7757
+  alpha: 0.05
+  n: 160
+  sources:
+  - 20 example instructions, each with its own task hidden
+  - 30 libero rephrasings (dev half)
+  - 30 of them again with their own task hidden
+  - '80 routing-dev rows (dev half: 20 plain, 20 spoken, 20 noisy, 10 terse, 10 verbose)'
+  - 'thresholds by group: pooled 2.0650 (n 80), plain 2.2155 (n 50), spoken 1.8857 (n 20), noisy 1.8726 (n 20), terse 1.9254
+    (n 10), verbose 1.7757 (n 10)'
 experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist

@@ -19,7 +19,11 @@ backbone:
 # novel descriptions in an earlier exploration on the same dev cells. Zero-shot: nothing is fitted to
 # the texts. The linear probe (probe_c: 100, template_min_df: 5: logistic regression fitted at load
 # on these texts) is an option (README routing table), not the default: a fitted classifier is not
-# the zero-shot router MoIRA promises.
+# the zero-shot router MoIRA promises. Issue 22 (chosen on the dev halves of the catalogue and the
+# blind set, docs/results/routing-robust.md): before MiniLM reads an instruction, fillers, greetings
+# and polite frames are removed and every word outside the pool's vocabulary that is not English is
+# corrected towards it (within 2 edits); the SmolLM2 stage reads the same text; and 2 x the expert's
+# best word coverage (idf-weighted share of the instruction's words one of its texts holds) is added.
 routing:
   router: cascade
   descriptions: simple
@@ -34,6 +38,9 @@ routing:
       template_weight: 1.0
       novelty_threshold: 0.9
       novel_description_weight: 2.0
+      normalize: true
+      spelling: 2
+      lexical_weight: 2.0
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
 - router: prompt/channel/simple+x6
@@ -63,15 +70,6 @@ calibration:
   - 40 example instructions, each with its own task hidden
   - 60 libero rephrasings (dev half)
   - 60 of them again with their own task hidden
-- router: cascade/channel/simple/m4/novelty/l8
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 1.4846
-  alpha: 0.05
-  n: 160
-  sources:
-  - 40 example instructions, each with its own task hidden
-  - 60 libero rephrasings (dev half)
-  - 60 of them again with their own task hidden
 - router: embedding/all+d0.3+t1+n0.9d2
   model: st:all-MiniLM-L6-v2
   score_threshold: 1.4846
@@ -81,6 +79,30 @@ calibration:
   - 40 example instructions, each with its own task hidden
   - 60 libero rephrasings (dev half)
   - 60 of them again with their own task hidden
+- router: cascade/channel/simple/m4/novelty/l8
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.7785
+  alpha: 0.05
+  n: 320
+  sources:
+  - 40 example instructions, each with its own task hidden
+  - 60 libero rephrasings (dev half)
+  - 60 of them again with their own task hidden
+  - '160 routing-dev rows (dev half: 40 plain, 40 spoken, 40 noisy, 20 terse, 20 verbose)'
+  - 'thresholds by group: pooled 2.1644 (n 160), plain 2.3248 (n 100), spoken 1.9991 (n 40), noisy 1.8608 (n 40), terse 2.0728
+    (n 20), verbose 1.7786 (n 20)'
+- router: embedding/all+f+s2+d0.3+t1+w2+n0.9d2
+  model: st:all-MiniLM-L6-v2
+  score_threshold: 1.7785
+  alpha: 0.05
+  n: 320
+  sources:
+  - 40 example instructions, each with its own task hidden
+  - 60 libero rephrasings (dev half)
+  - 60 of them again with their own task hidden
+  - '160 routing-dev rows (dev half: 40 plain, 40 spoken, 40 noisy, 20 terse, 20 verbose)'
+  - 'thresholds by group: pooled 2.1644 (n 160), plain 2.3248 (n 100), spoken 1.9991 (n 40), noisy 1.8608 (n 40), terse 2.0728
+    (n 20), verbose 1.7786 (n 20)'
 experts:
 - id: libero_spatial
   name: LIBERO-Spatial specialist
