@@ -583,7 +583,7 @@ def robust_plot(res: dict, path: Path) -> Path:
     plt = pyplot()
     pools = list(res["pools"])
     styles = [s for s in STYLES if s != "original"]
-    fig, axes = plt.subplots(2, len(pools), figsize=(3.6 * len(pools), 6.2), sharey="row")
+    fig, axes = plt.subplots(2, len(pools), figsize=(3.6 * len(pools), 6.2), sharey="row", squeeze=False)
     by = {(c["pool"], c["condition"]): c for c in res["cells"]}
     x = np.arange(len(styles))
     for j, pool in enumerate(pools):
