@@ -144,7 +144,7 @@ def test_routing_table_reports_the_blind_set_by_style_beside_out_of_scope_by_kin
     from moira.benchmarks.routing_table import BLIND_VARIANTS, run_table, style_table
 
     # The hashing encoder stands in for MiniLM: what is checked is the table's arrangement, not MiniLM.
-    monkeypatch.setattr(emb, "default_encoder", lambda model=None: HashingEncoder(256))
+    monkeypatch.setattr(emb, "routing_encoder", lambda model=None: HashingEncoder(256))
     test, test_loo = BLIND_VARIANTS[0], BLIND_VARIANTS[1]
     assert (test.split, test.leave_one_out, test_loo.leave_one_out) == ("test", False, True)
     res = run_table([], pools=("metaworld",), variants=(test, test_loo), out=tmp_path)

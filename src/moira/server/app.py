@@ -3,21 +3,24 @@
 **Websocket at ``/``** (openpi's protocol, for ``openpi_client.WebsocketClientPolicy`` and
 ``moira.client.WebsocketClient``): on connect the server sends one msgpack metadata frame (pool,
 experts, action horizon and dimension, observation keys); then every binary frame from the client is
-a msgpack-numpy observation dict and every reply is ``{"actions": float32[H, A], "expert": ...,
-"routed": bool, "route_ms": ..., "switch_ms": ..., "server_timing": {"infer_ms", "batch_size",
-"server_ms"}}``. A connection is one robot: its episode is routed at its first observation (which
-must carry a ``prompt``) and again whenever the prompt changes (openpi-client's ``reset()`` sends
-nothing, so a new prompt is the episode boundary it gives). An error is one text frame with a
-one-line reason (openpi-client raises ``RuntimeError`` with it), then a close.
+a msgpack-numpy observation dict and every reply is ``{"actions": float32[H, A], "episode_id",
+"expert", "predicted", "out_of_scope": bool, "routed": bool, "route_ms", "switch_ms",
+"server_timing": {"infer_ms", "batch_size", "server_ms"}}``. A connection is one robot: its first
+observation must carry a ``prompt``, and each new prompt starts a new episode (openpi-client's
+``reset()`` sends nothing, so a new prompt is the episode boundary it gives). A refusal (no expert
+fits and no fallback) is a text frame and the connection stays open; any other error is one text
+frame with a one-line reason (openpi-client raises ``RuntimeError`` with it), then a close.
 
 **HTTP**: ``POST /v1/route``, ``POST /v1/episodes``, ``POST /v1/episodes/{id}/act``,
+``GET /v1/episodes/{id}`` (a live or recently ended episode's record, websocket episodes too),
+``POST /v1/pool/reload`` (serve the pool's manifest as it is now: ``moira.server.reload``),
 ``DELETE /v1/episodes/{id}``, ``GET /v1/experts``, ``GET /healthz``, ``GET /metrics``; arrays are
 nested JSON lists; the schema is at ``/openapi.json``.
 
 A token, when set, is read from ``Authorization: Api-Key <token>`` (what openpi-client sends) on the
-websocket handshake and on every ``/v1`` request. Every engine call runs in one worker thread
-(``moira.server.batching``): concurrent observations form mixed-expert batches and the asyncio loop
-never waits on torch.
+websocket handshake and on every ``/v1`` request. Engine work runs on the scheduler's workers
+(``moira.server.scheduler``: continuous batching per lane, routing on its own worker), never on the
+asyncio loop; every limit (``ServerConfig``) is checked before a request is queued.
 
 Usage::
 
@@ -32,6 +35,7 @@ import asyncio
 import contextlib
 import http
 import logging
+import signal
 import socket
 import time
 import uuid
@@ -61,6 +65,7 @@ from moira.server.models import (
     RouteRequest,
     Timing,
 )
+from moira.server.reload import PoolReloader, PoolSource
 from moira.server.state import ServerConfig, ServerState, error_status, observation_from_json, one_line
 from moira.server.websocket import serve_websocket
 
@@ -127,21 +132,33 @@ class _BodyLimit:
         await resp(scope, receive, send)
 
 
-def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
+def build_app(engine: Any, config: ServerConfig | None = None, source: PoolSource | None = None) -> FastAPI:
     """The FastAPI application serving ``engine`` (an ``Engine``).
 
-    The batcher's worker thread starts on first use; the app's lifespan runs the reaper and stops the
-    worker at shutdown.
+    The scheduler's workers start on first use; the app's lifespan runs the reaper and stops the
+    workers at shutdown.
+
+    Args:
+        engine: what serves the robots.
+        config: limits, batching, the token.
+        source: where the pool came from: ``POST /v1/pool/reload`` (and SIGHUP to ``moira serve``)
+            reload it from there (``moira.server.reload``); None: the pool cannot be reloaded.
     """
     config = config or ServerConfig()
     state = ServerState(engine, config)
+    from moira.routers.calibration import calibration_warning
+
+    state.reloader = PoolReloader(engine, source) if source is not None else None
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         reaper = asyncio.create_task(_reap_forever(state))
+        hup = _reload_on_sighup(state) if state.reloader is not None else False
         try:
             yield
         finally:
+            if hup:
+                asyncio.get_running_loop().remove_signal_handler(signal.SIGHUP)
             reaper.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await reaper
@@ -189,8 +206,19 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
     @app.get("/healthz")
     async def healthz() -> dict[str, Any]:
         cache = getattr(engine, "route_cache", None)
-        return {"status": "ok", "pool": state.metadata["pool"], "connections": state.connections,
-                "route_cache": cache.stats() if cache is not None else None}
+        cfg = state.config
+        reloader = state.reloader
+        return {"status": "ok", "pool": state.metadata["pool"], "router": str(state.metadata["router"]),
+                "pool_version": reloader.version if reloader is not None else 1,
+                "pool_fingerprint": reloader.fingerprint if reloader is not None else engine.pool.fingerprint(),
+                # A pool whose router cannot abstain sends "make me a sandwich" to some expert: say so.
+                "calibration_warning": calibration_warning(engine.pool, engine.router),
+                "connections": state.connections, "live_episodes": len(engine.live),
+                "route_cache": cache.stats() if cache is not None else None,
+                "backend": engine.backend.stats() if hasattr(engine.backend, "stats") else None,
+                "limits": {"max_connections": cfg.max_connections, "max_episodes": cfg.max_episodes,
+                           "max_prompt_chars": cfg.max_prompt_chars, "max_frame_bytes": cfg.max_frame_bytes,
+                           "max_episodes_per_connection": cfg.max_episodes_per_connection}}
 
     @app.get("/metrics")
     async def metrics() -> Response:
@@ -213,22 +241,27 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
         state.metrics.requests.labels("http", "route").inc()
         from moira.routers.base import check_instruction
 
-        text = check_instruction(body.instruction)
-        d = (await state.call(lambda: engine.route([text])))[0]  # the fallback rule applied, as for an episode
-        return Decision(**d.to_dict())
+        text = check_instruction(state.check_text(body.instruction))
+        d = await state.scheduler.route_async(text)  # the fallback rule applied, as for an episode
+        return _decision(d)
 
     @app.post("/v1/episodes", dependencies=v1, responses={**ERRORS, 409: {"model": ErrorBody}}, status_code=201)
     async def start_episode(body: EpisodeCreate) -> EpisodeCreated:
         state.metrics.requests.labels("http", "start").inc()
+        from moira.engine import fixed_decision
+        from moira.routers.base import check_instruction
+
+        text = check_instruction(state.check_text(body.instruction))
         eid = body.episode_id or f"http-{uuid.uuid4().hex[:16]}"
-
-        def start() -> Any:
-            if eid in engine.live:
-                raise _Conflict(f"episode {eid!r} is live; end it first or pick another id")
-            return engine.start(body.instruction, episode_id=eid, expert_id=body.expert_id)
-
-        d = await state.call(start)
-        return EpisodeCreated(episode_id=eid, decision=Decision(**d.to_dict()))
+        if eid in engine.live:
+            raise _Conflict(f"episode {eid!r} is live; end it first or pick another id")
+        if body.expert_id is not None:
+            if body.expert_id not in engine.backend.expert_ids:
+                raise UnknownNameError("expert of this server", body.expert_id, engine.backend.expert_ids)
+            d = await state.call(lambda: engine.begin(eid, fixed_decision(text, body.expert_id)))
+        else:
+            d = await state.scheduler.start_async(text, eid)
+        return EpisodeCreated(episode_id=eid, decision=_decision(d))
 
     @app.exception_handler(_Conflict)
     async def _conflict(request: Request, err: Exception) -> JSONResponse:
@@ -239,25 +272,35 @@ def build_app(engine: Any, config: ServerConfig | None = None) -> FastAPI:
         t0 = time.perf_counter()
         state.metrics.requests.labels("http", "act").inc()
         obs = state.check(observation_from_json(body.observation, state.spec))
-
-        def live() -> bool:
-            return episode_id in engine.live
-
-        if not await state.call(live):
+        if episode_id not in engine.live:  # a prompt must not start an episode here: POST /v1/episodes does
             raise UnknownNameError("live episode", episode_id, [])
-        res = await state.batcher.infer_async(episode_id, obs)
+        res = await state.scheduler.infer_async(episode_id, obs)
         return ActResponse(
-            episode_id=episode_id, expert=res.expert, routed=res.routed, actions=np.asarray(res.chunk).tolist(),
+            episode_id=episode_id, expert=res.expert, predicted=res.decision.predicted_id,
+            out_of_scope=bool(res.decision.abstained), routed=res.routed, actions=np.asarray(res.chunk).tolist(),
             route_ms=res.timing["route_ms"], switch_ms=res.timing["switch_ms"],
             server_timing=Timing(infer_ms=res.timing["infer_ms"], batch_size=int(res.timing["batch_size"]),
                                  server_ms=(time.perf_counter() - t0) * 1e3),
         )
+
+    @app.get("/v1/episodes/{episode_id}", dependencies=v1, responses=ERRORS)
+    async def episode_record(episode_id: EpisodeId) -> EpisodeEnded:
+        state.metrics.requests.labels("http", "record").inc()
+        rec = engine.record(episode_id)
+        return EpisodeEnded(**rec.to_dict())
 
     @app.delete("/v1/episodes/{episode_id}", dependencies=v1, responses=ERRORS)
     async def end_episode(episode_id: EpisodeId) -> EpisodeEnded:
         state.metrics.requests.labels("http", "end").inc()
         rec = await state.call(lambda: engine.end(episode_id))
         return EpisodeEnded(**rec.to_dict())
+
+    @app.post("/v1/pool/reload", dependencies=v1, responses={**ERRORS, 409: {"model": ErrorBody}})
+    async def reload_pool() -> dict[str, Any]:
+        """Load the pool again from its manifest and serve it; live episodes keep their experts."""
+        state.metrics.requests.labels("http", "reload").inc()
+        report = await state.reload()
+        return report
 
     @app.websocket("/")
     async def websocket_policy(ws: WebSocket) -> None:
@@ -274,6 +317,10 @@ class _Conflict(Exception):
     pass
 
 
+def _decision(d: Any) -> Decision:
+    return Decision(**d.to_dict(), outcome=d.outcome, reason=d.reason)
+
+
 def _descriptions(expert: Any) -> dict[str, Any]:
     d = getattr(expert, "descriptions", None)
     if d is None:
@@ -281,6 +328,27 @@ def _descriptions(expert: Any) -> dict[str, Any]:
     if hasattr(d, "model_dump"):
         d = d.model_dump()
     return {k: v for k, v in dict(d).items() if isinstance(v, str)}
+
+
+def _reload_on_sighup(state: ServerState) -> bool:
+    """SIGHUP reloads the pool (where the loop runs in the main thread, as under ``moira serve``)."""
+    loop = asyncio.get_running_loop()
+
+    async def reload() -> None:
+        try:
+            report = await state.reload()
+        except Exception as err:  # noqa: BLE001 - the old pool serves on; say why
+            print(f"moira serve: pool reload failed, the old pool serves on: {type(err).__name__}: {one_line(err)}",
+                  flush=True)
+            return
+        print(f"moira serve: pool reloaded (version {report['version']}; added {report['added'] or 'none'}, "
+              f"removed {report['removed'] or 'none'})", flush=True)
+
+    try:
+        loop.add_signal_handler(signal.SIGHUP, lambda: asyncio.ensure_future(reload()))
+    except (RuntimeError, ValueError, NotImplementedError, AttributeError):  # not the main thread, or no SIGHUP
+        return False
+    return True
 
 
 async def _reap_forever(state: ServerState) -> None:
@@ -293,6 +361,11 @@ async def _reap_forever(state: ServerState) -> None:
             continue
         if ended:
             log.info("ended %d abandoned episode(s): %s", len(ended), [r.episode_id for r in ended])
+        if state.reloader is not None and state.reloader.pending:
+            try:  # experts that left the pool go once no episode runs on them
+                await state.call(state.reloader.collect)
+            except Exception:  # noqa: BLE001
+                log.exception("dropping experts that left the pool failed")
 
 
 # -- running it ---------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ __all__ = ["ERRORS", "ActRequest", "ActResponse", "Decision", "EpisodeCreate", "
 
 
 class RouteRequest(BaseModel):
-    instruction: str = Field(description="The task in words.", max_length=4096)
+    instruction: str = Field(description="The task in words (at most the server's max_prompt_chars, 4096 by default).")
 
 
 class Decision(BaseModel):
@@ -26,10 +26,15 @@ class Decision(BaseModel):
     predicted_id: str
     raw_output: str | None = None
     flags: list[str] = []
+    score_threshold: float | None = Field(None, description="The calibrated score threshold the best score was compared with.")
+    confidence_threshold: float = 0.0
+    outcome: str = Field("routed", description="routed | fallback (out of scope, the fallback serves it) | refused.")
+    reason: str | None = Field(None, description="Why it abstained: the number that decided and its threshold.")
 
 
 class EpisodeCreate(BaseModel):
-    instruction: str = Field(description="The task in words; routed unless expert_id is given.", max_length=4096)
+    instruction: str = Field(description="The task in words; routed unless expert_id is given (at most the server's "
+                                         "max_prompt_chars, 4096 by default).")
     expert_id: str | None = Field(None, description="Serve this expert without routing.", max_length=256)
     episode_id: str | None = Field(None, description="The caller's id (default: a new one).",
                                    min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")
@@ -52,7 +57,9 @@ class Timing(BaseModel):
 
 class ActResponse(BaseModel):
     episode_id: str
-    expert: str
+    expert: str = Field(description="The expert serving the episode (the fallback when out of scope).")
+    predicted: str = Field(description="The router's own best pick.")
+    out_of_scope: bool = Field(description="The router abstained: no expert fits, the fallback serves it.")
     routed: bool
     actions: list[list[float]] = Field(description="(H, A) action chunk.")
     route_ms: float
@@ -69,6 +76,7 @@ class EpisodeEnded(BaseModel):
     ended_s: float | None
     expert: str | None
     meta: dict[str, Any]
+    decisions_dropped: int = Field(0, description="Decisions left out between the first and the latest ones.")
 
 
 class ExpertInfo(BaseModel):
