@@ -188,6 +188,51 @@ def test_a_low_scoring_style_lowers_the_threshold_to_its_own():
     assert by["pooled"] == 13.0  # floor(0.05 * 81) = 4th of the 80 pooled rows: the pooled rule alone
 
 
+def test_style_threshold_refuses_bad_alpha_and_no_rows():
+    with pytest.raises(InputError, match=r"alpha must be in \(0, 1\), got 1.0"):
+        style_threshold([1.0], [("pooled",)], 1.0)
+    with pytest.raises(InputError, match="no in-scope scores to calibrate on"):
+        style_threshold([], [], 0.05)
+
+
+class _FakeRouter:
+    """What calibrate_router reads of a router: its pool, name and model (scores come from best_scores)."""
+
+    name, model_name = "embedding/x", "hash"
+
+    def __init__(self, pool):
+        self.pool = pool
+
+
+def _calibrate_with(monkeypatch, scores, groups, alpha=0.05):
+    import moira.routers.calibration as cal
+
+    rows = [(f"text {i}", None) for i in range(len(scores))]
+    monkeypatch.setattr(cal, "in_scope_texts", lambda pool, rephrasings=True: (rows, ["src"], groups))
+    monkeypatch.setattr(cal, "best_scores", lambda router, rows: np.asarray(scores, dtype=float))
+    return calibrate_router(_FakeRouter(tiny_pool()), alpha=alpha)
+
+
+def test_calibrate_router_records_the_lowest_group_threshold_and_lists_every_group(monkeypatch):
+    # 40 pooled rows scoring 10..49 (k = floor(0.05 * 41) = 2: 11.0), 20 spoken rows 5..24 routed
+    # normally (k = 1: 5.0), 20 noisy ones 2..21 (2.0): the noisy group sets the pool's threshold.
+    scores = [10.0 + i for i in range(40)] + [5.0 + i for i in range(20)] + [2.0 + i for i in range(20)]
+    groups = [("pooled",)] * 40 + [("spoken",)] * 20 + [("noisy",)] * 20
+    rec = _calibrate_with(monkeypatch, scores, groups)
+    assert rec["score_threshold"] == round(2.0 - 5e-5, 4) and rec["n"] == 80
+    assert rec["sources"] == ["src", "thresholds by group: pooled 11.0000 (n 40), spoken 5.0000 (n 20), "
+                                     "noisy 2.0000 (n 20)"]
+    # Without the style groups the record is the pooled rule's, as before issue 22.
+    assert _calibrate_with(monkeypatch, scores[:40], groups[:40])["score_threshold"] == round(11.0 - 5e-5, 4)
+
+
+def test_calibrate_router_refuses_too_few_pooled_rows_whatever_the_style_groups(monkeypatch):
+    # 10 pooled rows are too few for alpha 0.05 (19 needed); 100 styled rows do not make up for them,
+    # since a style group of any size contributes (k >= 1).
+    with pytest.raises(InputError, match="19"):
+        _calibrate_with(monkeypatch, [1.0] * 110, [("pooled",)] * 10 + [("noisy",)] * 100)
+
+
 def test_in_scope_texts_add_the_blind_sets_dev_half_with_its_styles():
     pool = load_pool("metaworld")
     rows, sources, groups = in_scope_texts(pool)

@@ -10,7 +10,8 @@ from moira.encoders import HashingEncoder
 from moira.errors import InputError
 from moira.routers import make_router
 from moira.routers.lexical import CoverageIndex
-from moira.routers.normalize import REAL_WORD_MAX_COUNT, SpellingCorrector, english_counts, max_edit_for, strip_fillers
+from moira.routers.normalize import (REAL_WORD_MAX_COUNT, SpellingCorrector, english_counts, max_edit_for, strip_fillers,
+                                     words)
 from moira.testing import tiny_pool
 
 
@@ -122,3 +123,25 @@ def test_lexical_weight_raises_the_covering_experts_score():
 def test_bad_options_are_refused_with_the_value(kw, msg):
     with pytest.raises(InputError, match=msg):
         _router(**kw)
+
+
+def test_words_keep_apostrophes_inside_a_word_and_read_curly_ones():
+    assert words("The peg\u2019s hole, it's 2 cm!") == ["the", "peg's", "hole", "it's", "2", "cm"]
+    assert strip_fillers("Uhh, um\u2026 could you put it\u2019s lid on?") == "put it's lid on"
+
+
+def test_corrector_leaves_numbers_short_words_and_far_words_alone():
+    c = SpellingCorrector.from_texts(VOCAB, max_edit=2)
+    assert c.correct_word("3rd") == "3rd" and c.correct_word("ab") == "ab"   # not alphabetic / too short
+    assert c.correct_word("xylophone") == "xylophone"                        # nothing within 2 edits
+    off = SpellingCorrector.from_texts(VOCAB, max_edit=0)                     # 0 edits: correction off
+    assert off("open the windw") == "open the windw"
+    # one edit allowed on a 4-letter word, two from 5 letters: "bttn" is 2 from "button" (6 letters)
+    assert c.correct_word("butn") == "butn" and c.correct_word("buttn") == "button"
+
+
+def test_coverage_of_words_every_text_holds_is_zero_not_a_division_by_zero():
+    idx = CoverageIndex.build(["open the drawer", "close the drawer"], [True, True])
+    assert idx.coverage("the drawer").tolist() == [0.0, 0.0]   # idf 0 for both words
+    assert idx.coverage("").tolist() == [0.0, 0.0]
+    assert idx.coverage("open it").tolist() == pytest.approx([np.log(2) / (np.log(2) + np.log(4)), 0.0])
