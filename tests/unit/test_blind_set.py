@@ -84,3 +84,14 @@ def test_errors_name_the_problem():
         load_task_set(BLIND_SET, toy)
     with pytest.raises(InputError, match="drop --perturbed"):
         load_task_set(BLIND_SET, load_pool("metaworld"), perturbed=True)
+
+
+def test_a_malformed_row_names_the_file_the_line_the_field_and_the_value(tmp_path, monkeypatch):
+    import moira.tasks.blind as blind
+
+    (tmp_path / "rephrasings.jsonl").write_text(
+        '{"catalogue": "metaworld", "task": "reach-v3", "style": "plain", "instruction": "reach the goal"}\n'
+        '{"catalogue": "metaworld", "task": "reach-v3", "style": "shouted", "instruction": "REACH"}\n')
+    monkeypatch.setattr(blind, "BLIND_DATA", tmp_path)
+    with pytest.raises(TaskSetError, match=r"rephrasings.jsonl:2: style: .*\(got 'shouted'\)"):
+        load_task_set(BLIND_SET, load_pool("metaworld"))

@@ -175,3 +175,31 @@ def test_error_messages_print_brackets_as_written(runner, pool_file):
     res = runner.invoke(app, ["route", "--pool", str(pool_file), "--router", "emb[bold]", "open the drawer"])
     assert res.exit_code == 1
     assert "unknown router 'emb[bold]'" in res.output
+
+
+def test_eval_routing_reports_a_styled_task_file_by_style(runner, pool_file, tmp_path, monkeypatch):
+    import moira.routers.embedding as emb
+    from moira.encoders import HashingEncoder
+
+    monkeypatch.setattr(emb, "routing_encoder", lambda model=None: HashingEncoder(256))
+    tasks = tmp_path / "tasks.jsonl"
+    tasks.write_text("".join(json.dumps(r) + "\n" for r in [
+        {"instruction": "um could you open the top drawer", "expert": "drawer", "style": "spoken"},
+        {"instruction": "top drawer open", "expert": "drawer", "style": "terse"},
+        {"instruction": "put the blak bowl on the plate", "expert": "bowl", "style": "noisy"}]))
+    res = runner.invoke(app, ["eval", "routing", "--pool", str(pool_file), "--tasks", str(tasks)])
+    assert res.exit_code == 0, res.output
+    assert "by style" in res.output and all(s in res.output for s in ("spoken", "terse", "noisy"))
+    res = runner.invoke(app, ["eval", "routing", "--pool", str(pool_file), "--tasks", str(tasks), "--json"])
+    assert set(json.loads(res.stdout)["by_style"]) == {"spoken", "noisy", "terse"}
+    ood = tmp_path / "ood.txt"
+    ood.write_text("tell me a joke\n")
+    res = runner.invoke(app, ["eval", "routing", "--pool", str(pool_file), "--tasks", str(tasks), "--ood", str(ood)])
+    assert res.exit_code == 0, res.output
+    assert "in-scope, spoken:" in res.output and "in-scope, noisy:" in res.output
+
+
+def test_eval_routing_on_the_blind_set_with_a_pool_it_does_not_cover(runner, pool_file):
+    res = runner.invoke(app, ["eval", "routing", "--pool", str(pool_file), "--tasks", "routing-dev"])
+    assert res.exit_code == 1 and "Traceback" not in res.output
+    assert "has no task of pool 'tiny'" in _err(res) and "--tasks" in _err(res)
