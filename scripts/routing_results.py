@@ -8,6 +8,7 @@
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py paired   # docs/results/routing-paired.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust-dev      # docs/results/routing-robust-dev.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust-cascade  # docs/results/routing-robust-cascade-dev.json
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust   # docs/results/routing-robust.json, its page's tables, PNG
 
 Every cell is what ``moira eval routing`` computes (``evaluate_routing`` / ``evaluate_ood``), except
 ``strict``'s, which route each hidden task with its own router and score all rows with the same
@@ -454,7 +455,46 @@ PREVIOUS_THRESHOLDS = {"libero-spatial-goal": 1.4266, "libero-suites": 1.4846, "
                        "metaworld": 1.6598}
 
 
-def _pair(cond: str, kind: str, truth, a_ok, b_ok, a_val: float, b_val: float, extra: dict | None = None) -> dict:
+#: The revision whose manifests hold the defaults before issue 22 (the merge base of issue-22 and main
+#: before issue 22's defaults were written); ``_check_previous`` reads them there, so the hand-written
+#: ``PREVIOUS_DEFAULTS`` cannot drift from what was shipped.
+PREVIOUS_REVISION = "d2e5214"
+_MANIFESTS = {"libero-spatial-goal": "libero-spatial-goal.yaml", "libero-suites": "libero-suites.yaml",
+              "gr1-embodiments": "gr1-embodiments.yaml", "metaworld": "metaworld/pool.yaml"}
+
+
+def _check_previous(pool_name: str, prev) -> None:
+    """Refuse to compare unless ``PREVIOUS_DEFAULTS[pool_name]`` is the routing block of the manifest at
+    ``PREVIOUS_REVISION`` (every option it names has that value, every other option its default) and
+    ``prev``'s threshold is the record that manifest kept for the router's scores."""
+    import subprocess
+
+    import yaml
+
+    text = subprocess.run(["git", "show", f"{PREVIOUS_REVISION}:src/moira/experts/pools/{_MANIFESTS[pool_name]}"],
+                          cwd=OUT.parents[1], capture_output=True, text=True, check=True).stdout
+    old = yaml.safe_load(text)
+    name, cfg = PREVIOUS_DEFAULTS[pool_name]
+    rt = old["routing"]
+    assert rt["router"] == name and rt["descriptions"] == cfg["descriptions"], (pool_name, rt)
+    opts = dict(rt.get("options", {}))
+    stage_old = opts.pop("embedding_options", None)
+    for k, v in opts.items():
+        assert cfg[k] == v, (pool_name, k, cfg[k], v)
+    stage_cfg = cfg.get("embedding_options", cfg)
+    stage_old = stage_old if stage_old is not None else opts
+    for k, v in stage_cfg.items():
+        if k in PLAIN_OPTIONS:
+            assert v == stage_old.get(k, PLAIN_OPTIONS[k]), (pool_name, k, v, stage_old.get(k))
+    stage = getattr(prev, "embedding", prev)
+    rec = [c for c in old["calibration"] if c["router"] == stage.name]
+    assert rec and rec[0]["score_threshold"] == prev.score_threshold == PREVIOUS_THRESHOLDS[pool_name], (
+        pool_name, stage.name, rec, prev.score_threshold)
+
+
+def _pair(cond: str, kind: str, a_ok, b_ok, a_val: float, b_val: float, extra: dict | None = None) -> dict:
+    """One condition of the table: both routers' figure on the same rows and the exact McNemar test
+    on the rows only one of them treats right."""
     from moira.benchmarks.stats import mcnemar_exact_p
 
     only_new = sum(x and not y for x, y in zip(a_ok, b_ok, strict=True))
@@ -464,29 +504,43 @@ def _pair(cond: str, kind: str, truth, a_ok, b_ok, a_val: float, b_val: float, e
             **(extra or {})}
 
 
+def _worse(c: dict) -> bool:
+    """The new default treats fewer of the condition's rows right than the previous one."""
+    return c["only_previous_right"] > c["only_new_right"]
+
+
 def robust() -> dict:
-    """Issue 22's table: every condition of every built-in pool, the default before issue 22 against
-    the current default on the same rows (test halves: the catalogue's rephrasings and the blind
-    set's, its out-of-scope rows, the built-in out-of-scope set; the originals, which have no
-    halves). Macro-F1 conditions: exact McNemar on the rows only one router routes right, and a 95%
-    interval of Δ macro-F1 that resamples tasks (the same draws for both). Abstention conditions:
-    McNemar on the rows only one router treats right (in-scope: not abstained; out-of-scope:
-    abstained). Holm over the conditions of each pool. Latency: both routers on the same test rows in
-    one process, in alternating order per row, p50 of each."""
+    """Issue 22's table: every condition of every built-in pool, the default before issue 22
+    (``PREVIOUS_DEFAULTS``, checked against the manifests at ``PREVIOUS_REVISION``) against the current
+    default on the same rows: the test halves of the catalogue's rephrasings and of the blind set (per
+    style), the originals (which have no halves), with and without leave-one-task-out (not on GR1,
+    whose defaults route by descriptions alone); in-scope abstention per style; the test halves of the
+    blind set's and the built-in out-of-scope requests, by kind. Macro-F1 conditions: exact McNemar on
+    the rows only one router routes right, and a 95% interval of Δ macro-F1 that resamples tasks (the
+    same draws for both). Abstention conditions: McNemar on the rows only one router treats right
+    (in scope: not abstained; out of scope: abstained). Holm over every condition of the table (all
+    pools). Beside the table, not in Holm's family: all 100 of the blind set's out-of-scope requests by
+    kind (the dev half among them chose the defaults). Latency: both routers on the same test rows in
+    one process, interleaved (alternating which goes first per row), p50 and p95 of each and the p50
+    ratio; the load average before and after each pool's latency loop is recorded."""
     from moira.benchmarks.stats import holm, macro_f1_difference_bootstrap
     from moira.tasks import STYLES
 
-    res = {**header(), "test": robust.__doc__, "pools": {}, "cells": [], "latency": {}}
+    res = {**header(), "test": robust.__doc__, "previous_revision": PREVIOUS_REVISION, "pools": {}, "cells": [],
+           "ood_all": [], "latency": {}, "rows": {}}
     lm = make_backend(None)
     for pool_name, (prev_name, prev_cfg) in PREVIOUS_DEFAULTS.items():
+        t_pool = time.perf_counter()
         pool = load_pool(pool_name)
         kw = {"backend": lm} if prev_name == "cascade" else {}
         prev = make_router(prev_name, pool, **kw, **prev_cfg)
-        assert prev.score_threshold == PREVIOUS_THRESHOLDS[pool_name], (pool_name, prev.score_threshold)
+        _check_previous(pool_name, prev)
         new = make_router(None, pool, **({"backend": lm} if pool.manifest.routing.router == "cascade" else {}))
-        res["pools"][pool_name] = {"previous": prev.name, "new": new.name, "previous_threshold": prev.score_threshold,
-                                   "new_threshold": new.score_threshold}
-        print(pool_name, prev.name, "->", new.name, flush=True)
+        stage = getattr(new, "embedding", new)
+        res["pools"][pool_name] = {"previous": prev.name, "new": new.name,
+                                   "previous_stage": getattr(prev, "embedding", prev).name, "new_stage": stage.name,
+                                   "previous_threshold": prev.score_threshold, "new_threshold": new.score_threshold}
+        print(pool_name, res["pools"][pool_name], flush=True)
         cat = default_task_set(pool)
         blind = split_items(load_task_set("routing-dev", pool), "test")
         cells = []
@@ -496,10 +550,11 @@ def robust() -> dict:
                  ("blind test", blind, False), ("blind test LOO", blind, True)]
         for key, its, loo in plans:
             if loo and pool_name == "gr1-embodiments":
-                continue  # both GR1 defaults read descriptions only: LOO hides nothing
+                continue  # both GR1 defaults route by descriptions alone: no example to hide
             t0 = time.perf_counter()
-            a = evaluate_routing(new, its, leave_one_out=loo, progress=False, bootstrap=0)
-            b = evaluate_routing(prev, its, leave_one_out=loo, progress=False, bootstrap=0)
+            # batch=True: the same decisions as one route() per row (tested); latency is measured below.
+            a = evaluate_routing(new, its, leave_one_out=loo, progress=False, bootstrap=0, batch=True)
+            b = evaluate_routing(prev, its, leave_one_out=loo, progress=False, bootstrap=0, batch=True)
             groups = [(key, list(range(len(its))))] if not key.startswith("blind") else [
                 (f"{key} {st}", [i for i, it in enumerate(its) if it.style == st]) for st in STYLES
                 if any(it.style == st for it in its)]
@@ -508,71 +563,144 @@ def robust() -> dict:
                 pa, pb = [a.rows[i].predicted for i in idx], [b.rows[i].predicted for i in idx]
                 fa, fb = metrics(truth, pa, pool.ids)[0], metrics(truth, pb, pool.ids)[0]
                 d, lo, hi = macro_f1_difference_bootstrap(truth, pa, pb, [its[i].task for i in idx], pool.ids)
-                cells.append(_pair(cond, "macro-F1", truth, [x == t for x, t in zip(pa, truth, strict=True)],
-                                   [x == t for x, t in zip(pb, truth, strict=True)], fa, fb, {"delta_ci": [lo, hi]}))
-                if not loo and key != "originals":
-                    ka = [a.rows[i].abstained for i in idx]
-                    kb = [b.rows[i].abstained for i in idx]
-                    cells.append(_pair(f"{cond}: in-scope abstained", "abstained (in scope, lower is better)", truth,
-                                       [not x for x in ka], [not x for x in kb], float(np.mean(ka)), float(np.mean(kb))))
+                cells.append(_pair(cond, "macro-F1", [x == t for x, t in zip(pa, truth, strict=True)],
+                                   [x == t for x, t in zip(pb, truth, strict=True)], fa, fb,
+                                   {"delta_ci": [lo, hi], "tasks": len({its[i].task for i in idx})}))
                 print(pool_name, cond, json.dumps({k: cells[-1][k] for k in ("new", "previous", "only_new_right",
                                                                              "only_previous_right", "mcnemar_p")}), flush=True)
-            res.setdefault("rows", {})[f"{pool_name}/{key}"] = [
+                if not loo:
+                    ka = [a.rows[i].abstained for i in idx]
+                    kb = [b.rows[i].abstained for i in idx]
+                    cells.append(_pair(f"{cond}: in-scope abstained", "abstained (in scope, lower is better)",
+                                       [not x for x in ka], [not x for x in kb], float(np.mean(ka)), float(np.mean(kb))))
+            res["rows"][f"{pool_name}/{key}"] = [
                 {"instruction": it.instruction, "task": it.task, "style": it.style, "expert": it.expert,
                  "new": ra.predicted, "previous": rb.predicted, "new_abstained": ra.abstained,
                  "previous_abstained": rb.abstained} for it, ra, rb in zip(its, a.rows, b.rows, strict=True)]
             print(f"  {time.perf_counter() - t0:.0f} s", flush=True)
-        for ood_name, ood_rows, label in (("routing-dev", load_out_of_scope("routing-dev", "test"), "blind out-of-scope"),
-                                          ("out-of-scope", load_out_of_scope("out-of-scope", "test"), "built-in out-of-scope")):
-            da = [new.route(o.instruction).abstained for o in ood_rows]
-            db = [prev.route(o.instruction).abstained for o in ood_rows]
-            for kind in sorted({o.kind for o in ood_rows}):
-                idx = [i for i, o in enumerate(ood_rows) if o.kind == kind]
-                cells.append(_pair(f"{label} test: {kind}", "abstained (out of scope, higher is better)", None,
-                                   [da[i] for i in idx], [db[i] for i in idx], float(np.mean([da[i] for i in idx])),
-                                   float(np.mean([db[i] for i in idx]))))
-                print(pool_name, cells[-1]["condition"], cells[-1]["new"], cells[-1]["previous"], flush=True)
-            res["rows"][f"{pool_name}/{ood_name}"] = [{"instruction": o.instruction, "kind": o.kind, "new_abstained": x,
-                                                      "previous_abstained": y} for o, x, y in zip(ood_rows, da, db, strict=True)]
-        for cell, p in zip(cells, holm([c["mcnemar_p"] for c in cells]), strict=True):
-            cell["mcnemar_p_holm"] = p
+        for ood_name, label in (("routing-dev", "blind out-of-scope"), ("out-of-scope", "built-in out-of-scope")):
+            rows_all = load_out_of_scope(ood_name, "all")
+            test_set = {o.instruction for o in load_out_of_scope(ood_name, "test")}
+            da = [d.abstained for d in new.route_batch([o.instruction for o in rows_all])]
+            db = [d.abstained for d in prev.route_batch([o.instruction for o in rows_all])]
+            for kind in sorted({o.kind for o in rows_all}):
+                for half, target in (("test", cells), ("all", res["ood_all"])):
+                    idx = [i for i, o in enumerate(rows_all) if o.kind == kind and (half == "all" or o.instruction in test_set)]
+                    if half == "all" and ood_name != "routing-dev":
+                        continue
+                    cell = _pair(f"{label} {half}: {kind}", "abstained (out of scope, higher is better)",
+                                 [da[i] for i in idx], [db[i] for i in idx], float(np.mean([da[i] for i in idx])),
+                                 float(np.mean([db[i] for i in idx])))
+                    if half == "all":
+                        cell["pool"] = pool_name
+                    target.append(cell)
+                    print(pool_name, cell["condition"], cell["new"], cell["previous"], flush=True)
+            res["rows"][f"{pool_name}/{ood_name}"] = [
+                {"instruction": o.instruction, "kind": o.kind, "test_half": o.instruction in test_set,
+                 "new_abstained": x, "previous_abstained": y} for o, x, y in zip(rows_all, da, db, strict=True)]
+        for cell in cells:
             cell["pool"] = pool_name
         res["cells"] += cells
-        # Latency: the same test rows, both routers, alternating which goes first.
+        # Latency: the same test rows, both routers, interleaved, alternating which goes first.
         texts = [it.instruction for it in items(pool, True, "test") + blind]
         lat = {"new": [], "previous": []}
+        load_before = load_average()
         for i, t in enumerate(texts):
             order = (("new", new), ("previous", prev)) if i % 2 == 0 else (("previous", prev), ("new", new))
             for name, r in order:
                 lat[name].append(r.route(t).latency_ms)
-        res["latency"][pool_name] = {"n": len(texts), "new_p50_ms": float(np.percentile(lat["new"], 50)),
-                                     "previous_p50_ms": float(np.percentile(lat["previous"], 50)),
+        p50 = {k: float(np.percentile(v, 50)) for k, v in lat.items()}
+        res["latency"][pool_name] = {"n": len(texts), "new_p50_ms": p50["new"], "previous_p50_ms": p50["previous"],
                                      "new_p95_ms": float(np.percentile(lat["new"], 95)),
                                      "previous_p95_ms": float(np.percentile(lat["previous"], 95)),
-                                     "ratio_p50": float(np.percentile(lat["new"], 50) / np.percentile(lat["previous"], 50))}
-        print(pool_name, "latency", json.dumps(res["latency"][pool_name]), flush=True)
+                                     "ratio_p50": p50["new"] / p50["previous"],
+                                     "load_average_before": load_before, "load_average_after": load_average()}
+        print(pool_name, "latency", json.dumps(res["latency"][pool_name]),
+              f"pool total {time.perf_counter() - t_pool:.0f} s", flush=True)
+    for cell, p in zip(res["cells"], holm([c["mcnemar_p"] for c in res["cells"]]), strict=True):
+        cell["mcnemar_p_holm"] = p
+    res["holm_family"] = len(res["cells"])
+    res["acceptance"] = robust_acceptance(res)
     return res
 
 
+#: Issue 22's acceptance targets that name a figure: leave-one-task-out on the test half, per pool.
+LOO_TARGETS = {"libero-spatial-goal": 0.93, "libero-suites": 0.83, "metaworld": 0.87}
+BLIND_STYLES = ("plain", "spoken", "noisy", "terse", "verbose")
+
+
+def robust_acceptance(res: dict) -> list[dict]:
+    """Each acceptance target of issue 22, per pool where it applies: the figure, the bound, met or not."""
+    by = {(c["pool"], c["condition"]): c for c in res["cells"]}
+    out = []
+
+    def add(target: str, pool: str, cond: str, value: float, ok: bool) -> None:
+        out.append({"target": target, "pool": pool, "condition": cond, "value": value, "met": bool(ok)})
+
+    for pool in res["pools"]:
+        for st in BLIND_STYLES:
+            c = by[(pool, f"blind test {st}")]
+            add("macro-F1 on trained tasks >= 0.97 in every style", pool, c["condition"], c["new"], c["new"] >= 0.97)
+        c = by[(pool, "rephrasings test")]
+        add("macro-F1 on trained tasks >= 0.97 in every style", pool, c["condition"], c["new"], c["new"] >= 0.97)
+        c = by[(pool, "originals")]
+        add("original instructions 1.00", pool, c["condition"], c["new"], c["new"] >= 1.0)
+        if pool in LOO_TARGETS:
+            c = by[(pool, "rephrasings test LOO")]
+            add(f"leave-one-task-out >= {LOO_TARGETS[pool]:.2f} (the figure before)", pool, c["condition"], c["new"],
+                c["new"] >= LOO_TARGETS[pool])
+            for st in BLIND_STYLES:
+                c = by[(pool, f"blind test LOO {st}")]
+                add("leave-one-task-out: no style below 0.80", pool, c["condition"], c["new"], c["new"] >= 0.80)
+        for cond in ([f"blind test {st}: in-scope abstained" for st in BLIND_STYLES]
+                     + ["rephrasings test: in-scope abstained", "originals: in-scope abstained"]):
+            c = by[(pool, cond)]
+            add("in-scope abstention <= 5% in every style", pool, cond, c["new"], c["new"] <= 0.05)
+        for kind in ("chore", "non_robot"):
+            c = by[(pool, f"blind out-of-scope test: {kind}")]
+            add("out-of-scope abstention >= 95% (blind set's chores, non-robot requests)", pool, c["condition"],
+                c["new"], c["new"] >= 0.95)
+        worse = [c for c in res["cells"] if c["pool"] == pool and _worse(c) and c["mcnemar_p_holm"] < 0.05]
+        add("no condition worse than the previous default (paired, 5% after Holm)", pool,
+            "; ".join(c["condition"] for c in worse) or "none", len(worse), not worse)
+        lat = res["latency"][pool]
+        add("routing latency p50 <= 1.2 x the previous default's", pool, "p50 ratio", lat["ratio_p50"],
+            lat["ratio_p50"] <= 1.2)
+    return out
+
+
 def robust_markdown(res: dict) -> str:
-    """The results page's table from ``routing-robust.json``: one line per pool × condition."""
+    """The results page's tables from ``routing-robust.json``: every condition, previous and new, the
+    paired test; the blind set's 100 out-of-scope requests; latency; the acceptance targets."""
+    def fmt(c, x):
+        return f"{x:.0%}" if not c["kind"].startswith("macro") else f"{x:.2f}"
+
     lines = ["| pool | condition | n | previous | new | Δ [95%, tasks resampled] | only new / only previous right | "
              "McNemar p (Holm) |", "|---|---|---:|---:|---:|---|---:|---:|"]
     for c in res["cells"]:
         pct = not c["kind"].startswith("macro")
-        fmt = (lambda x: f"{x:.0%}") if pct else (lambda x: f"{x:.2f}")
         ci = f" [{c['delta_ci'][0]:+.2f}, {c['delta_ci'][1]:+.2f}]" if c.get("delta_ci") else ""
         delta = f"{c['delta'] * 100:+.0f} pts" if pct else f"{c['delta']:+.2f}"
         p, ph = c["mcnemar_p"], c["mcnemar_p_holm"]
         sig = "**" if ph < 0.05 else ""
-        lines.append(f"| {c['pool']} | {c['condition']} | {c['n']} | {fmt(c['previous'])} | {fmt(c['new'])} | "
+        lines.append(f"| {c['pool']} | {c['condition']} | {c['n']} | {fmt(c, c['previous'])} | {fmt(c, c['new'])} | "
                      f"{delta}{ci} | {c['only_new_right']} / {c['only_previous_right']} | {p:.2g} ({sig}{ph:.2g}{sig}) |")
+    ood = ["| pool | blind set, all 100 out-of-scope requests | n | previous | new | only new / only previous right | "
+           "McNemar p (not adjusted) |", "|---|---|---:|---:|---:|---:|---:|"]
+    for c in res["ood_all"]:
+        ood.append(f"| {c['pool']} | {c['condition'].split(': ')[1]} | {c['n']} | {c['previous']:.0%} | {c['new']:.0%} | "
+                   f"{c['only_new_right']} / {c['only_previous_right']} | {c['mcnemar_p']:.2g} |")
     lat = ["| pool | rows | previous p50 ms | new p50 ms | ratio | previous p95 ms | new p95 ms |",
            "|---|---:|---:|---:|---:|---:|---:|"]
     for pool, v in res["latency"].items():
         lat.append(f"| {pool} | {v['n']} | {v['previous_p50_ms']:.1f} | {v['new_p50_ms']:.1f} | {v['ratio_p50']:.2f} | "
                    f"{v['previous_p95_ms']:.0f} | {v['new_p95_ms']:.0f} |")
-    return "\n".join(lines) + "\n\n" + "\n".join(lat) + "\n"
+    acc = ["| target | pool | condition | new | met |", "|---|---|---|---:|---|"]
+    for a in res["acceptance"]:
+        v = a["value"]
+        shown = f"{v:.0%}" if "abstention" in a["target"] else (str(v) if isinstance(v, int) else f"{v:.2f}")
+        acc.append(f"| {a['target']} | {a['pool']} | {a['condition']} | {shown} | {'met' if a['met'] else '**missed**'} |")
+    return "\n\n".join("\n".join(t) for t in (lines, ood, lat, acc)) + "\n"
 
 
 def robust_plot(res: dict, path: Path) -> Path:
@@ -608,6 +736,23 @@ def robust_plot(res: dict, path: Path) -> Path:
     return save_figure(fig, path)
 
 
+#: The generated part of a results page lies between these two lines.
+MARKERS = ("<!-- generated by scripts/routing_results.py: start -->", "<!-- generated by scripts/routing_results.py: end -->")
+
+
+def write_between_markers(page: Path, text: str) -> None:
+    """Replace what lies between ``MARKERS`` in ``page`` (the hand-written rest stays); a page without
+    them gets them, with ``text``, at its end."""
+    old = page.read_text() if page.exists() else ""
+    start, end = MARKERS
+    if start in old and end in old:
+        head, rest = old.split(start, 1)
+        tail = rest.split(end, 1)[1]
+    else:
+        head, tail = old + ("\n" if old else ""), "\n"
+    page.write_text(f"{head}{start}\n\n{text}\n{end}{tail}")
+
+
 FILES = {"strict": ("routing-strict-loo.json", strict), "novelty": ("routing-novelty-dev.json", novelty), "ood": ("routing-ood.json", ood), "cascade": ("routing-cascade.json", cascade),
          "channel": ("routing-channel-suites.json", channel), "paired": ("routing-paired.json", paired),
          "robust-dev": ("routing-robust-dev.json", robust_dev),
@@ -626,6 +771,7 @@ if __name__ == "__main__":
     (OUT / name).write_text(json.dumps(out, indent=2) + "\n")
     print(f"→ {OUT / name}")
     if sys.argv[1] == "robust":
-        (OUT / "routing-robust-table.md").write_text(robust_markdown(out))
+        page = OUT / "routing-robust.md"
+        write_between_markers(page, robust_markdown(out))
         robust_plot(out, OUT.parent / "routing-robust-styles.png")
-        print(f"→ {OUT / 'routing-robust-table.md'}, {OUT.parent / 'routing-robust-styles.png'}")
+        print(f"→ {page} (its generated tables), {OUT.parent / 'routing-robust-styles.png'}")
