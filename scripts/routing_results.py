@@ -9,6 +9,7 @@
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust-dev      # docs/results/routing-robust-dev.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust-cascade  # docs/results/routing-robust-cascade-dev.json
     MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust   # docs/results/routing-robust.json, its page's tables, PNG
+    MOIRA_NUM_THREADS=1 .venv/bin/python scripts/routing_results.py robust-gate  # docs/results/routing-robust-gate.json
 
 Every cell is what ``moira eval routing`` computes (``evaluate_routing`` / ``evaluate_ood``), except
 ``strict``'s, which route each hidden task with its own router and score all rows with the same
@@ -624,6 +625,22 @@ def robust() -> dict:
     return res
 
 
+def robust_gate() -> dict:
+    """Why the LIBERO cascades' latency moves: the share of ``robust``'s latency rows (the same test
+    rows) whose MiniLM stage flags them novel, which sends them to SmolLM2 (the LM itself is not run)."""
+    res = {**header(), "pools": {}}
+    for pool_name in ("libero-spatial-goal", "libero-suites"):
+        pool = load_pool(pool_name)
+        prev = make_router(PREVIOUS_DEFAULTS[pool_name][0], pool, **PREVIOUS_DEFAULTS[pool_name][1]).embedding
+        new = make_router(None, pool).embedding
+        texts = [it.instruction for it in items(pool, True, "test") + split_items(load_task_set("routing-dev", pool), "test")]
+        res["pools"][pool_name] = {"n": len(texts), **{
+            f"{who}_to_lm": float(np.mean(["novel" in f for f in r.score_batch(texts, [None] * len(texts))[3]]))
+            for who, r in (("previous", prev), ("new", new))}}
+        print(pool_name, json.dumps(res["pools"][pool_name]), flush=True)
+    return res
+
+
 #: Issue 22's acceptance targets that name a figure: leave-one-task-out on the test half, per pool.
 LOO_TARGETS = {"libero-spatial-goal": 0.93, "libero-suites": 0.83, "metaworld": 0.87}
 BLIND_STYLES = ("plain", "spoken", "noisy", "terse", "verbose")
@@ -757,7 +774,7 @@ FILES = {"strict": ("routing-strict-loo.json", strict), "novelty": ("routing-nov
          "channel": ("routing-channel-suites.json", channel), "paired": ("routing-paired.json", paired),
          "robust-dev": ("routing-robust-dev.json", robust_dev),
          "robust-cascade": ("routing-robust-cascade-dev.json", robust_cascade),
-         "robust": ("routing-robust.json", robust)}
+         "robust": ("routing-robust.json", robust), "robust-gate": ("routing-robust-gate.json", robust_gate)}
 
 if __name__ == "__main__":
     if len(sys.argv) != 2 or sys.argv[1] not in FILES:
