@@ -137,10 +137,11 @@ class EmbeddingRouter(ScoringRouter):
         top: keep only the ``top`` experts in each decision record.
         description_weight: fusion weight of the best description similarity (see ``EmbeddingOptions``).
         template_weight: fusion weight of the template similarity (see ``EmbeddingOptions``).
-        novelty_threshold, novel_description_weight: the novelty test and the description weight
-            of novel instructions' probabilities (see ``EmbeddingOptions``).
-        normalize, spelling: what is done to an instruction before it is embedded (see
-            ``EmbeddingOptions``); the decision keeps the instruction as it was given.
+        normalize: remove fillers and polite frames before embedding (see ``EmbeddingOptions``); the
+            decision keeps the instruction as it was given.
+        spelling: correct words towards the pool's vocabulary within this many edits (0: off).
+        spelling_real_words: the boost that lets a real English word be corrected too (0: never).
+        lexical_weight: fusion weight of the best word coverage (``moira.routers.lexical``).
         score_threshold: abstain when the best score is below this (default: the pool's calibration).
         calibrated: use the pool's calibrated score threshold for this router.
         template_min_df: how many examples must use a word for it to be a template word.
