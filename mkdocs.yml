@@ -51,6 +51,7 @@ nav:
       - Overview: results/index.md
       - "Routing: out-of-scope requests": results/routing-abstention.md
       - "Routing: quality and unseen tasks": results/routing.md
+      - "Routing: spoken, mistyped and terse instructions": results/routing-robust.md
       - "Routing: prompt-router ablation": results/lm-ablation.md
       - "Routing: latency and start-up": results/routing-latency.md
       - "CLI start-up without torch": results/cli-startup.md
