@@ -9,17 +9,12 @@ description: 'The paper''s GR1 setting: one LoRA specialist on GR00T-N1-2B per G
   waist, full upper body).'
 backbone:
   kind: gr00t-n1-2b
-# Measured best (README routing table): MiniLM over the simple descriptions. Issue 22 (chosen on the
-# dev halves, docs/results/routing-robust.md): words outside the pool's vocabulary corrected towards
-# it (within 2 edits; a real English word only when the pool word is far commoner, boost 5), and
-# 0.25 x the best word coverage of a description added, which also lowers a chore's score.
+# Measured best (README routing table): MiniLM over the simple descriptions. Issue 22's candidate
+# (spelling s2r5, 0.25 x word coverage, calibrated by style) is not adopted here: it abstained on 90%
+# of the built-in out-of-scope test half, below issue 9's 95% (docs/results/routing-robust.md).
 routing:
   router: embedding
   descriptions: simple
-  options:
-    spelling: 2
-    spelling_real_words: 5.0
-    lexical_weight: 0.25
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
 - router: embedding/simple
@@ -40,18 +35,6 @@ calibration:
   - 3 example instructions, each with its own task hidden
   - 30 gr1 rephrasings (dev half)
   - 4 of them again with their own task hidden
-- router: embedding/simple+s2r5+w0.25
-  model: st:all-MiniLM-L6-v2
-  score_threshold: 0.2993
-  alpha: 0.05
-  n: 145
-  sources:
-  - 3 example instructions, each with its own task hidden
-  - 30 gr1 rephrasings (dev half)
-  - 4 of them again with their own task hidden
-  - '108 routing-dev rows (dev half: 27 plain, 27 spoken, 27 noisy, 14 terse, 13 verbose)'
-  - 'thresholds by group: pooled 0.3785 (n 37), plain 0.3785 (n 57), spoken 0.3333 (n 27), noisy 0.3089 (n 27), terse 0.4126
-    (n 14), verbose 0.2993 (n 13)'
 experts:
 - id: gr1_arms_only
   name: GR1 arms-only specialist
