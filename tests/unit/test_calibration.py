@@ -20,6 +20,7 @@ from moira.routers.calibration import (
     conformal_threshold,
     in_scope_texts,
     render_calibration,
+    style_threshold,
     write_calibration,
 )
 from moira.testing import TINY_POOL, EchoBackend, hashing_encoder, tiny_pool
@@ -162,18 +163,111 @@ def test_write_calibration_keeps_comments_and_other_routers_records(tmp_path):
     assert [(r.router, r.score_threshold) for r in recs] == [("embedding/simple", 0.5), ("embedding/examples", 0.25)]
 
 
+def test_style_threshold_is_the_lowest_per_style_conformal_threshold():
+    plain = list(np.arange(1.0, 101.0))           # 100 rows: k = floor(0.05 * 101) = 5 -> 5.0
+    noisy = list(np.arange(0.5, 20.5, 1.0))       # 20 rows: k = 1 -> 0.5
+    terse = [3.0, 4.0, 9.0]                       # 3 rows: too few for alpha, k = 1 -> 3.0
+    thr, by = style_threshold(plain + noisy + terse, [("plain",)] * 100 + [("noisy",)] * 20 + [("terse",)] * 3, 0.05)
+    assert by == {"plain": 5.0, "noisy": 0.5, "terse": 3.0} and thr == 0.5
+    # One group alone is the pooled rule; a row may be in two groups.
+    s = list(np.random.default_rng(0).normal(size=60))
+    assert style_threshold(s, [("pooled",)] * 60, 0.1)[0] == conformal_threshold(s, 0.1)
+    thr, by = style_threshold([1.0, 2.0, 3.0], [("pooled", "plain"), ("pooled",), ("plain",)], 0.5)
+    assert by == {"pooled": 1.0, "plain": 1.0}
+    with pytest.raises(InputError, match="3 scores for 2 rows"):
+        style_threshold([1.0, 2.0, 3.0], [("a",), ("b",)], 0.05)
+
+
+def test_a_low_scoring_style_lowers_the_threshold_to_its_own():
+    # Pooled, the 5 lowest of 100 rows are all "noisy" and set the threshold at the 5th; by style,
+    # noisy's own 5th-of-20 threshold is lower: fewer noisy requests abstain.
+    scores = [10.0 + i for i in range(80)] + [float(i) for i in range(20)]
+    styles = [("pooled",)] * 80 + [("noisy",)] * 20
+    thr, by = style_threshold(scores, styles, 0.05)
+    assert conformal_threshold(scores, 0.05) == 4.0 and thr == by["noisy"] == 0.0
+    assert by["pooled"] == 13.0  # floor(0.05 * 81) = 4th of the 80 pooled rows: the pooled rule alone
+
+
+def test_style_threshold_refuses_bad_alpha_and_no_rows():
+    with pytest.raises(InputError, match=r"alpha must be in \(0, 1\), got 1.0"):
+        style_threshold([1.0], [("pooled",)], 1.0)
+    with pytest.raises(InputError, match="no in-scope scores to calibrate on"):
+        style_threshold([], [], 0.05)
+
+
+class _FakeRouter:
+    """What calibrate_router reads of a router: its pool, name and model (scores come from best_scores)."""
+
+    name, model_name = "embedding/x", "hash"
+
+    def __init__(self, pool):
+        self.pool = pool
+
+
+def _calibrate_with(monkeypatch, scores, groups, alpha=0.05):
+    import moira.routers.calibration as cal
+
+    rows = [(f"text {i}", None) for i in range(len(scores))]
+    monkeypatch.setattr(cal, "in_scope_texts", lambda pool, rephrasings=True: (rows, ["src"], groups))
+    monkeypatch.setattr(cal, "best_scores", lambda router, rows: np.asarray(scores, dtype=float))
+    return calibrate_router(_FakeRouter(tiny_pool()), alpha=alpha)
+
+
+def test_calibrate_router_records_the_lowest_group_threshold_and_lists_every_group(monkeypatch):
+    # 40 pooled rows scoring 10..49 (k = floor(0.05 * 41) = 2: 11.0), 20 spoken rows 5..24 routed
+    # normally (k = 1: 5.0), 20 noisy ones 2..21 (2.0): the noisy group sets the pool's threshold.
+    scores = [10.0 + i for i in range(40)] + [5.0 + i for i in range(20)] + [2.0 + i for i in range(20)]
+    groups = [("pooled",)] * 40 + [("spoken",)] * 20 + [("noisy",)] * 20
+    rec = _calibrate_with(monkeypatch, scores, groups)
+    assert rec["score_threshold"] == round(2.0 - 5e-5, 4) and rec["n"] == 80
+    assert rec["sources"] == ["src", "thresholds by group: pooled 11.0000 (n 40), spoken 5.0000 (n 20), "
+                                     "noisy 2.0000 (n 20)"]
+    # Without the style groups the record is the pooled rule's, as before issue 22.
+    assert _calibrate_with(monkeypatch, scores[:40], groups[:40])["score_threshold"] == round(11.0 - 5e-5, 4)
+
+
+def test_calibrate_router_refuses_too_few_pooled_rows_whatever_the_style_groups(monkeypatch):
+    # 10 pooled rows are too few for alpha 0.05 (19 needed); 100 styled rows do not make up for them,
+    # since a style group of any size contributes (k >= 1).
+    with pytest.raises(InputError, match="19"):
+        _calibrate_with(monkeypatch, [1.0] * 110, [("pooled",)] * 10 + [("noisy",)] * 100)
+
+
+def test_in_scope_texts_add_the_blind_sets_dev_half_with_its_styles():
+    pool = load_pool("metaworld")
+    rows, sources, groups = in_scope_texts(pool)
+    from moira.tasks import load_task_set
+    from moira.tasks.splits import split_items
+
+    blind = load_task_set("routing-dev", pool)
+    dev = {it.instruction for it in split_items(blind, "dev")}
+    test = {it.instruction for it in split_items(blind, "test")}
+    assert len(rows) == len(groups) and not {x for x, _ in rows} & test
+    added = [(x, t, g) for (x, t), g in zip(rows, groups, strict=True) if x in dev]
+    assert len(added) == 200 and all(t is None for _, t, _ in added)
+    # in their style's group only: the pooled group is the rule before issue 22
+    assert {g for *_, g in added} == {(s,) for s in ("plain", "spoken", "noisy", "terse", "verbose")}
+    assert groups[:46] == [("pooled",)] * 46 and "routing-dev rows (dev half: " in sources[-1]
+    # rows routed with their task hidden are pooled only; normally routed rephrasings also "plain"
+    assert all(g == ("pooled",) for (_, t), g in zip(rows, groups, strict=True) if t is not None)
+    assert sum(g == ("pooled", "plain") for g in groups) == 50
+    # A pool the blind set does not cover calibrates as before.
+    assert set(in_scope_texts(tiny_pool(), rephrasings=True)[2]) == {("pooled",)}
+
+
 def test_in_scope_texts_hide_each_examples_own_task_and_add_the_dev_rephrasings():
-    rows, sources = in_scope_texts(tiny_pool(), rephrasings=False)
+    rows, sources, _ = in_scope_texts(tiny_pool(), rephrasings=False)
     assert rows == [("open the top drawer", "open-drawer"), ("close the bottom drawer", "close-drawer"),
                     ("put the black bowl on the plate", "bowl-plate")]
     assert "own task hidden" in sources[0]
-    rows, sources = in_scope_texts(load_pool("libero-spatial-goal"))
-    assert any("dev half" in s for s in sources) and sum(t is None for _, t in rows) == 30
+    rows, sources, groups = in_scope_texts(load_pool("libero-spatial-goal"))
+    assert any("dev half" in s for s in sources) and sum(t is None for _, t in rows[:80]) == 30
     # The dev rephrasings come a second time with their task hidden (every LIBERO task has examples).
-    again = rows[50:]
+    again = rows[50:80]
     assert len(again) == 30 and all(t is not None for _, t in again)
     assert [x for x, _ in again] == [x for x, t in rows[20:50]]
-    assert sources[-1] == "30 of them again with their own task hidden"
+    assert sources[2] == "30 of them again with their own task hidden"
+    assert groups[20:50] == [("pooled", "plain")] * 30 and len(rows) == 80 + 80  # then the blind set's 80 dev rows
 
 
 @pytest.mark.parametrize("name", ["libero-spatial-goal", "metaworld"])
@@ -186,10 +280,15 @@ def test_in_scope_texts_read_no_test_half_rephrasing(name):
     dev = {(it.instruction, it.task) for it in split_items(items, "dev")}
     test = {it.instruction for it in split_items(items, "test")} - {it.instruction for it in split_items(items, "dev")}
     examples = {(x.instruction, x.task) for e in pool for x in e.examples if x.task}
-    rows, _ = in_scope_texts(pool)
+    rows, _, _ = in_scope_texts(pool)
     assert not {x for x, _ in rows} & test
-    # Every row is an example (its task hidden) or a dev rephrasing (routed normally, or its task hidden).
-    assert all((x, t) in examples or (t is None and x in {d for d, _ in dev}) or (x, t) in dev for x, t in rows)
+    # Every row is an example (its task hidden) or a dev rephrasing (routed normally, or its task
+    # hidden), or a row of the blind set's dev half (routed normally).
+    from moira.tasks.splits import split_items as halves
+
+    blind_dev = {it.instruction for it in halves(load_task_set("routing-dev", pool), "dev")}
+    assert all((x, t) in examples or (t is None and x in {d for d, _ in dev}) or (x, t) in dev
+               or (t is None and x in blind_dev) for x, t in rows)
 
 
 @pytest.mark.parametrize("name", ["libero-spatial-goal", "libero-suites", "gr1-embodiments", "metaworld"])

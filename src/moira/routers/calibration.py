@@ -11,6 +11,18 @@ Prediction"): with in-scope calibration scores s_1 ≤ … ≤ s_n and k = ⌊α
 s_k. For a new in-scope instruction exchangeable with the calibration texts, P(score < s_k) ≤ α.
 With n < 1/α − 1 there is no such k: calibration refuses, naming how many texts it needs.
 
+**By style** (Mondrian, i.e. group-conditional, conformal prediction: Vovk, Gammerman & Shafer,
+2005, "Algorithmic Learning in a Random World", §4.5): besides the pooled rule over the rows below
+(group "pooled": what the threshold was before issue 22), each style of request *routed normally*
+(``moira.tasks.STYLES``: the catalogue's dev rephrasings are "plain", the blind set's dev rows their
+own style) is a group with its own threshold, and the pool's threshold is the lowest of them, so
+that a spoken or mistyped request for a trained task, which scores lower than a plain one, is not
+the one that abstains (with the pooled rule alone a quarter of the blind set's noisy dev requests
+abstained). Rows routed with their task hidden stay in the pooled group only: a group of them would
+set the threshold by the rarest unseen-task request and let chores through. A group of fewer than
+1/α − 1 rows has no k at α: it contributes its lowest score (k = 1, a promise of 1/(n + 1) for that
+group rather than α).
+
 The texts below are not such a sample, so here α is a target, not a guarantee: they mix three kinds
 of row, and each dev rephrasing of a task with examples appears twice (routed normally and with its
 task hidden, the second score usually the lower), so the rows are exchangeable neither with each
@@ -27,7 +39,10 @@ The in-scope texts (``in_scope_texts``):
   for a task no example shows is in scope too: without these rows a fifth of such requests
   abstained on the LIBERO dev half, and about a tenth with them, out-of-scope abstention unchanged;
   in-sample, since those dev requests are the rows added: the test half is the held-out check);
-  the test half is never read here.
+- the **dev half of the blind set** (``routing-dev``, ``moira.tasks.blind``) where it covers the
+  pool's tasks, routed normally, in their style groups only (not in the pooled group, which stays
+  the rule before issue 22); their copies with the task hidden are not added;
+  the test halves are never read here.
 
 ``write_calibration`` puts the records into the manifest's ``calibration:`` list, keeping the rest
 of the file (comments included) as it is.
@@ -46,8 +61,8 @@ import numpy as np
 from moira.errors import InputError
 from moira.experts import ExpertPool
 
-__all__ = ["CALIBRATION_COMMENT", "calibrate_router", "calibration_warning", "conformal_threshold", "in_scope_texts",
-           "min_texts", "render_calibration", "write_calibration"]
+__all__ = ["CALIBRATION_COMMENT", "POOLED", "calibrate_router", "calibration_warning", "conformal_threshold",
+           "in_scope_texts", "min_texts", "render_calibration", "style_threshold", "write_calibration"]
 
 #: The comment written above a manifest's ``calibration:`` block.
 CALIBRATION_COMMENT = ("# Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below "
@@ -108,10 +123,39 @@ def conformal_threshold(scores: Sequence[float], alpha: float) -> float:
     return float(s[k - 1])
 
 
-def in_scope_texts(pool: ExpertPool, rephrasings: bool = True) -> tuple[list[tuple[str, str | None]], list[str]]:
-    """((instruction, task to hide) pairs, source labels) of the pool's in-scope calibration texts."""
+def style_threshold(scores: Sequence[float], groups: Sequence[Sequence[str]], alpha: float
+                    ) -> tuple[float, dict[str, float]]:
+    """(the lowest group threshold, group → its threshold): the conformal rule within each group's
+    rows, k = max(1, ⌊alpha (n + 1)⌋) (module docstring, "By style"); a row may be in several groups."""
+    if len(scores) != len(groups):
+        raise InputError(f"{len(scores)} scores for {len(groups)} rows of groups")
+    if not 0.0 < alpha < 1.0:
+        raise InputError(f"alpha must be in (0, 1), got {alpha}")
+    if not len(scores):
+        raise InputError("no in-scope scores to calibrate on")
+    by: dict[str, list[float]] = {}
+    for x, gs in zip(scores, groups, strict=True):
+        for g in gs:
+            by.setdefault(g, []).append(float(x))
+    out = {}
+    for st, vals in by.items():
+        v = np.sort(np.asarray(vals))
+        out[st] = float(v[max(1, math.floor(alpha * (len(v) + 1))) - 1])
+    return min(out.values()), out
+
+
+#: The group of the rows the pooled rule (before issue 22) is computed over.
+POOLED = "pooled"
+
+
+def in_scope_texts(pool: ExpertPool, rephrasings: bool = True
+                   ) -> tuple[list[tuple[str, str | None]], list[str], list[tuple[str, ...]]]:
+    """((instruction, task to hide) pairs, source labels, each row's groups) of the pool's in-scope
+    calibration texts: ``POOLED`` for every row but the blind set's, and the style of every row
+    routed normally (module docstring)."""
     rows: list[tuple[str, str | None]] = [(x.instruction, x.task) for e in pool for x in e.examples if x.task]
     sources = [f"{len(rows)} example instructions, each with its own task hidden"] if rows else []
+    groups: list[tuple[str, ...]] = [(POOLED,)] * len(rows)
     if rephrasings:
         from moira.errors import TaskSetError
         from moira.tasks import default_task_set, load_task_set
@@ -130,10 +174,23 @@ def in_scope_texts(pool: ExpertPool, rephrasings: bool = True) -> tuple[list[tup
             if hidden:
                 rows += hidden
                 sources.append(f"{len(hidden)} of them again with their own task hidden")
+            groups += [(POOLED, it.style or "plain") for it in dev] + [(POOLED,)] * len(hidden)
+        from moira.tasks.blind import BLIND_SET
+
+        try:
+            blind = split_items(load_task_set(BLIND_SET, pool), "dev")
+        except TaskSetError:
+            blind = []
+        if blind:
+            rows += [(it.instruction, None) for it in blind]
+            groups += [(str(it.style),) for it in blind]
+            counts = {st: sum(it.style == st for it in blind) for st in dict.fromkeys(str(it.style) for it in blind)}
+            sources.append(f"{len(blind)} {BLIND_SET} rows (dev half: "
+                           + ", ".join(f"{n} {st}" for st, n in counts.items()) + ")")
     if not rows:
         raise InputError(f"pool {pool.name!r} has no in-scope texts to calibrate on (no examples with a task, "
                          "no catalogue rephrasings)")
-    return rows, sources
+    return rows, sources, groups
 
 
 def best_scores(router: Any, rows: Sequence[tuple[str, str | None]]) -> np.ndarray:
@@ -143,10 +200,14 @@ def best_scores(router: Any, rows: Sequence[tuple[str, str | None]]) -> np.ndarr
 
 
 def calibrate_router(router: Any, alpha: float = 0.05, rephrasings: bool = True) -> dict[str, Any]:
-    """The calibration record (``moira.experts.manifest.Calibration`` fields) of one router."""
-    rows, sources = in_scope_texts(router.pool, rephrasings=rephrasings)
+    """The calibration record (``moira.experts.manifest.Calibration`` fields) of one router: the
+    lowest of the per-style thresholds (module docstring); ``sources`` lists each style's."""
+    rows, sources, groups = in_scope_texts(router.pool, rephrasings=rephrasings)
     s = best_scores(router, rows)
-    thr = conformal_threshold(s, alpha)
+    conformal_threshold(s[[POOLED in g for g in groups]], alpha)  # refuses a pool with too few texts for alpha
+    thr, by_group = style_threshold(s, groups, alpha)
+    counts = {g: sum(g in gs for gs in groups) for g in by_group}
+    sources = [*sources, "thresholds by group: " + ", ".join(f"{g} {t:.4f} (n {counts[g]})" for g, t in by_group.items())]
     return {"router": router.name, "model": router.model_name, "score_threshold": round(thr - 5e-5, 4),
             "alpha": alpha, "n": len(s), "sources": sources}
 

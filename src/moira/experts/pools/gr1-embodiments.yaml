@@ -9,7 +9,9 @@ description: 'The paper''s GR1 setting: one LoRA specialist on GR00T-N1-2B per G
   waist, full upper body).'
 backbone:
   kind: gr00t-n1-2b
-# Measured best (README routing table): MiniLM over the simple descriptions.
+# Measured best (README routing table): MiniLM over the simple descriptions. Issue 22's candidate
+# (spelling s2r5, 0.25 x word coverage, calibrated by style) is not adopted here: it abstained on 90%
+# of the built-in out-of-scope test half, below issue 9's 95% (docs/results/routing-robust.md).
 routing:
   router: embedding
   descriptions: simple
