@@ -35,7 +35,7 @@ app.add_typer(bench_app, name="bench")
 
 def _mount() -> None:
     # Commands that live in their own modules (each imports its heavy libraries lazily).
-    from moira.cli import bench_metaworld, data, lm, serving, train
+    from moira.cli import bench_lifelong, bench_metaworld, data, lm, pools_edit, serving, train
     from moira.cli import serve as serve_cli
 
     app.add_typer(lm.app, name="lm")
@@ -45,6 +45,8 @@ def _mount() -> None:
     bench_app.command("serving")(serving.serving)
     app.command("serve")(serve_cli.serve)
     bench_app.command("server")(serve_cli.bench_server)
+    pools_edit.mount(pools_app)
+    bench_app.command("lifelong")(bench_lifelong.bench_lifelong)
 
 
 _mount()
@@ -232,7 +234,7 @@ def calibrate(
     """Compute calibrated abstention thresholds from the pool's in-scope texts and write them into its manifest."""
     from moira.experts import load_pool
     from moira.routers import make_router
-    from moira.routers.calibration import calibrate_router, write_calibration
+    from moira.routers.calibration import calibration_records, write_calibration
 
     quiet_libraries()
     p = load_pool(pool)
@@ -241,14 +243,7 @@ def calibrate(
     for name in names:
         r = make_router(name, p, calibrated=False)
         err_console.print(f"calibrating {r.name} on {p.name} (alpha {alpha})")
-        records.append(calibrate_router(r, alpha=alpha, rephrasings=rephrasings))
-        stage = getattr(r, "embedding", None)
-        if stage is not None:
-            # A cascade's scores are its embedding stage's: the stage gets its record too, and that
-            # record (keyed by the stage's name, which names every score option) is the one the
-            # cascade abstains on; the cascade's own record documents the run.
-            err_console.print(f"calibrating its embedding stage {stage.name}")
-            records.append(calibrate_router(stage, alpha=alpha, rephrasings=rephrasings))
+        records += calibration_records(r, alpha=alpha, rephrasings=rephrasings)  # a cascade's stage too
     if not dry_run:
         path = write_calibration(p.source, records)
         err_console.print(f"{len(records)} calibration record(s) → {path}")

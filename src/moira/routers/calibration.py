@@ -46,8 +46,8 @@ import numpy as np
 from moira.errors import InputError
 from moira.experts import ExpertPool
 
-__all__ = ["CALIBRATION_COMMENT", "calibrate_router", "conformal_threshold", "in_scope_texts", "render_calibration",
-           "write_calibration"]
+__all__ = ["CALIBRATION_COMMENT", "calibrate_router", "calibration_records", "conformal_threshold", "in_scope_texts",
+           "render_calibration", "write_calibration"]
 
 #: The comment written above a manifest's ``calibration:`` block.
 CALIBRATION_COMMENT = ("# Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below "
@@ -114,6 +114,20 @@ def calibrate_router(router: Any, alpha: float = 0.05, rephrasings: bool = True)
     thr = conformal_threshold(s, alpha)
     return {"router": router.name, "model": router.model_name, "score_threshold": round(thr - 5e-5, 4),
             "alpha": alpha, "n": len(s), "sources": sources}
+
+
+def calibration_records(router: Any, alpha: float = 0.05, rephrasings: bool = True) -> list[dict[str, Any]]:
+    """The records ``moira calibrate`` writes for one router: its own, and a cascade's embedding stage's.
+
+    A cascade's scores are its embedding stage's, so the stage gets its record too, and that record
+    (keyed by the stage's name, which names every score option) is the one the cascade abstains on;
+    the cascade's own record documents the run.
+    """
+    records = [calibrate_router(router, alpha=alpha, rephrasings=rephrasings)]
+    stage = getattr(router, "embedding", None)
+    if stage is not None:
+        records.append(calibrate_router(stage, alpha=alpha, rephrasings=rephrasings))
+    return records
 
 
 def render_calibration(records: Sequence[dict[str, Any]]) -> str:
