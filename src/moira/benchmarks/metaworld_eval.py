@@ -63,8 +63,8 @@ class EpisodeResult:
     reused: bool = False
 
 
-def _key(job: EpisodeJob, expert: str) -> tuple[str, str, str, int]:
-    return (job.task, job.instruction, expert, job.episode)
+def _key(job: EpisodeJob, expert: str, aliases: dict[str, str] | None = None) -> tuple[str, str, str, int]:
+    return (job.task, job.instruction, (aliases or {}).get(expert, expert), job.episode)
 
 
 class ClosedLoop:
@@ -85,6 +85,14 @@ class ClosedLoop:
         self.simulated_episodes = 0
         self.sim_seconds = 0.0
         self._ids = 0
+        self._aliases: dict[str, str] = {}
+
+    def alias(self, expert: str, same_as: str) -> None:
+        """Declare that ``expert`` serves exactly the weights of ``same_as`` (e.g. an adapter copied into a
+        pool under a new id): from now on their rollouts are one and the same, simulated once."""
+        if self._aliases.get(same_as, same_as) == expert:
+            raise ValueError(f"aliasing {expert!r} to {same_as!r} would make a cycle")
+        self._aliases[expert] = self._aliases.get(same_as, same_as)
 
     def run(self, engine: Engine, jobs: Sequence[EpisodeJob], progress: Any = None, bar_job: Any = None) -> list[EpisodeResult]:
         """Run ``jobs`` on ``engine``, ``batch`` environments at a time; results in job order."""
@@ -104,7 +112,7 @@ class ClosedLoop:
         # One simulation per distinct rollout not run before.
         sim: dict[tuple, int] = {}
         for k, (j, e) in enumerate(zip(part, experts, strict=True)):
-            key = _key(j, e)
+            key = _key(j, e, self._aliases)
             if key not in self._done and key not in sim:
                 sim[key] = k
         if sim:
@@ -116,7 +124,7 @@ class ClosedLoop:
         sim_ids = {ids[k] for k in sim.values()}
         for eid, j, e in zip(ids, part, experts, strict=True):
             rec = engine.end(eid)
-            success, steps = self._done[_key(j, e)]
+            success, steps = self._done[_key(j, e, self._aliases)]
             results.append(EpisodeResult(j, success, steps, e, rec.decision, reused=eid not in sim_ids))
         return results
 

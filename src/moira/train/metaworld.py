@@ -19,7 +19,7 @@ from __future__ import annotations
 import copy
 import json
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -206,9 +206,31 @@ def make_samples(episodes: Sequence[Episode], horizon: int, text: TextCache) -> 
     )
 
 
+def _batch(samples: Samples, batch_size: int, g: torch.Generator, text_noise: float
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(states, text embeddings, target chunks) of ``batch_size`` rows drawn with replacement."""
+    i = torch.randint(0, len(samples), (batch_size,), generator=g)
+    text = samples.texts[samples.text_rows[i]]
+    if text_noise > 0:
+        text = torch.nn.functional.normalize(text + text_noise * torch.randn(text.shape, generator=g), dim=-1)
+    return samples.states[i], text, samples.targets[i]
+
+
 def fit(model: nn.Module, samples: Samples, steps: int, lr: float, batch_size: int, seed: int,
-        progress: Any = None, job: Any = None, text_noise: float = 0.0) -> float:
-    """Minimise the chunk MSE with AdamW and a cosine schedule; returns the last 100 steps' mean loss."""
+        progress: Any = None, job: Any = None, text_noise: float = 0.0, replay: Samples | None = None,
+        penalty: Callable[[], torch.Tensor] | None = None, on_step: Callable[[int], None] | None = None) -> float:
+    """Minimise the chunk MSE with AdamW and a cosine schedule; returns the last 100 steps' mean loss.
+
+    The lifelong baselines (``moira.train.lifelong``) use the hooks; unused, they draw no random
+    numbers, so the shipped pool still rebuilds byte for byte:
+
+    Args:
+        replay: a memory of earlier tasks' samples; each step draws ``batch_size`` of them as well and
+            the loss is the MSE over the merged batch (experience replay as LIBERO's ER: one replay
+            batch the size of the current one).
+        penalty: a term added to every step's loss (EWC's quadratic penalty).
+        on_step: called with the number of steps done after each step (checkpoints).
+    """
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps, eta_min=lr * 0.05)
@@ -216,12 +238,14 @@ def fit(model: nn.Module, samples: Samples, steps: int, lr: float, batch_size: i
     model.train()
     losses = []
     for step in range(steps):
-        i = torch.randint(0, len(samples), (batch_size,), generator=g)
-        text = samples.texts[samples.text_rows[i]]
-        if text_noise > 0:
-            text = torch.nn.functional.normalize(text + text_noise * torch.randn(text.shape, generator=g), dim=-1)
-        pred = model(state=samples.states[i], text=text)
-        loss = torch.mean((pred - samples.targets[i]) ** 2)
+        state, text, target = _batch(samples, batch_size, g, text_noise)
+        if replay is not None:
+            rs, rt, ry = _batch(replay, batch_size, g, text_noise)
+            state, text, target = torch.cat([state, rs]), torch.cat([text, rt]), torch.cat([target, ry])
+        pred = model(state=state, text=text)
+        loss = torch.mean((pred - target) ** 2)
+        if penalty is not None:
+            loss = loss + penalty()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -229,6 +253,8 @@ def fit(model: nn.Module, samples: Samples, steps: int, lr: float, batch_size: i
         losses.append(loss.item())
         if progress is not None and step % 50 == 49:
             progress.update(job, advance=50, loss=f"{np.mean(losses[-50:]):.4f}")
+        if on_step is not None:
+            on_step(step + 1)
     model.eval()
     return float(np.mean(losses[-100:]))
 
@@ -248,12 +274,18 @@ def fit_adapter(backbone: MetaWorldMLP, samples: Samples, cfg: TrainConfig, seed
     torch.manual_seed(seed)
     model = get_peft_model(copy.deepcopy(backbone), lora_config(cfg.lora_rank, cfg.lora_alpha))
     loss = fit(model, samples, cfg.adapter_steps, cfg.adapter_lr, cfg.batch_size, seed, progress, job, cfg.text_noise)
+    save_adapter(model, out_dir)
+    return loss
+
+
+def save_adapter(model: nn.Module, out_dir: Path) -> Path:
+    """Write a PEFT model's adapter to ``out_dir`` (replaced) as a stable, clean PEFT folder."""
     if out_dir.exists():
         shutil.rmtree(out_dir)
     model.save_pretrained(str(out_dir))
     (out_dir / "README.md").unlink(missing_ok=True)  # PEFT's model-card template: noise in package data
     _sort_target_modules(out_dir / "adapter_config.json")
-    return loss
+    return out_dir
 
 
 def _sort_target_modules(path: Path) -> None:

@@ -1,0 +1,93 @@
+"""The `smoke` lifelong benchmark end to end: real simulator, real MiniLM, worker processes, add_expert
+on a pool on disk, the statistics and the report. The metric code is checked against the per-episode
+records: FWT / NBT / AUC recomputed here from the rows by LIBERO's rule must equal the results'.
+
+Asserts on the shape and consistency of results.json, never on speed or on how well methods do."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    from moira.benchmarks.lifelong import run_lifelong
+
+    out = tmp_path_factory.mktemp("lifelong-smoke")
+    run_lifelong("smoke", out=out, progress=False)
+    return out, json.loads((out / "results.json").read_text())
+
+
+def _rows(r):
+    cols = r["episodes"]["columns"]
+    return [dict(zip(cols, row, strict=True)) for row in r["episodes"]["rows"]]
+
+
+def test_files_and_keys(results):
+    out, r = results
+    for name in ("results.json", "report.md", "success_matrix.png", "nbt_compute.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert r["git_revision"] and set(r["lifelong"]) == {"SeqL", "ER", "EWC", "MTL", "MoIRA", "MoIRA-oracle"}
+    for m, s in r["lifelong"].items():
+        for x in ("FWT", "NBT", "AUC"):
+            assert s[x]["ci95"][0] <= s[x]["mean"] + 1e-12 and s[x]["mean"] <= s[x]["ci95"][1] + 1e-12, (m, x)
+    assert len(r["final_stage"]["tests"]) == 4
+    for t in r["final_stage"]["tests"]:
+        assert 0 <= t["p_mcnemar"] <= t["p_holm"] <= 1
+    assert "FWT" in (out / "report.md").read_text()
+
+
+def test_metrics_recomputed_from_the_episode_rows(results):
+    from moira.benchmarks.lifelong_metrics import from_checkpoints, libero_metrics
+
+    _, r = results
+    rows = _rows(r)
+    E = r["config"]["profile"]["train"]["checkpoints"]
+    for m in r["lifelong"]:
+        vals = {x: [] for x in ("FWT", "NBT", "AUC")}
+        for u in r["units"]:
+            fams, K = u["families"], len(u["families"])
+            full = np.full((K, K, E), np.nan)
+            # success rate per (stage, family, checkpoint) from the rows
+            acc = {}
+            for row in rows:
+                if row["seed"] == u["seed"] and row["order"] == u["order"] and (
+                        row["method"] == m or (row["method"] == "shared" and not (m == "MoIRA" and row["stage"] == 0))):
+                    acc.setdefault((row["stage"], fams.index(row["family"]), row["checkpoint"]), []).append(row["success"])
+            for (s, k, e), v in acc.items():
+                full[s, k, e] = np.mean(v)
+            best = u["best"][m]
+            curves, after, _ = from_checkpoints(full, best=best)
+            lm = libero_metrics(curves, after, best=best)
+            for x in vals:
+                vals[x].append(lm[x])
+            if m not in ("MoIRA", "MoIRA-oracle"):
+                assert best == [int(np.argmax(c)) for c in curves]  # LIBERO's first best checkpoint
+        for x in vals:
+            assert np.mean(vals[x]) == pytest.approx(r["lifelong"][m][x]["mean"], abs=1e-9), (m, x)
+
+
+def test_moira_grew_its_pool_one_expert_per_stage_and_routed_over_it(results):
+    _, r = results
+    for u in r["units"]:
+        stages = sorted({x["stage"] for x in u["routing"]})
+        assert stages == list(range(len(u["families"])))
+        for s in stages:
+            experts = {x["expert"] for x in u["routing"] if x["stage"] == s}
+            assert experts == {f"ll_{f}" for f in u["families"][: s + 1]}
+        assert len(u["add_expert_s"]) == len(u["families"])
+    rows = _rows(r)
+    oracle = [x for x in rows if x["method"] == "MoIRA-oracle" and x["stage"] > 0]
+    assert oracle and all(x["expert"].startswith("ll_") or ".k" in x["expert"] for x in oracle)
+
+
+def test_every_method_ran_the_same_final_stage_episodes(results):
+    _, r = results
+    n = {t["baseline"]: t["n"] for t in r["final_stage"]["tests"]}
+    want = sum(len(u["families"]) for u in r["units"]) * r["config"]["profile"]["tasks_per_family"] * \
+        r["config"]["profile"]["episodes"]
+    assert set(n.values()) == {want}
