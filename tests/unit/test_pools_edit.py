@@ -234,8 +234,18 @@ def test_a_failed_manifest_write_removes_the_copied_adapter(pool_dir, material, 
     assert _snapshot(pool_dir) == before
 
 
-def test_builtin_pools_are_refused_with_how_to_copy_them(material):
+def test_builtin_pools_are_refused_with_how_to_copy_them(material, monkeypatch):
     from importlib import resources
+
+    import moira.experts.editing as editing
+
+    def never(*a, **k):
+        raise AssertionError("a built-in pool was about to be written")
+
+    # Should the refusal break, nothing of the package data is touched all the same.
+    monkeypatch.setattr(editing, "_write_manifest", never)
+    monkeypatch.setattr(editing, "_copy_adapter", never)
+    monkeypatch.setattr(editing.os, "replace", never)
 
     with pytest.raises(InputError, match="built-in pool .*copy it out") as err:
         _add("metaworld", material)
