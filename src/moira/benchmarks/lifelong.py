@@ -119,8 +119,10 @@ PROFILES: dict[str, LifelongProfile] = {
                              train=LifelongTrainConfig(steps=150, checkpoints=3, backbone_steps=200, batch_size=128,
                                                        er_memories=100, fisher_batches=2)),
     # The published profile: 3 seeds x 2 orders, 4 families x 4 tasks, 5 start states per task and
-    # checkpoint, 5 checkpoints per stage, 500 steps per stage. Budget measured for it: about 1,900
-    # episodes and 13,000 training steps per unit; <= 60 min on 2 cores.
+    # checkpoint, 5 checkpoints per stage, 500 steps per stage. Budget measured on one unit (seed 1,
+    # catalogue order, one process on the loaded machine): 2,080 simulated episodes and about 610
+    # CPU-s per unit (~400 of them rollouts, ~190 training); 6 units + recording ~3,750 CPU-s, so
+    # ~31 min on 2 idle cores, more when the machine is shared.
     "standard": LifelongProfile("standard", seeds=(1, 2, 3), orders=ORDERS, tasks_per_family=4, demos=10, episodes=5,
                                 max_steps=200),
 }
@@ -535,8 +537,10 @@ def run_lifelong(profile: str | LifelongProfile = "smoke", out: str | Path | Non
     }
     res.update(analyse(res))
     timing["total_s"] = time.perf_counter() - t_start
-    timing["cpu_s"] = {"record": cpu["record"], "units": cpu["units"], "main": time.process_time() - c_start,
-                       "total": cpu["record"] + cpu["units"] + (time.process_time() - c_start)}
+    main_cpu = time.process_time() - c_start
+    # In one process the main process's CPU time already holds the recording and the units.
+    timing["cpu_s"] = {"record": cpu["record"], "units": cpu["units"], "main": main_cpu,
+                       "total": main_cpu if n_workers == 1 else cpu["record"] + cpu["units"] + main_cpu}
     res["timing"] = timing
     res["machine"]["loadavg_end"] = load_average()
     if out is not None:

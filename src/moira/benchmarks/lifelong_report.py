@@ -250,12 +250,14 @@ def _compute(units: list[dict], methods: list[str]) -> dict:
 def _acceptance(summary: dict, diffs: dict, compute: dict, routing: dict) -> dict:
     nbt = summary["MoIRA"]["NBT"]
     auc_er, auc_mtl = diffs.get("ER", {}).get("AUC"), diffs.get("MTL", {}).get("AUC")
-    out = {"NBT<=0.02": {"value": nbt["mean"], "ci95": nbt["ci95"], "met": nbt["mean"] <= 0.02}}
+    # 1e-9: the figures are means of at most a few thousand values in [0, 1] (float64 error ~1e-13);
+    # without it a difference of -1.7e-17 between equal AUCs would read as "missed".
+    out = {"NBT<=0.02": {"value": nbt["mean"], "ci95": nbt["ci95"], "met": nbt["mean"] <= 0.02 + 1e-9}}
     if auc_er:
-        out["AUC>=ER"] = {"difference": auc_er["mean"], "ci95": auc_er["ci95"], "met": auc_er["mean"] >= 0}
+        out["AUC>=ER"] = {"difference": auc_er["mean"], "ci95": auc_er["ci95"], "met": auc_er["mean"] >= -1e-9}
     if auc_mtl:
         out["AUC within 0.05 of MTL"] = {"difference": auc_mtl["mean"], "ci95": auc_mtl["ci95"],
-                                         "met": auc_mtl["mean"] >= -0.05}
+                                         "met": auc_mtl["mean"] >= -0.05 - 1e-9}
     if "moira_over_mtl" in compute:
         r = compute["moira_over_mtl"]
         out["compute<=1/2 MTL"] = {"samples_ratio": r["samples"], "cpu_ratio": r["cpu_s"], "met": r["samples"] <= 0.5}
@@ -327,6 +329,25 @@ def render(r: dict) -> str:
         L += ["", f"Command: `{r['command']}`"]
     L += ["", f"Backbone: {r['config']['backbone']}. Stage tasks: "
           + "; ".join(f"{f}: {', '.join(ts)}" for f, ts in r["config"]["tasks"].items()) + ".", ""]
+    L += ["## Design", "",
+          "- **Stages**: one skill family per stage, in two orders; every method trains LoRA adapters of the same rank "
+          "on the same frozen backbone with the shipped recipe (AdamW, cosine schedule, text noise) and the same steps "
+          "per stage; stage 1 is one shared training (a fresh adapter on one family is the same for every method).",
+          "- **SeqL** continues one adapter; **ER** also draws a replay batch the size of the current one from a memory "
+          f"of {tr['er_memories']} samples per earlier family (LIBERO's n_memories); **EWC** adds online EWC on the "
+          f"adapter, λ {tr['ewc_lambda']:g}, γ {tr['ewc_gamma']} (λ chosen offline on training seed 0: "
+          "`docs/lifelong/ewc-lambda.json`); **MTL** trains a fresh adapter on the union of the families so far with "
+          f"stage × {tr['steps']} steps; **MoIRA** trains a fresh adapter per stage and adds it with "
+          "`moira.experts.editing.add_expert` (its family's hand-written descriptions, its tasks' instructions as "
+          f"examples, abstention recalibrated at α {prof['alpha']}); old adapters are never touched.",
+          f"- **Checkpoints**: {tr['checkpoints']} per stage, the first before any update (LIBERO: 11). A method "
+          "continues from, and earlier families are scored at, the stage's first best checkpoint. MoIRA's is chosen on "
+          "the new adapter's own curve (the oracle row), the adapter its pool receives; its routed row is scored there.",
+          "- **Rollouts** go through the episode engine (`ClosedLoop`); each distinct (task, instruction, weights, start "
+          "state) is simulated once, so a family routed to its untouched expert reuses its rollout: MoIRA forgets only "
+          "where routing changes. An abstained episode runs the bare backbone (the engine's fallback).",
+          "- **NBT** as LIBERO's code computes it: the last stage contributes 0 and the sum is divided by K "
+          "(multiply by K/(K-1) for the mean over the stages that have a later one).", ""]
     L += ["## FWT, NBT and AUC (LIBERO's definitions)", "",
           "Mean over units (seed × order) and tasks; brackets: 95% bootstrap over training seeds and, within a seed, "
           "its (order, task) cells. Higher is better for FWT and AUC, lower for NBT.", "",
@@ -365,11 +386,12 @@ def render(r: dict) -> str:
         L.append("Lost: " + "; ".join(lost[:12]) + (" …" if len(lost) > 12 else ""))
     c = r["compute"]
     L += ["", "## Training compute, cumulative over the stages (mean per unit)", "",
-          "| method | steps | samples | CPU s | wall s | per stage (steps) |", "|---|---|---|---|---|---|"]
+          "| method | steps | samples | CPU s | wall s | per stage (steps) | per stage (CPU s) |", "|---|---|---|---|---|---|---|"]
     for m in r["lifelong"]:
         if m in c:
             L.append(f"| {m} | {c[m]['steps']:.0f} | {c[m]['samples']:.0f} | {c[m]['cpu_s']:.0f} | {c[m]['wall_s']:.0f} | "
-                     f"{', '.join(f'{x:.0f}' for x in c[m]['stage_steps'])} |")
+                     f"{', '.join(f'{x:.0f}' for x in c[m]['stage_steps'])} | "
+                     f"{', '.join(f'{x:.0f}' for x in c[m]['stage_cpu_s'])} |")
     if "moira_over_mtl" in c:
         L.append("")
         L.append(f"MoIRA / MTL: {c['moira_over_mtl']['samples']:.2f} of the samples, {c['moira_over_mtl']['cpu_s']:.2f} "
