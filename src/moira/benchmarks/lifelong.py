@@ -89,8 +89,9 @@ class LifelongProfile:
     workers: int = 2
     # Bootstrap replicates of the seed-and-task intervals.
     bootstrap: int = 2000
-    # Environments stepped together in one engine batch.
-    batch: int = 128
+    # Environments stepped together in one engine batch. The environment pool keeps every instance it
+    # made, per task (~22 MB each): with 128 a worker held ~500 of them (11 GB); 32 keeps it near 3 GB.
+    batch: int = 32
 
     def __post_init__(self) -> None:
         from moira.tasks.metaworld import families
@@ -115,7 +116,7 @@ PROFILES: dict[str, LifelongProfile] = {
     # (recording, training, add_expert, engine rollouts, metrics, statistics, report) in minutes.
     "smoke": LifelongProfile("smoke", seeds=(0,), orders=(("articulate", "press"), ("press", "articulate")),
                              tasks_per_family=1, demos=4, episodes=3, max_steps=150, alpha=0.25, workers=2,
-                             bootstrap=200, batch=64,
+                             bootstrap=200, batch=32,
                              train=LifelongTrainConfig(steps=150, checkpoints=3, backbone_steps=200, batch_size=128,
                                                        er_memories=100, fisher_batches=2)),
     # The published profile: 3 seeds x 2 orders, 4 families x 4 tasks, 5 start states per task and
@@ -437,16 +438,47 @@ def run_unit(prof: LifelongProfile, seed: int, order: tuple[str, ...], work: Pat
 
 
 def _unit_worker(args: tuple) -> tuple[int, dict, float]:
-    k, prof, seed, order, work, data = args
+    k, prof, seed, order, work, data, revision = args
+    done = _finished(Path(work), prof, revision)
+    if done is not None:  # a resumed run: this unit finished before, on the same code
+        return k, done, float(done.get("cpu_s", 0.0))
     c0 = time.process_time()
     res = run_unit(prof, seed, order, Path(work), Path(data))
-    return k, res, time.process_time() - c0
+    res["cpu_s"] = time.process_time() - c0
+    _save_finished(Path(work), prof, revision, res)
+    return k, res, res["cpu_s"]
+
+
+def _finished(work: Path, prof: LifelongProfile, revision: str) -> dict | None:
+    """A unit's saved result when it was run with this profile at this git revision (else None)."""
+    import json
+
+    path = work.with_name(work.name + ".result.json")
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    same = saved.get("git_revision") == revision and saved.get("profile") == json.loads(json.dumps(asdict(prof)))
+    return saved["result"] if same and revision != "unknown" else None
+
+
+def _save_finished(work: Path, prof: LifelongProfile, revision: str, res: dict) -> None:
+    import json
+
+    path = work.with_name(work.name + ".result.json")
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"git_revision": revision, "profile": asdict(prof), "result": res}, default=str))
+    tmp.replace(path)
 
 
 def _record_worker(args: tuple) -> tuple[int, str, float]:
     seed, folder, tasks, demos = args
     from moira.data.metaworld_record import RecordConfig, record_metaworld
 
+    if (Path(folder) / "meta" / "info.json").is_file():  # recorded by an earlier (resumed) run: same seed, same data
+        return seed, str(folder), 0.0
     c0 = time.process_time()
     path, _ = record_metaworld(RecordConfig(out=folder, tasks=tuple(tasks), episodes_per_task=demos, seed=seed),
                                progress=False)
@@ -482,7 +514,7 @@ def run_lifelong(profile: str | LifelongProfile = "smoke", out: str | Path | Non
     tasks = stage_tasks(prof.orders[0], prof.tasks_per_family)
     all_tasks = [t for f in prof.orders[0] for t in tasks[f]]
     rec_args = [(s, str(root / f"data-s{s}"), all_tasks, prof.demos) for s in prof.seeds]
-    units = [(k, prof, s, o, str(root / f"s{s}-{'-'.join(o)}"), str(root / f"data-s{s}"))
+    units = [(k, prof, s, o, str(root / f"s{s}-{'-'.join(o)}"), str(root / f"data-s{s}"), revision)
              for k, (s, o) in enumerate((s, o) for s in prof.seeds for o in prof.orders)]
     results: dict[int, dict] = {}
     cpu = {"record": 0.0, "units": 0.0}
@@ -498,7 +530,7 @@ def run_lifelong(profile: str | LifelongProfile = "smoke", out: str | Path | Non
                 bar.advance(jr)
             timing["record_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            for k, p, s, o, w, d in units:
+            for k, p, s, o, w, d, _rev in units:
                 c0 = time.process_time()
                 results[k] = run_unit(p, s, o, Path(w), Path(d), encoder=encoder)
                 cpu["units"] += time.process_time() - c0
