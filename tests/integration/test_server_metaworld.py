@@ -70,3 +70,115 @@ def test_an_adapter_file_that_goes_bad_while_serving_fails_only_its_experts_robo
         door = WebsocketClient("127.0.0.1", srv.port)
         assert door.infer({"observation/state": state, "prompt": "open the door by pulling its handle"})["expert"] == "mw_articulate"
         assert srv.alive
+
+
+def test_a_pool_that_cannot_abstain_is_said_at_start_up_and_on_healthz(tmp_path):
+    import httpx
+    import yaml
+
+    from moira.experts import load_pool
+    from moira.server.process import ServerProcess
+
+    src = load_pool("metaworld").root
+    dst = tmp_path / "pool"
+    shutil.copytree(src, dst)
+    manifest = yaml.safe_load((dst / "pool.yaml").read_text())
+    manifest["calibration"] = []  # as a user's own pool before `moira calibrate`
+    (dst / "pool.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    with ServerProcess(["--pool", str(dst / "pool.yaml")]) as srv:
+        health = httpx.get(f"http://127.0.0.1:{srv.port}/healthz", timeout=10).json()
+        assert "no calibration" in (health["calibration_warning"] or "")
+    assert "warning: pool 'metaworld' has no calibration" in srv.output
+    assert "moira calibrate --pool" in srv.output
+
+
+def test_sighup_reloads_the_pool_of_a_running_server(tmp_path):
+    import os
+    import signal
+    import time
+
+    import httpx
+    import numpy as np
+    import yaml
+
+    from moira.client import WebsocketClient
+    from moira.experts import load_pool
+    from moira.server.process import ServerProcess
+
+    src = load_pool("metaworld").root
+    dst = tmp_path / "pool"
+    shutil.copytree(src, dst)
+    path = dst / "pool.yaml"
+    with ServerProcess(["--pool", str(path)]) as srv:
+        with WebsocketClient("127.0.0.1", srv.port, timeout=60) as robot:
+            first = robot.infer({"observation/state": np.zeros(39, np.float32),
+                                 "prompt": "open the door by pulling its handle"})
+            manifest = yaml.safe_load(path.read_text())
+            push = next(e for e in manifest["experts"] if e["id"] == "mw_push")
+            manifest["experts"].insert(0, {**push, "id": "mw_sweep", "name": "Sweeper",
+                                           "examples": [{"instruction": "sweep the crumbs off the table", "task": "sweep"}],
+                                           "tasks": ["sweep"], "held_out_tasks": []})
+            path.write_text(yaml.safe_dump(manifest, sort_keys=False))
+            os.kill(srv.proc.pid, signal.SIGHUP)
+            deadline = time.monotonic() + 60
+            while "pool reloaded" not in srv.output and time.monotonic() < deadline:
+                time.sleep(0.1)
+            again = robot.infer({"observation/state": np.zeros(39, np.float32)})  # the live episode goes on
+        health = httpx.get(f"http://127.0.0.1:{srv.port}/healthz", timeout=10).json()
+        with WebsocketClient("127.0.0.1", srv.port, timeout=60) as newcomer:
+            assert "mw_sweep" in newcomer.metadata["experts"]
+            out = newcomer.infer({"observation/state": np.zeros(39, np.float32),
+                                  "prompt": "sweep the crumbs off the table"})
+    assert "pool reloaded (version 2; added ['mw_sweep']" in srv.output
+    assert health["pool_version"] == 2 and again["episode_id"] == first["episode_id"]
+    assert again["expert"] == first["expert"] == "mw_articulate" and out["expert"] == "mw_sweep"
+
+
+def test_batch_invariant_server_gives_sixteen_robots_bitwise_the_same_actions():
+    """16 robots send one (prompt, observation) again and again while others come and go with other
+    experts and observations, so each request lands in batches of varying size and composition; with
+    --batch-invariant every reply's actions are bitwise the same."""
+    import threading
+
+    import numpy as np
+
+    from moira.client import WebsocketClient
+    from moira.server.process import ServerProcess
+
+    state = np.random.default_rng(3).uniform(-1, 1, size=39).astype(np.float32)
+    prompt = "open the door by pulling its handle"
+    others = ["press the button on the front of the box", "pick up the puck and place it at the goal",
+              "reach the goal position with the gripper"]
+    got: list[bytes] = []
+    errors: list[BaseException] = []
+    with ServerProcess(["--pool", "metaworld", "--batch-invariant"]) as srv:
+        start = threading.Barrier(24)
+
+        def probe() -> None:
+            try:
+                with WebsocketClient("127.0.0.1", srv.port, timeout=60) as ws:
+                    start.wait(60)
+                    for _ in range(15):
+                        got.append(ws.infer({"observation/state": state, "prompt": prompt})["actions"].tobytes())
+            except BaseException as err:  # noqa: BLE001
+                errors.append(err)
+
+        def other(k: int) -> None:
+            rng = np.random.default_rng(k)
+            try:
+                with WebsocketClient("127.0.0.1", srv.port, timeout=60) as ws:
+                    start.wait(60)
+                    for i in range(int(rng.integers(5, 25))):
+                        ws.infer({"observation/state": rng.uniform(-1, 1, 39).astype(np.float32),
+                                  "prompt": others[(k + i) % 3]})
+            except BaseException as err:  # noqa: BLE001
+                errors.append(err)
+
+        threads = [threading.Thread(target=probe) for _ in range(16)] + [threading.Thread(target=other, args=(k,))
+                                                                           for k in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(180)
+    assert not errors and len(got) == 16 * 15
+    assert len(set(got)) == 1  # bitwise: the property the option promises

@@ -11,7 +11,7 @@ Examples::
 A refused edit (bad adapter, taken id, wrong backbone, unwritable pool, unparsable examples) prints
 one ``error:`` line and leaves the pool folder byte-identical.
 
-Mount with ``moira.cli.pools_edit.mount(pools_app)``.
+Mounted on ``moira pools`` by ``moira.cli.main`` (``mount(moira.cli.pools.app)``).
 """
 
 from __future__ import annotations

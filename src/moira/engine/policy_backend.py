@@ -33,13 +33,13 @@ from typing import Any
 import numpy as np
 
 from moira.engine.backends import Backend, BatchRowErrors
-from moira.errors import BackendError, InputError, UnknownNameError
+from moira.errors import BackendError, CapacityError, InputError, UnknownNameError
 from moira.policies.base import Policy
 
 __all__ = ["ExpertBusyError", "PolicyBackend"]
 
 
-class ExpertBusyError(BackendError):
+class ExpertBusyError(CapacityError):
     """A policy that keeps state for one episode is serving another episode."""
 
 
@@ -114,15 +114,19 @@ class PolicyBackend(Backend):
                 close()
 
     def _serving(self, episode_id: str | None, expert_id: str) -> Any:
-        """The object serving this row: the episode's own session, or (no episode) the policy."""
+        """The object serving this row: the episode's own session, or (no episode) the policy.
+
+        Never begins one here: a row whose episode has no state on this expert ended meanwhile (a
+        robot gone, the reaper), and beginning it again would leak its session or hold a one-episode
+        policy for a dead episode.
+        """
         if episode_id is None:
             return self._policy(expert_id)
         with self._lock:
             held = self._sessions.get(episode_id)
         if held is None or held[0] != expert_id:
-            self.begin(episode_id, expert_id)
-            with self._lock:
-                held = self._sessions[episode_id]
+            raise BackendError(f"episode {episode_id!r} has no state on expert {expert_id!r}: it ended (or was "
+                               f"re-routed) before its request was served")
         return held[1]
 
     # -- serving -------------------------------------------------------------------------------------
@@ -190,6 +194,32 @@ class PolicyBackend(Backend):
                 out = np.zeros((len(replies), self.horizon, self.action_dim), dtype=np.float32)
             out[i] = chunk
         return out
+
+    def add_experts(self, pool: Any, expert_ids: Sequence[str]) -> None:
+        """Add remote experts of ``pool`` (a new remote policy each); other kinds need a restart."""
+        from moira.errors import ConfigError
+        from moira.policies.remote import RemotePolicy
+
+        new = {}
+        for eid in expert_ids:
+            ref = pool[eid].policy
+            if ref is None or ref.kind != "remote":
+                raise ConfigError(f"expert {eid!r} of pool {pool.name!r} is not a remote expert; only remote experts "
+                                  f"join a running policy backend (restart the server for the others)")
+            new[eid] = RemotePolicy(ref.url, token=ref.token, timeout_s=ref.timeout_s, expert_id=eid)
+        with self._lock:
+            clash = sorted(set(new) & set(self.policies))
+            if clash:
+                raise ConfigError(f"expert(s) {clash} are served already")
+            self.policies.update(new)
+
+    def remove_experts(self, expert_ids: Sequence[str]) -> None:
+        with self._lock:
+            gone = [self.policies.pop(eid) for eid in expert_ids if eid in self.policies]
+        for p in gone:
+            close = getattr(p, "close", None)
+            if close is not None:
+                close()
 
     def close(self) -> None:
         with self._lock:

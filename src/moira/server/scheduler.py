@@ -39,7 +39,7 @@ from typing import Any
 from moira.engine.backends import BatchRowErrors
 from moira.errors import AbstentionError, AdapterError, BackendError
 
-__all__ = ["BatchStats", "Scheduler"]
+__all__ = ["BatchStats", "Scheduler", "Worker"]
 
 _local = threading.local()  # each worker thread's results for asyncio callers, sent after each batch
 
@@ -104,6 +104,8 @@ class _Request:
     obs: Mapping[str, Any]
     future: Slot
     t_submit: float = field(default_factory=time.perf_counter)
+    # A live episode this one takes the place of as it begins (``Engine.plan``'s ``replaces``).
+    replaces: str | None = None
 
 
 @dataclass
@@ -141,8 +143,9 @@ class BatchStats:
             self.max_size = max(self.max_size, n)
 
 
-class _Worker:
-    """One thread serving a queue: each turn takes what is queued (up to ``max_batch``) and serves it.
+class Worker:
+    """One thread serving a queue: each turn takes what is queued (up to ``max_batch``) and serves it
+    (continuous batching; the server's lanes, and a Ray replica's mixed-expert batches).
 
     Args:
         name: the thread's name.
@@ -247,10 +250,10 @@ class Scheduler:
         self._lock = threading.Lock()
         # Episode → the requests waiting behind its one in flight (present while one is in flight).
         self._busy: dict[str, collections.deque[_Request]] = {}
-        self._lanes: dict[Hashable, _Worker] = {}
+        self._lanes: dict[Hashable, Worker] = {}
         self._closed = False
-        self._router = _Worker("moira-router", self._serve_routing, self.max_batch)
-        self._control = _Worker("moira-control", self._serve_calls, 1)
+        self._router = Worker("moira-router", self._serve_routing, self.max_batch)
+        self._control = Worker("moira-control", self._serve_calls, 1)
 
     # -- submitting (any thread) -----------------------------------------------------------------------
     def infer(self, episode_id: str, obs: Mapping[str, Any]) -> concurrent.futures.Future:
@@ -259,10 +262,15 @@ class Scheduler:
         self._submit(_Request(episode_id, obs, fut))
         return fut
 
-    def infer_async(self, episode_id: str, obs: Mapping[str, Any]) -> asyncio.Future:
-        """``infer`` for a coroutine: an asyncio future of the running loop."""
+    def infer_async(self, episode_id: str, obs: Mapping[str, Any], replaces: str | None = None) -> asyncio.Future:
+        """``infer`` for a coroutine: an asyncio future of the running loop.
+
+        Args:
+            replaces: a live episode this one takes the place of when it begins (a robot's new
+                instruction), in one step with the beginning.
+        """
         slot = _LoopSlot(asyncio.get_running_loop())
-        self._submit(_Request(episode_id, obs, slot))
+        self._submit(_Request(episode_id, obs, slot, replaces=replaces))
         return slot.future
 
     def route_async(self, text: str) -> asyncio.Future:
@@ -363,19 +371,27 @@ class Scheduler:
         """Plan the request's query and queue it on its lane."""
         try:
             plan = self.engine.plan({req.episode_id: req.obs}, None if decision is None else {req.episode_id: decision},
-                                    checked=self.checked)
+                                    checked=self.checked,
+                                    replaces={req.episode_id: req.replaces} if req.replaces else None)
         except Exception as err:  # noqa: BLE001 - the request's own error (unknown episode, busy expert, ...)
             self._answer(req, err=err)
             return
         job = plan.jobs[0]
-        if not self._lane(job.lane).put((job, req)):
+        try:
+            queued = self._lane(job.lane).put((job, req))
+        except BackendError as err:
+            self._answer(req, err=err)
+            return
+        if not queued:
             self._answer(req, err=BackendError("the server is shutting down"))
 
-    def _lane(self, key: Hashable) -> _Worker:
+    def _lane(self, key: Hashable) -> Worker:
         with self._lock:
+            if self._closed:
+                raise BackendError("the server is shutting down")
             lane = self._lanes.get(key)
             if lane is None:
-                lane = self._lanes[key] = _Worker(f"moira-lane-{len(self._lanes)}", self._serve_lane, self.max_batch,
+                lane = self._lanes[key] = Worker(f"moira-lane-{len(self._lanes)}", self._serve_lane, self.max_batch,
                                                   self.window_s)
             return lane
 

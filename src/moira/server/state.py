@@ -12,16 +12,12 @@ from typing import Any
 import numpy as np
 
 from moira import wire
-from moira.errors import AbstentionError, AdapterError, BackendError, InputError, UnknownNameError
+from moira.errors import AbstentionError, AdapterError, BackendError, ConfigError, InputError, UnknownNameError
 from moira.server.metrics import ServerMetrics
 from moira.server.scheduler import BatchStats, Scheduler
 from moira.types import OBS_PROMPT
 
-__all__ = ["LimitError", "ServerConfig", "ServerState", "check_prompt", "error_status", "observation_from_json", "one_line"]
-
-
-class LimitError(BackendError):
-    """The server is at one of its limits (connections, live episodes); try again later (503)."""
+__all__ = ["ServerConfig", "ServerState", "check_prompt", "error_status", "observation_from_json", "one_line"]
 
 
 @dataclass(frozen=True)
@@ -74,7 +70,7 @@ def error_status(err: BaseException) -> int:
         return 404
     if isinstance(err, AbstentionError | wire.WireError):
         return 422 if isinstance(err, AbstentionError) else 400
-    if isinstance(err, InputError):
+    if isinstance(err, InputError | ConfigError):
         return 422
     if isinstance(err, AdapterError | BackendError):
         return 503
@@ -134,18 +130,47 @@ class ServerState:
 
     def __init__(self, engine: Any, config: ServerConfig):
         self.engine, self.config = engine, config
+        if getattr(engine, "max_episodes", 0) is None:  # the limit is the engine's, checked as episodes begin
+            engine.max_episodes = config.max_episodes
         self.metrics = ServerMetrics(getattr(engine, "route_cache", None))
         self.connections = 0
         self.batch_stats = BatchStats()
         self._scheduler: Scheduler | None = None
         self._scheduler_lock = threading.Lock()
         self._conn_lock = threading.Lock()
-        meta = dict(engine.metadata())
+        # Set by build_app when the pool can be reloaded (``moira.server.reload``).
+        self.reloader: Any = None
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Recompute the metadata frame from the engine (after its pool changed)."""
+        config = self.config
+        meta = dict(self.engine.metadata())
         meta.update(server="moira", protocol="openpi-websocket", max_batch=config.max_batch,
                     max_frame_bytes=config.max_frame_bytes, max_prompt_chars=config.max_prompt_chars,
-                    token_required=config.token is not None)
+                    token_required=config.token is not None,
+                    pool_version=self.reloader.version if self.reloader is not None else 1)
         self.metadata = meta
         self.spec = dict(meta.get("observation") or {})
+
+    async def reload(self) -> dict[str, Any]:
+        """Reload the pool on the control worker; the metadata and metrics follow.
+
+        Raises:
+            ConfigError: the server cannot reload (no source), or the new pool cannot be served.
+        """
+        if self.reloader is None:
+            raise ConfigError("this server was built without its pool's source, so it cannot reload it; "
+                              "moira serve passes it")
+        try:
+            report = await self.call(self.reloader.reload)
+        except Exception:
+            self.metrics.reloads.labels("failed").inc()
+            raise
+        self.refresh()
+        self.metrics.reloads.labels("ok").inc()
+        self.metrics.pool_version.set(self.reloader.version)
+        return report
 
     @property
     def scheduler(self) -> Scheduler:
@@ -175,13 +200,6 @@ class ServerState:
     def disconnect(self) -> None:
         with self._conn_lock:
             self.connections -= 1
-
-    def check_episode_room(self) -> None:
-        """Refuse a new episode when the server holds its limit of live episodes."""
-        n = len(self.engine.live)
-        if n >= self.config.max_episodes:
-            raise LimitError(f"the server holds its limit of {self.config.max_episodes} live episodes; end one "
-                             f"(DELETE /v1/episodes/ID) or try again later")
 
     def token_ok(self, header: str | None) -> bool:
         token = self.config.token
