@@ -575,6 +575,9 @@ def run_lifelong(profile: str | LifelongProfile = "smoke", out: str | Path | Non
                        "total": main_cpu if n_workers == 1 else cpu["record"] + cpu["units"] + main_cpu}
     res["timing"] = timing
     res["machine"]["loadavg_end"] = load_average()
+    # The time target (standard profile, this 2-core machine); other work on the machine moves it.
+    res["acceptance"]["wall<=60 min"] = {"wall_s": float(timing["total_s"]), "limit_s": 3600.0,
+                                         "met": timing["total_s"] <= 3600.0}
     if out is not None:
         write_report(res, Path(out))
     return res

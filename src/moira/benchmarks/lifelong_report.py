@@ -130,7 +130,8 @@ def analyse(results: dict) -> dict:
     acceptance = _acceptance(summary, diffs, compute, routing)
     curves = {m: _mean_matrix(units, m) for m in methods}
     return {"lifelong": summary, "per_unit": per_unit, "differences": diffs, "final_stage": final,
-            "routing_summary": routing, "compute": compute, "acceptance": acceptance, "success_matrix": curves}
+            "routing_summary": routing, "compute": compute, "acceptance": acceptance, "success_matrix": curves,
+            "success_matrices": {m: [_unit_matrix(u, m) for u in units] for m in methods}}
 
 
 def _final_episodes(succ: dict, u: dict, m: str) -> dict[tuple, float]:
@@ -233,11 +234,13 @@ def _compute(units: list[dict], methods: list[str]) -> dict:
             per.append({"steps": sum(s["steps"] for s in st), "samples": sum(s["samples"] + s.get("fisher_samples", 0) for s in st),
                         "cpu_s": sum(s["cpu_s"] for s in st), "wall_s": sum(s["wall_s"] for s in st),
                         "cumulative_samples": list(np.cumsum([s["samples"] + s.get("fisher_samples", 0) for s in st])),
-                        "stage_steps": [s["steps"] for s in st], "stage_cpu_s": [s["cpu_s"] for s in st]})
+                        "stage_steps": [s["steps"] for s in st], "stage_cpu_s": [s["cpu_s"] for s in st],
+                        "stage_wall_s": [s["wall_s"] for s in st]})
         out[m] = {k: float(np.mean([p[k] for p in per])) for k in ("steps", "samples", "cpu_s", "wall_s")}
         out[m]["cumulative_samples"] = [float(x) for x in np.mean([p["cumulative_samples"] for p in per], axis=0)]
         out[m]["stage_steps"] = [float(x) for x in np.mean([p["stage_steps"] for p in per], axis=0)]
         out[m]["stage_cpu_s"] = [float(x) for x in np.mean([p["stage_cpu_s"] for p in per], axis=0)]
+        out[m]["stage_wall_s"] = [float(x) for x in np.mean([p["stage_wall_s"] for p in per], axis=0)]
         out[m]["per_unit"] = per
     if "MoIRA" in out and "MTL" in out:
         r_s = [a["samples"] / b["samples"] for a, b in zip(out["MoIRA"]["per_unit"], out["MTL"]["per_unit"], strict=True)]
@@ -264,6 +267,21 @@ def _acceptance(summary: dict, diffs: dict, compute: dict, routing: dict) -> dic
     f = routing["forgetting"]
     out["routing forgetting<=2%"] = {"rate": f["rate"], "ci95": f["ci95"], "met": f["rate"] <= 0.02}
     return out
+
+
+def _unit_matrix(u: dict, m: str) -> dict:
+    """One unit's LIBERO success matrix for method ``m``: ``c[i][j] = c(i, j)`` (the stage's own family at
+    its best checkpoint, earlier ones scored there; None above the diagonal), with the learning curves
+    ``c(i, i, e)`` and the best checkpoints ``e*_i`` it was read at."""
+    K = len(u["families"])
+    c: list[list[float | None]] = [[None] * K for _ in range(K)]
+    for i in range(K):
+        c[i][i] = float(u["curves"][m][i][u["best"][m][i]])
+    for key, v in u["after"][m].items():
+        t, k = map(int, key.split(","))
+        c[t][k] = float(v)
+    return {"seed": u["seed"], "order": u["order"], "families": list(u["families"]), "c": c,
+            "curves": [[float(x) for x in row] for row in u["curves"][m]], "best": [int(b) for b in u["best"][m]]}
 
 
 def _mean_matrix(units: list[dict], m: str) -> list[list[float | None]]:
@@ -367,7 +385,7 @@ def render(r: dict) -> str:
                  f"{x['p_mcnemar']:.2g} | {x['p_holm']:.2g} |")
     rs = r["routing_summary"]
     L += ["", "## Routing over the growing pool (its default router, recalibrated each stage)", "",
-          "Macro-F1 / abstention after each stage, on every family so far (mean over units):", "",
+          "Macro-F1 (of the router's top pick) / abstention after each stage, on every family so far (mean over units):", "",
           "| stage | originals F1 | originals abstained | rephrasings (test half) F1 | rephrasings abstained |",
           "|---|---|---|---|---|"]
     K = len(r["units"][0]["families"])
@@ -386,12 +404,16 @@ def render(r: dict) -> str:
         L.append("Lost: " + "; ".join(lost[:12]) + (" …" if len(lost) > 12 else ""))
     c = r["compute"]
     L += ["", "## Training compute, cumulative over the stages (mean per unit)", "",
-          "| method | steps | samples | CPU s | wall s | per stage (steps) | per stage (CPU s) |", "|---|---|---|---|---|---|---|"]
+          "| method | steps | samples | CPU s | wall s | per stage (steps) | per stage (CPU s) | per stage (wall s) |",
+          "|---|---|---|---|---|---|---|---|"]
     for m in r["lifelong"]:
         if m in c:
             L.append(f"| {m} | {c[m]['steps']:.0f} | {c[m]['samples']:.0f} | {c[m]['cpu_s']:.0f} | {c[m]['wall_s']:.0f} | "
                      f"{', '.join(f'{x:.0f}' for x in c[m]['stage_steps'])} | "
-                     f"{', '.join(f'{x:.0f}' for x in c[m]['stage_cpu_s'])} |")
+                     f"{', '.join(f'{x:.0f}' for x in c[m]['stage_cpu_s'])} | "
+                     f"{', '.join(f'{x:.0f}' for x in c[m].get('stage_wall_s', []))} |")
+    L += ["", "Stage 1 is one training shared by every method (counted for each). The backbone's pretraining on "
+          "the first family (the same for every method) is not counted."]
     if "moira_over_mtl" in c:
         L.append("")
         L.append(f"MoIRA / MTL: {c['moira_over_mtl']['samples']:.2f} of the samples, {c['moira_over_mtl']['cpu_s']:.2f} "
@@ -402,9 +424,11 @@ def render(r: dict) -> str:
         shown = ", ".join(f"{a} {b:.3f}" if isinstance(b, float) else f"{a} [{b[0]:.3f}, {b[1]:.3f}]"
                           for a, b in v.items() if a != "met")
         L.append(f"| {k} | {shown} | {'yes' if v['met'] else 'no'} |")
-    L += ["", "Charts: `success_matrix.png` (success after each stage on each family in arrival order, mean over "
-          "units, per method, as LIBERO draws it), `nbt_compute.png` (NBT with its interval, cumulative training "
-          "samples per method).", ""]
+    L += ["", "## Charts", "",
+          "Success after each stage on each family in arrival order, mean over units, per method (as LIBERO draws it):",
+          "", "![success matrices](success_matrix.png)", "",
+          "NBT with its interval, and cumulative training samples per method:", "", "![NBT and compute](nbt_compute.png)",
+          ""]
     return "\n".join(L)
 
 
