@@ -91,3 +91,61 @@ def test_every_method_ran_the_same_final_stage_episodes(results):
     want = sum(len(u["families"]) for u in r["units"]) * r["config"]["profile"]["tasks_per_family"] * \
         r["config"]["profile"]["episodes"]
     assert set(n.values()) == {want}
+
+
+def test_success_matrices_per_method_order_and_seed_are_the_rows_read_by_libero_rule(results):
+    _, r = results
+    rows = _rows(r)
+    for m, mats in r["success_matrices"].items():
+        assert {(x["seed"], x["order"]) for x in mats} == {(u["seed"], u["order"]) for u in r["units"]}
+        for x in mats:
+            K = len(x["families"])
+            for i in range(K):
+                for j in range(K):
+                    if j > i:
+                        assert x["c"][i][j] is None
+                        continue
+                    # c(i, j): family j's rows at stage i's best checkpoint (stage 1 of a shared method: "shared")
+                    got = [row["success"] for row in rows if row["seed"] == x["seed"] and row["order"] == x["order"]
+                           and row["stage"] == i and row["checkpoint"] == x["best"][i]
+                           and row["family"] == x["families"][j]
+                           and (row["method"] == m or (row["method"] == "shared" and i == 0 and m != "MoIRA"))]
+                    assert got and x["c"][i][j] == pytest.approx(np.mean(got), abs=1e-12), (m, x["order"], i, j)
+
+
+def test_paired_counts_and_routing_forgetting_recomputed_from_the_records(results):
+    _, r = results
+    rows = _rows(r)
+
+    def final(m):
+        out = {}
+        for u in r["units"]:
+            K = len(u["families"])
+            b = u["best"][m][K - 1]
+            for row in rows:
+                if row["seed"] == u["seed"] and row["order"] == u["order"] and row["method"] == m \
+                        and row["stage"] == K - 1 and row["checkpoint"] == b:
+                    out[(row["seed"], row["order"], row["task"], row["episode"])] = row["success"]
+        return out
+
+    moira = final("MoIRA")
+    for t in r["final_stage"]["tests"]:
+        other = final(t["baseline"])
+        assert set(other) == set(moira)
+        assert t["only_moira"] == sum(moira[k] and not other[k] for k in moira)
+        assert t["only_baseline"] == sum(other[k] and not moira[k] for k in moira)
+    lost = n = 0
+    for u in r["units"]:
+        K = len(u["families"])
+        for x in u["routing"]:
+            k = u["families"].index(x["family"])
+            if k < K - 1 and x["stage"] == k:
+                fin = [y for y in u["routing"] if y["stage"] == K - 1 and y["instruction"] == x["instruction"]
+                       and y["task"] == x["task"]]
+                assert len(fin) == 1
+                n += 1
+                lost += x["correct"] and not fin[0]["correct"]
+    f = r["routing_summary"]["forgetting"]
+    assert (f["lost"], f["n"]) == (lost, n) and n > 0
+    assert set(r["acceptance"]) >= {"NBT<=0.02", "AUC>=ER", "AUC within 0.05 of MTL", "compute<=1/2 MTL",
+                                    "routing forgetting<=2%", "wall<=60 min"}

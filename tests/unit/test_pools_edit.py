@@ -281,3 +281,42 @@ def test_cli_refusal_is_one_error_line_and_the_pool_is_untouched(pool_dir, mater
     lines = [x for x in res.output.splitlines() if x.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and "bad.jsonl:2" in lines[0]
     assert _snapshot(pool_dir) == before
+
+
+CLI_REFUSALS = {
+    # name: (extra set-up with monkeypatch, argv after `moira pools`, a phrase of the error line)
+    "taken id": (None, lambda p, m, t: ["add-expert", p, "--id", "doors", "--adapter", m["adapters"]["new"]], "is taken"),
+    "bad adapter": (None, lambda p, m, t: ["add-expert", p, "--id", "x", "--adapter", _corrupt(t, m)], "corrupt"),
+    "wrong backbone": (None, lambda p, m, t: ["add-expert", p, "--id", "x", "--adapter", m["wrong"]],
+                       "do not match the backbone"),
+    "bad examples": (None, lambda p, m, t: ["add-expert", p, "--id", "x", "--adapter", m["adapters"]["new"],
+                                            "--examples", _unparsable(t, m)], "bad.jsonl:2"),
+    "unwritable pool": ("unwritable", lambda p, m, t: ["add-expert", p, "--id", "x", "--adapter", m["adapters"]["new"]],
+                        "not writable"),
+    "remove unknown": (None, lambda p, m, t: ["remove-expert", p, "--id", "nobody"], "no expert"),
+    "remove from unwritable pool": ("unwritable", lambda p, m, t: ["remove-expert", p, "--id", "doors"], "not writable"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CLI_REFUSALS))
+def test_every_cli_refusal_is_one_error_line_and_the_pool_is_byte_identical(case, pool_dir, material, tmp_path,
+                                                                            monkeypatch):
+    from moira.cli.main import app
+
+    setup, argv, phrase = CLI_REFUSALS[case]
+    if setup == "unwritable":  # the suite may run as root, which writes anywhere: the check itself is tested
+        import moira.experts.editing as editing
+
+        real = os.access
+        monkeypatch.setattr(editing.os, "access", lambda p, mode: False if Path(p) == pool_dir else real(p, mode))
+    args = [str(a) for a in argv(pool_dir, material, tmp_path)]
+    if args[0] == "add-expert":
+        args += ["--description", "d", "--abstract", "a"]
+        if "--examples" not in args:
+            args += ["--examples", str(material["examples"])]
+    before = _snapshot(pool_dir)
+    res = CliRunner().invoke(app, ["pools", *args])
+    assert res.exit_code == 1, res.output
+    lines = [x for x in res.output.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and phrase in lines[0], res.output
+    assert _snapshot(pool_dir) == before
