@@ -15,10 +15,18 @@ pytestmark = pytest.mark.integration
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
+    import os
+
     from moira.benchmarks.lifelong import run_lifelong
 
-    out = tmp_path_factory.mktemp("lifelong-smoke")
-    run_lifelong("smoke", out=out, progress=False)
+    base = tmp_path_factory.mktemp("lifelong-smoke")
+    cwd = os.getcwd()
+    os.chdir(base)
+    try:  # a relative --out, as users type it (pools inside the run hold these paths)
+        run_lifelong("smoke", out="out", progress=False)
+    finally:
+        os.chdir(cwd)
+    out = base / "out"
     return out, json.loads((out / "results.json").read_text())
 
 

@@ -282,7 +282,8 @@ def run_unit(prof: LifelongProfile, seed: int, order: tuple[str, ...], work: Pat
 
         encoder = default_encoder()
     cfg = prof.train
-    unit = _Unit(prof, seed, tuple(order), Path(work), encoder, stage_tasks(order, prof.tasks_per_family))
+    # Absolute: the evaluation pools hold these paths and resolve relative ones against their own root.
+    unit = _Unit(prof, seed, tuple(order), Path(work).resolve(), encoder, stage_tasks(order, prof.tasks_per_family))
     if unit.work.exists():
         shutil.rmtree(unit.work)
     unit.work.mkdir(parents=True)
@@ -509,7 +510,7 @@ def run_lifelong(profile: str | LifelongProfile = "smoke", out: str | Path | Non
     prof = replace(prof, workers=workers or prof.workers)
     n_workers = 1 if encoder is not None else prof.workers
     console = console or Console(stderr=True)
-    root = Path(out) / "work" if out is not None else Path(tempfile.mkdtemp(prefix="moira-lifelong-"))
+    root = Path(out).resolve() / "work" if out is not None else Path(tempfile.mkdtemp(prefix="moira-lifelong-"))
     root.mkdir(parents=True, exist_ok=True)
     tasks = stage_tasks(prof.orders[0], prof.tasks_per_family)
     all_tasks = [t for f in prof.orders[0] for t in tasks[f]]
