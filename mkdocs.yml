@@ -57,6 +57,8 @@ nav:
       - "Meta-World closed loop": results/metaworld.md
       - "Meta-World report (generated)": metaworld/report.md
       - "Meta-World protocol": metaworld/PROTOCOL.md
+      - "Lifelong skills": results/lifelong.md
+      - "Lifelong report (generated)": lifelong/report.md
       - Serving regimes: results/serving.md
       - Policy server: results/server.md
       - "Routing table (generated)": results/routing-table.md
