@@ -38,7 +38,7 @@ app.add_typer(bench_app, name="bench")
 
 def _mount() -> None:
     # Commands that live in their own modules (each imports its heavy libraries lazily).
-    from moira.cli import bench_metaworld, data, lm, pools, serving, train
+    from moira.cli import bench_lifelong, bench_metaworld, data, lm, pools, pools_edit, serving, train
     from moira.cli import serve as serve_cli
 
     app.add_typer(pools.app, name="pools")
@@ -50,6 +50,8 @@ def _mount() -> None:
     app.command("serve")(serve_cli.serve)
     bench_app.command("server")(serve_cli.bench_server)
     bench_app.command("ray")(serve_cli.bench_ray)
+    pools_edit.mount(pools.app)
+    bench_app.command("lifelong")(bench_lifelong.bench_lifelong)
 
 
 _mount()
@@ -271,7 +273,7 @@ def calibrate(
     """Compute calibrated abstention thresholds from the pool's in-scope texts and write them into its manifest."""
     from moira.experts import load_pool
     from moira.routers import make_router
-    from moira.routers.calibration import calibrate_router, write_calibration
+    from moira.routers.calibration import calibration_records, write_calibration
 
     quiet_libraries()
     p = load_pool(pool)
@@ -283,14 +285,7 @@ def calibrate(
     for name, kw in names:
         r = make_router(name, p, calibrated=False, **kw)
         err_console.print(f"calibrating {r.name} on {p.name} (alpha {alpha})")
-        records.append(calibrate_router(r, alpha=alpha, rephrasings=rephrasings))
-        stage = getattr(r, "embedding", None)
-        if stage is not None:
-            # A cascade's scores are its embedding stage's: the stage gets its record too, and that
-            # record (keyed by the stage's name, which names every score option) is the one the
-            # cascade abstains on; the cascade's own record documents the run.
-            err_console.print(f"calibrating its embedding stage {stage.name}")
-            records.append(calibrate_router(stage, alpha=alpha, rephrasings=rephrasings))
+        records += calibration_records(r, alpha=alpha, rephrasings=rephrasings)  # a cascade's stage too
     if not dry_run:
         path = write_calibration(p.source, records)
         err_console.print(f"{len(records)} calibration record(s) → {path}")
