@@ -62,6 +62,7 @@ nav:
       - "Lifelong report (generated)": lifelong/report.md
       - Serving regimes: results/serving.md
       - Policy server: results/server.md
+      - Ray Serve: results/ray.md
       - "Routing table (generated)": results/routing-table.md
   - API reference:
       - Pools: api/experts.md

@@ -188,3 +188,21 @@ def test_concurrent_callers_get_their_own_decisions():
     assert errors == []
     s = eng.route_cache.stats()
     assert s["hits"] + s["misses"] == 240 and s["size"] <= 2
+
+
+def test_decide_cached_answers_only_from_the_cache_and_applies_the_fallback_rule():
+    r = _router()
+    eng = Engine(r, EchoBackend(tiny_pool().ids), route_cache=4)
+    assert eng.decide_cached(DRAWER) is None and r.asked == []  # not held: nothing routed, nothing counted
+    assert eng.route_cache.stats()["hits"] == 0
+    eng.decide([DRAWER])
+    d = eng.decide_cached(DRAWER)
+    assert d.expert_id == "drawer" and "cached" in d.flags and r.asked == [DRAWER]
+    assert eng.route_cache.stats()["hits"] == 1
+    eng.swap(_router())  # another router: what the old one decided is not answered
+    assert eng.decide_cached(DRAWER) is None
+    no_fallback = tiny_pool(fallback=None)
+    eng = Engine(_router(no_fallback, threshold=1.0), EchoBackend(no_fallback.ids), route_cache=4)
+    eng.decide([DRAWER])
+    assert isinstance(eng.decide_cached(DRAWER), AbstentionError)
+    assert Engine(_router(), EchoBackend(tiny_pool().ids)).decide_cached(DRAWER) is None  # no cache

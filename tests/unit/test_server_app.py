@@ -670,6 +670,39 @@ def test_a_slow_lane_holds_up_no_other_lane():
         sch.close()
 
 
+def test_a_repeated_instruction_does_not_wait_behind_a_new_one_in_the_router():
+    """An episode start whose instruction the route cache holds is served while the router is busy
+    encoding another robot's new (long) prompt; the new one is served once the router is free."""
+    pool = tiny_pool()
+    policies = {eid: LinearPolicy(i) for i, eid in enumerate(pool.ids)}
+    router = make_router("embedding", pool, encoder=hashing_encoder(512), descriptions="examples", cache=False)
+    gate, entered = threading.Event(), threading.Event()
+    real = router.route_batch
+
+    def route_batch(texts):
+        if any(t.startswith("slowly") for t in texts):
+            entered.set()
+            assert gate.wait(10)
+        return real(texts)
+
+    router.route_batch = route_batch
+    engine = Engine(router, PolicyBackend(policies), route_cache=64)
+    sch = Scheduler(engine)
+    try:
+        sch.infer("a", obs((0, 1, 1), DRAWER)).result(timeout=10)  # routed once: now cached
+        new = sch.infer("b", obs((1, 1, 1), "slowly " + BOWL * 50))
+        assert entered.wait(10)  # the router is stuck on b's prompt
+        r = sch.infer("c", obs((2, 1, 1), DRAWER)).result(timeout=10)  # a new episode, a cached instruction
+        assert r.expert == "drawer" and "cached" in r.decision.flags
+        np.testing.assert_array_equal(r.chunk, expected(policies, "drawer", np.float32([2, 1, 1])))
+        assert not new.done()
+        gate.set()
+        assert new.result(timeout=10).expert == "bowl"
+    finally:
+        gate.set()
+        sch.close()
+
+
 def test_requests_that_arrive_while_a_lane_computes_form_its_next_batch():
     """Continuous batching: no window, nothing waits for robots that have not sent; what queues
     while the worker is busy is served together the moment it is free."""

@@ -345,6 +345,16 @@ class Engine:
             decisions = self._route_texts(texts)
         return [self._resolve(d) for d in decisions]
 
+    def decide_cached(self, instruction: str) -> RouteDecision | AbstentionError | None:
+        """``decide`` for one checked instruction, answered from the route cache alone: None when the
+        cache does not hold it (route it with ``decide``). Cheap: a repeated instruction need not wait
+        behind new ones for the router."""
+        cache = self.route_cache
+        if cache is None:
+            return None
+        d = cache.lookup(instruction, key=_router_key(self._router))
+        return None if d is None else self._resolve(d)
+
     def _route_texts(self, texts: list[str]) -> list[RouteDecision]:
         router, cache = self._router, self.route_cache
         if cache is None:

@@ -83,6 +83,20 @@ class RouteCache:
             self.misses += len(texts) - n_hit
         return [hits[t] if t in hits else fresh[t] for t in texts]
 
+    def lookup(self, text: str, key: Hashable = None) -> RouteDecision | None:
+        """The stored decision for ``text`` made under ``key`` (a copy; counted as a hit), or None
+        (nothing counted: the caller routes it, through ``route``)."""
+        with self._lock:
+            if key != self._key:
+                return None
+        t0 = time.perf_counter()
+        held = self._items.take([text])
+        if text not in held:
+            return None
+        with self._lock:
+            self.hits += 1
+        return _copy(held[text], (time.perf_counter() - t0) * 1e3)
+
     def clear(self) -> None:
         """Forget every decision; the counters stay."""
         self._items.clear()

@@ -356,10 +356,21 @@ class Scheduler:
         except Exception as err:  # noqa: BLE001 - a bad prompt: this request's own error
             self._answer(req, err=err)
             return
-        if text is not None:
-            self._put_routing(_Routing("request", text, req.future, request=req))
-        else:
+        if text is None:
             self._queue(req, None)
+            return
+        # A repeated instruction (a fleet's usual episode start) is decided from the route cache here,
+        # so it never waits in the router's queue behind new or long prompts being encoded.
+        try:
+            cached = self.engine.decide_cached(text)
+        except Exception:  # noqa: BLE001 - the router worker decides it, and says what went wrong
+            cached = None
+        if cached is None:
+            self._put_routing(_Routing("request", text, req.future, request=req))
+        elif isinstance(cached, AbstentionError):
+            self._answer(req, err=cached)
+        else:
+            self._queue(req, cached)
 
     def _put_routing(self, item: _Routing) -> None:
         if not self._router.put(item):
