@@ -71,6 +71,7 @@ class FakeHandle:
         self.outcomes, self.calls = list(outcomes), []
 
     def options(self, multiplexed_model_id):
+        self.options_calls = getattr(self, "options_calls", 0) + 1
         return _ModelHandle(self, multiplexed_model_id)
 
 
@@ -112,6 +113,7 @@ def test_each_experts_queries_carry_its_own_multiplexed_id():
     backend.infer_batch(_obs(2), ["mw_press", "mw_press"])
     backend.infer_batch(_obs(1), ["mw_push"])
     assert handle.calls == [("mw_push", 1), ("mw_press", 2), ("mw_push", 1)]
+    assert handle.options_calls == 2  # one handle per expert, made once (options() copies the handle)
 
 
 def test_a_replica_that_fails_or_never_answers_fails_the_query_naming_the_expert():

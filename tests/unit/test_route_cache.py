@@ -206,3 +206,47 @@ def test_decide_cached_answers_only_from_the_cache_and_applies_the_fallback_rule
     eng.decide([DRAWER])
     assert isinstance(eng.decide_cached(DRAWER), AbstentionError)
     assert Engine(_router(), EchoBackend(tiny_pool().ids)).decide_cached(DRAWER) is None  # no cache
+
+
+def test_a_decision_the_old_router_makes_during_a_swap_is_never_answered_for_the_new_one():
+    old, new = _router(), _router()
+    eng = Engine(old, EchoBackend(tiny_pool().ids), route_cache=8)
+    gate, entered = threading.Event(), threading.Event()
+    real = old.route_batch
+
+    def slow(texts, *a):
+        out = real(texts)
+        entered.set()
+        assert gate.wait(10)
+        return out
+
+    old.route_batch = slow
+    t = threading.Thread(target=lambda: eng.decide([DRAWER]))
+    t.start()
+    assert entered.wait(10)
+    eng.swap(new)  # a pool reload while the old router is still deciding
+    gate.set()
+    t.join(10)
+    assert len(eng.route_cache) == 0  # what the old router decided is not kept
+    assert eng.decide_cached(DRAWER) is None
+    # an old router's call that reached the cache only after the swap stores under its own key ...
+    from moira.engine.episodes import _router_key
+
+    eng.route_cache.route([DRAWER], real, key=_router_key(old))
+    assert eng.decide_cached(DRAWER) is None  # ... and is never answered for the new router
+    eng.decide([DRAWER])
+    assert new.asked == [DRAWER] and "cached" in eng.decide_cached(DRAWER).flags
+
+
+def test_a_decision_for_an_expert_the_pool_no_longer_has_is_routed_again_when_its_episode_begins():
+    from moira.experts import ExpertPool
+    from moira.testing import TINY_POOL
+
+    pool = tiny_pool()
+    eng = Engine(_router(pool), EchoBackend(pool.ids), route_cache=8)
+    (d,) = eng.decide([BOWL])
+    assert d.expert_id == "bowl"
+    smaller = ExpertPool.from_dict({**TINY_POOL, "experts": [e for e in TINY_POOL["experts"] if e["id"] != "bowl"]})
+    eng.swap(_router(smaller))  # "bowl" left the pool (a reload) after the decision was made
+    plan = eng.plan({"r": fake_observation(prompt=BOWL)}, {"r": d})
+    assert plan.jobs[0].expert != "bowl" and eng.live == ["r"]

@@ -541,7 +541,10 @@ class Engine:
             if not checked:
                 for obs in requests.values():
                     self.backend.check_observation(obs)
-            given = dict(decisions or {})
+            # A decision made before a swap (a pool reload) for an expert the pool no longer has is
+            # routed again here, by the current router: no new episode starts on a departing expert.
+            current = set(self.pool.ids) | ({self.fallback} if self.fallback else set())
+            given = {e: d for e, d in (decisions or {}).items() if d.expert_id in current}
             routed = self._route_prompts({e: o for e, o in requests.items() if e not in given})
             routed.update(given)
             swaps = dict(replaces or {})

@@ -98,7 +98,9 @@ class RouteCache:
         return _copy(held[text], (time.perf_counter() - t0) * 1e3)
 
     def clear(self) -> None:
-        """Forget every decision; the counters stay."""
+        """Forget every decision (and the router state they were made under); the counters stay."""
+        with self._lock:
+            self._key = object()  # a decision a call in flight stores meanwhile is never answered
         self._items.clear()
 
     @property
