@@ -96,3 +96,15 @@ def test_cli_calibrate_writes_the_pools_manifest(tmp_path):
     got = [c for c in pool.manifest.calibration if c.router == rec["router"]]
     assert got and got[0].alpha == 0.1 and got[0].score_threshold == rec["score_threshold"]
     assert make_router(None, pool).score_threshold == rec["score_threshold"]
+
+
+@pytest.mark.parametrize("name", ["gr1-embodiments", "metaworld"])
+def test_recalibrating_a_built_in_pool_gives_its_shipped_threshold(name):
+    """`moira calibrate` (and `pools add-expert`, which recalibrates) on a shipped pool reproduces the
+    threshold it ships with: GR1 by the pooled rule its routing asks for, Meta-World by style."""
+    from moira.routers.calibration import calibrate_router
+
+    pool = load_pool(name)
+    router = make_router(None, pool, calibrated=False)
+    shipped = {c.router: c.score_threshold for c in pool.manifest.calibration}[router.name]
+    assert calibrate_router(router, alpha=0.05)["score_threshold"] == pytest.approx(shipped, abs=2e-4)

@@ -208,7 +208,7 @@ def _calibrate_with(monkeypatch, scores, groups, alpha=0.05):
     import moira.routers.calibration as cal
 
     rows = [(f"text {i}", None) for i in range(len(scores))]
-    monkeypatch.setattr(cal, "in_scope_texts", lambda pool, rephrasings=True: (rows, ["src"], groups))
+    monkeypatch.setattr(cal, "in_scope_texts", lambda pool, rephrasings=True, styles=True: (rows, ["src"], groups))
     monkeypatch.setattr(cal, "best_scores", lambda router, rows: np.asarray(scores, dtype=float))
     return calibrate_router(_FakeRouter(tiny_pool()), alpha=alpha)
 
@@ -301,3 +301,20 @@ def test_every_builtin_pool_ships_calibrated_for_its_default_and_the_prompt_rout
     assert prompt_name(pool, "channel", "simple") in routers  # the prompt router's default name
     for rec in pool.manifest.calibration:
         assert rec.n >= 1 / rec.alpha - 1
+
+
+def test_a_pool_whose_routing_asks_for_the_pooled_rule_is_calibrated_without_style_groups():
+    from moira.routers.calibration import calibrate_router, in_scope_texts
+
+    by_style = load_pool("metaworld")
+    data = by_style.manifest.model_dump()
+    data["routing"]["calibration_groups"] = "pooled"
+    pooled = ExpertPool.from_dict(data, source="<pooled>")
+    rows_s, _, groups_s = in_scope_texts(by_style)
+    rows_p, sources_p, groups_p = in_scope_texts(pooled, styles=False)
+    assert len(rows_p) < len(rows_s) and not any("routing-dev" in s for s in sources_p)
+    router = make_router("embedding", pooled, encoder=hashing_encoder(256), descriptions="simple", cache=False,
+                         calibrated=False)
+    rec = calibrate_router(router, alpha=0.05)
+    assert rec["n"] == len(rows_p) and rec["sources"][-1].startswith("thresholds by group: pooled") \
+        and "plain" not in rec["sources"][-1]

@@ -198,6 +198,11 @@ class RoutingDefaults(_Strict):
     options: dict[str, Any] = Field(default_factory=dict)
     """Further settings of that router (e.g. temperature, mode, fusion weights): the fields of its
     options model (``moira.schemas.ROUTER_OPTIONS``), checked when the pool loads."""
+    calibration_groups: Literal["by_style", "pooled"] = "by_style"
+    """How ``moira calibrate`` (and ``pools add-expert``) sets the abstention threshold: by_style, the
+    lowest of the pooled rule's and each request style's thresholds (the blind development set's
+    spoken, noisy, terse and verbose rows included); pooled, the pooled rule alone (the rule before
+    issue 22; a pool whose lowest style group would let out-of-scope requests through)."""
 
 
 class Calibration(_Strict):

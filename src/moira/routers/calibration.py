@@ -149,11 +149,11 @@ def style_threshold(scores: Sequence[float], groups: Sequence[Sequence[str]], al
 POOLED = "pooled"
 
 
-def in_scope_texts(pool: ExpertPool, rephrasings: bool = True
+def in_scope_texts(pool: ExpertPool, rephrasings: bool = True, styles: bool = True
                    ) -> tuple[list[tuple[str, str | None]], list[str], list[tuple[str, ...]]]:
     """((instruction, task to hide) pairs, source labels, each row's groups) of the pool's in-scope
     calibration texts: ``POOLED`` for every row but the blind set's, and the style of every row
-    routed normally (module docstring)."""
+    routed normally (module docstring); without ``styles``, the pooled rule's rows alone (no blind set)."""
     rows: list[tuple[str, str | None]] = [(x.instruction, x.task) for e in pool for x in e.examples if x.task]
     sources = [f"{len(rows)} example instructions, each with its own task hidden"] if rows else []
     groups: list[tuple[str, ...]] = [(POOLED,)] * len(rows)
@@ -179,7 +179,7 @@ def in_scope_texts(pool: ExpertPool, rephrasings: bool = True
         from moira.tasks.blind import BLIND_SET
 
         try:
-            blind = split_items(load_task_set(BLIND_SET, pool), "dev")
+            blind = split_items(load_task_set(BLIND_SET, pool), "dev") if styles else []
         except TaskSetError:
             blind = []
         if blind:
@@ -203,9 +203,12 @@ def best_scores(router: Any, rows: Sequence[tuple[str, str | None]]) -> np.ndarr
 def calibrate_router(router: Any, alpha: float = 0.05, rephrasings: bool = True) -> dict[str, Any]:
     """The calibration record (``moira.experts.manifest.Calibration`` fields) of one router: the
     lowest of the per-style thresholds (module docstring); ``sources`` lists each style's."""
-    rows, sources, groups = in_scope_texts(router.pool, rephrasings=rephrasings)
+    pooled_only = router.pool.manifest.routing.calibration_groups == "pooled"
+    rows, sources, groups = in_scope_texts(router.pool, rephrasings=rephrasings, styles=not pooled_only)
     s = best_scores(router, rows)
     conformal_threshold(s[[POOLED in g for g in groups]], alpha)  # refuses a pool with too few texts for alpha
+    if pooled_only:  # the pool's routing says so (RoutingDefaults.calibration_groups)
+        groups = [(POOLED,) if POOLED in g else () for g in groups]
     thr, by_group = style_threshold(s, groups, alpha)
     counts = {g: sum(g in gs for gs in groups) for g in by_group}
     sources = [*sources, "thresholds by group: " + ", ".join(f"{g} {t:.4f} (n {counts[g]})" for g, t in by_group.items())]

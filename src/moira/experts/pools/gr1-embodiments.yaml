@@ -11,10 +11,12 @@ backbone:
   kind: gr00t-n1-2b
 # Measured best (README routing table): MiniLM over the simple descriptions. Issue 22's candidate
 # (spelling s2r5, 0.25 x word coverage, calibrated by style) is not adopted here: it abstained on 90%
-# of the built-in out-of-scope test half, below issue 9's 95% (docs/results/routing-robust.md).
+# of the built-in out-of-scope test half, below issue 9's 95% (docs/results/routing-robust.md); calibrated
+# by style, its lowest style group would let more through, so it keeps the pooled rule too.
 routing:
   router: embedding
   descriptions: simple
+  calibration_groups: pooled
 # Calibrated abstention (`moira calibrate`): abstain when the best expert's score is below score_threshold.
 calibration:
 - router: embedding/simple
