@@ -145,3 +145,8 @@ def test_coverage_of_words_every_text_holds_is_zero_not_a_division_by_zero():
     assert idx.coverage("the drawer").tolist() == [0.0, 0.0]   # idf 0 for both words
     assert idx.coverage("").tolist() == [0.0, 0.0]
     assert idx.coverage("open it").tolist() == pytest.approx([np.log(2) / (np.log(2) + np.log(4)), 0.0])
+
+
+def test_letters_of_any_script_are_kept_as_words():
+    assert strip_fillers("please open the café door") == "open the café door"
+    assert words("Öffne die Schublade") == ["öffne", "die", "schublade"]

@@ -31,7 +31,7 @@ from typing import Any
 
 __all__ = ["EDIT_PROB", "REAL_WORD_MAX_COUNT", "SpellingCorrector", "english_counts", "max_edit_for", "strip_fillers", "words"]
 
-_WORD = re.compile(r"[a-z0-9]+(?:'[a-z]+)?")
+_WORD = re.compile(r"[^\W_]+(?:'[^\W_]+)?")  # letters of any script, digits
 
 # Said before the request: a greeting, a hesitation, a polite frame. Removed wherever they stand
 # as whole words (a hesitation can come anywhere).
