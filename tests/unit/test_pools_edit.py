@@ -320,3 +320,15 @@ def test_every_cli_refusal_is_one_error_line_and_the_pool_is_byte_identical(case
     lines = [x for x in res.output.splitlines() if x.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:") and phrase in lines[0], res.output
     assert _snapshot(pool_dir) == before
+
+
+def test_a_pool_too_small_for_its_own_target_is_edited_uncalibrated_and_says_so(pool_dir, material):
+    # The pool's record asks for alpha 0.01 (99 texts; it has 18): adding an expert still works, the
+    # default router's record (computed on the old experts) is dropped and the reason is returned.
+    manifest = pool_dir / "pool.yaml"
+    manifest.write_text(manifest.read_text().replace("alpha: 0.2", "alpha: 0.01"))
+    res = _add(pool_dir, material)
+    assert res.calibration == () and "needs at least" in res.uncalibrated
+    pool = load_pool(pool_dir)
+    assert "grasp" in pool.ids and pool.manifest.calibration == []
+    assert _add(pool_dir, material, expert_id="grasp2", tasks=["g2"], alpha=0.2).uncalibrated is None  # a target it meets

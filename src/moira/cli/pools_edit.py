@@ -68,13 +68,16 @@ def _report(res, verb: str, as_json: bool) -> None:
     if as_json:
         print_json({"pool": res.pool.source, "expert": res.expert_id, verb: True, "experts": res.pool.ids,
                     "calibration": list(res.calibration), "stale_calibration": list(res.stale_calibration),
-                    "adapter_dir": str(res.adapter_dir) if res.adapter_dir else None})
+                    "adapter_dir": str(res.adapter_dir) if res.adapter_dir else None, "uncalibrated": res.uncalibrated})
         return
     typer.echo(f"{verb} {res.expert_id!r}: pool {res.pool.name!r} at {res.pool.source} now has {len(res.pool)} "
                f"experts ({', '.join(res.pool.ids)})")
     for rec in res.calibration:
         typer.echo(f"recalibrated {rec['router']} ({rec['model']}): score_threshold {rec['score_threshold']} "
                    f"alpha {rec['alpha']} n {rec['n']}")
+    if res.uncalibrated:
+        err_console.print(f"warning: not recalibrated, so the pool does not abstain: {res.uncalibrated}", markup=False,
+                          highlight=False)
     if res.stale_calibration:
         err_console.print(f"kept calibration of {', '.join(res.stale_calibration)} from the old expert set; rerun "
                           f"`moira calibrate --pool {res.pool.source} --router NAME` for them")

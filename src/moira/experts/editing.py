@@ -74,6 +74,9 @@ class EditResult:
     stale_calibration: tuple[str, ...]
     # The adapter folder written (add) or removed (remove), if any.
     adapter_dir: Path | None
+    # Why the default router could not be recalibrated (too few in-scope texts): the edit is written
+    # without its calibration, so the pool does not abstain until ``moira calibrate`` can run.
+    uncalibrated: str | None = None
 
 
 # -- inputs -----------------------------------------------------------------------------------------
@@ -183,8 +186,12 @@ def check_adapter(pool: ExpertPool, folder: str | Path) -> str:
 
 # -- calibration ------------------------------------------------------------------------------------
 def _recalibrate(data: dict[str, Any], root: Path, source: str, alpha: float | None,
-                 router_factory: Callable[[ExpertPool], Any] | None) -> tuple[list[dict], list[dict], list[str]]:
-    """(all calibration records, the new ones, routers left stale) for the edited manifest ``data``."""
+                 router_factory: Callable[[ExpertPool], Any] | None
+                 ) -> tuple[list[dict], list[dict], list[str], str | None]:
+    """(all calibration records, the new ones, routers left stale, why the default router has none)
+    for the edited manifest ``data``. A pool with too few in-scope texts for a threshold at its own
+    target is edited all the same (an ``alpha`` asked for is refused): its default router's old
+    record, computed on the old expert set, is dropped."""
     from moira.routers.calibration import calibration_records
 
     pool = ExpertPool.from_dict(data, root=root, source=source)
@@ -197,10 +204,16 @@ def _recalibrate(data: dict[str, Any], root: Path, source: str, alpha: float | N
     old = list(pool.manifest.calibration)
     mine = [c for c in old if c.router == router.name and c.model == router.model_name]
     a = alpha if alpha is not None else (mine[0].alpha if mine else DEFAULT_ALPHA)
-    new = calibration_records(router, alpha=a)
-    keys = {(r["router"], r["model"]) for r in new}
+    why = None
+    try:
+        new = calibration_records(router, alpha=a)
+    except InputError as err:  # too few in-scope texts (examples with a task, rephrasings) for alpha
+        if alpha is not None or "in-scope texts" not in str(err):
+            raise  # a target the user asked for and the pool cannot meet is refused
+        new, why = [], str(err)
+    keys = {(r["router"], r["model"]) for r in new} or {(router.name, router.model_name)}
     kept = [c.model_dump() for c in old if (c.router, c.model) not in keys]
-    return kept + new, new, sorted({c["router"] for c in kept})
+    return kept + new, new, sorted({c["router"] for c in kept}), why
 
 
 # -- writing ----------------------------------------------------------------------------------------
@@ -312,7 +325,7 @@ def add_expert(
     data = _raw(path)
     data["experts"] = [*data.get("experts", []), entry]
     ExpertPool.from_dict(data, root=folder, source=f"{path} (with expert {expert_id!r} added)")
-    records, new, stale = _recalibrate(data, folder, str(path), alpha, router_factory)
+    records, new, stale, why = _recalibrate(data, folder, str(path), alpha, router_factory)
     data["calibration"] = records
     text = _render(_ordered(data))
     # -- nothing was written above this line -------------------------------------------------
@@ -330,7 +343,7 @@ def add_expert(
         if dest is not None:
             shutil.rmtree(dest.parent if made else dest, ignore_errors=True)
         raise
-    return EditResult(ExpertPool.from_file(path), expert_id, tuple(new), tuple(stale), dest)
+    return EditResult(ExpertPool.from_file(path), expert_id, tuple(new), tuple(stale), dest, why)
 
 
 def remove_expert(
@@ -361,7 +374,7 @@ def remove_expert(
     data = _raw(path)
     data["experts"] = [e for e in data["experts"] if e.get("id") != expert_id]
     ExpertPool.from_dict(data, root=folder, source=f"{path} (with expert {expert_id!r} removed)")
-    records, new, stale = _recalibrate(data, folder, str(path), alpha, router_factory)
+    records, new, stale, why = _recalibrate(data, folder, str(path), alpha, router_factory)
     data["calibration"] = records
     text = _render(_ordered(data))
     own = current.adapter_path(expert_id)
@@ -372,7 +385,7 @@ def remove_expert(
         trash = mine.with_name(f".removed-{expert_id}-{os.getpid()}")
         os.replace(mine, trash)
         shutil.rmtree(trash, ignore_errors=True)
-    return EditResult(ExpertPool.from_file(path), expert_id, tuple(new), tuple(stale), mine)
+    return EditResult(ExpertPool.from_file(path), expert_id, tuple(new), tuple(stale), mine, why)
 
 
 def _ordered(data: dict[str, Any]) -> dict[str, Any]:
