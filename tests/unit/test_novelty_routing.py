@@ -200,7 +200,7 @@ def test_the_embedding_router_of_a_pool_whose_default_is_a_cascade_is_the_cascad
     enc = HashingEncoder(64)
     r = make_router("embedding", pool, encoder=enc, cache=False)
     stage = make_router(None, pool, encoder=enc, backend=KeywordLM()).embedding
-    assert r.name == stage.name == "embedding/all+d0.3+t1+n0.9d2"
+    assert r.name == stage.name == "embedding/all+f+s2+d0.3+t1+w2+n0.9d2"
     # Other descriptions get the router's own defaults, as for any router.
     assert make_router("embedding", pool, encoder=enc, cache=False, descriptions="simple").name == "embedding/simple"
 
