@@ -22,7 +22,6 @@ sentence-transformers. The tests hold the same bound against sentence-transforme
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -35,7 +34,9 @@ from typing import Any
 import numpy as np
 
 from moira.errors import BackendError, MissingDependencyError
+from moira.provenance import sha256_file
 from moira.types import Embeddings
+from moira.verified_cache import folder_is_intact, write_marker
 
 __all__ = ["EXPORT_TOLERANCE", "ExportCheckError", "ExportError", "OnnxEncoder", "export_onnx", "onnx_cache_folder"]
 
@@ -70,14 +71,6 @@ class ExportCheckError(ExportError):
     """An ONNX export's embeddings differ from its PyTorch model's by more than ``EXPORT_TOLERANCE``."""
 
 
-def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _weights_file(model_dir: Path) -> Path:
     for name in ("model.safetensors", "pytorch_model.bin"):
         if (model_dir / name).is_file():
@@ -89,7 +82,7 @@ def onnx_cache_folder(model_dir: Path) -> Path:
     """Where the ONNX export of ``model_dir`` lives: ``<cache>/onnx/<sha256 of its weights>``."""
     from moira.assets import cache_dir
 
-    return cache_dir("onnx") / file_sha256(_weights_file(model_dir))[:32]
+    return cache_dir("onnx") / sha256_file(_weights_file(model_dir))[:32]
 
 
 def _read_settings(model_dir: Path) -> tuple[int, bool]:
@@ -107,17 +100,7 @@ def _read_settings(model_dir: Path) -> tuple[int, bool]:
 
 
 def _cache_is_valid(folder: Path) -> bool:
-    try:
-        marker = json.loads((folder / CACHE_MARKER).read_text())
-        if marker.get("format") != CACHE_FORMAT or ONNX_FILE not in marker.get("files", {}):
-            return False
-        for name, info in marker["files"].items():
-            f = folder / name
-            if f.stat().st_size != info["size"] or file_sha256(f) != info["sha256"]:
-                return False
-        return True
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return False
+    return folder_is_intact(folder, CACHE_MARKER, CACHE_FORMAT, required=(ONNX_FILE,))
 
 
 def _tokenizer(model_dir: Path, max_len: int) -> Any:
@@ -237,10 +220,8 @@ def export_onnx(model_dir: Path, folder: Path) -> float:
             f"the ONNX export of {model_dir} differs from its PyTorch model by {err:.2e} in cosine "
             f"(allowed {EXPORT_TOLERANCE:g}); not cached")
     shutil.copyfile(model_dir / "tokenizer.json", folder / "tokenizer.json")
-    files = {f.name: {"size": f.stat().st_size, "sha256": file_sha256(f)} for f in sorted(folder.iterdir()) if f.is_file()}
-    marker = {"format": CACHE_FORMAT, "source": str(model_dir), "max_seq_length": max_len, "dim": dim,
-              "check_max_cosine_error": err, "torch": torch.__version__, "files": files}
-    (folder / CACHE_MARKER).write_text(json.dumps(marker, indent=1))
+    write_marker(folder, CACHE_MARKER, CACHE_FORMAT, source=str(model_dir), max_seq_length=max_len, dim=dim,
+                 check_max_cosine_error=err, torch=torch.__version__)
     return err
 
 

@@ -232,8 +232,7 @@ def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def markdown_table(result: dict[str, Any]) -> str:
-    def f(v: Any, nd: int = 2) -> str:
-        return "—" if v is None else f"{v:.{nd}f}"
+    from moira.benchmarks.server_bench import fmt as f, targets_markdown
 
     lines = ["| server | expert replicas | robots | p50 ms | p99 ms | steps/s | hit share | adapter loads per replica (this phase) |",
              "|---|---:|---:|---:|---:|---:|---:|---|"]
@@ -245,10 +244,7 @@ def markdown_table(result: dict[str, Any]) -> str:
     if result.get("hops"):
         lines += ["", "| expert replicas | one robot straight to the expert handle: p50 / p99 ms |", "|---:|---|"]
         lines += [f"| {h['expert_replicas']} | {h['handle_p50_ms']:.2f} / {h['handle_p99_ms']:.2f} |" for h in result["hops"]]
-    lines += ["", "| target | value | goal | met |", "|---|---:|---|---|"]
-    for k, t in result["targets"].items():
-        mark = {True: "met", False: "**missed**", None: "not measured"}[t["met"]]
-        lines.append(f"| {k} | {f(t['value'], 3) if isinstance(t['value'], float) else t['value']} | {t['target']} | {mark} |")
+    lines += ["", *targets_markdown(result["targets"], nd=3)]
     return "\n".join(lines)
 
 

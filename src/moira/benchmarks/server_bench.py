@@ -423,12 +423,24 @@ def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def fmt(v: Any, nd: int = 2) -> str:
+    """A figure for a Markdown table ("—" when not measured)."""
+    return "—" if v is None else f"{v:.{nd}f}"
+
+
+def targets_markdown(targets: dict[str, Any], nd: int = 2) -> list[str]:
+    """The lines of a benchmark's target table (value, goal, met / missed / not measured)."""
+    lines = ["| target | value | goal | met |", "|---|---:|---|---|"]
+    for k, t in targets.items():
+        mark = {True: "met", False: "**missed**", None: "not measured"}[t["met"]]
+        v = t["value"]
+        lines.append(f"| {k} | {fmt(v, nd) if isinstance(v, float) else v} | {t['target']} | {mark} |")
+    return lines
+
+
 def markdown_table(result: dict[str, Any]) -> str:
     """The rows and targets as Markdown (for the README)."""
-
-    def f(v: Any, nd: int = 2) -> str:
-        return "—" if v is None else f"{v:.{nd}f}"
-
+    f = fmt
     lines = ["| clients | server p50 ms | server p99 ms | server steps/s | mean batch | server CPU µs/step | "
              "direct p50 ms | direct p99 ms | direct steps/s | cross-talk | errors |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -437,8 +449,5 @@ def markdown_table(result: dict[str, Any]) -> str:
         lines.append(f"| {r['clients']} | {f(s['p50_ms'])} | {f(s['p99_ms'])} | {f(s['steps_per_s'], 0)} | "
                      f"{f(s['mean_batch_size'], 1)} | {f(s.get('server_cpu_us_per_step'), 0)} | {f(d['p50_ms'])} | "
                      f"{f(d['p99_ms'])} | {f(d['steps_per_s'], 0)} | {r['cross_talk']} | {r['errors']} |")
-    lines += ["", "| target | value | goal | met |", "|---|---:|---|---|"]
-    for k, t in result["targets"].items():
-        mark = {True: "met", False: "**missed**", None: "not measured"}[t["met"]]
-        lines.append(f"| {k} | {f(t['value']) if isinstance(t['value'], float) else t['value']} | {t['target']} | {mark} |")
+    lines += ["", *targets_markdown(result["targets"])]
     return "\n".join(lines)

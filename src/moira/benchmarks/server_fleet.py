@@ -389,8 +389,7 @@ def check_targets(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 def markdown_table(result: dict[str, Any]) -> str:
-    def f(v: Any, nd: int = 2) -> str:
-        return "—" if v is None else f"{v:.{nd}f}"
+    from moira.benchmarks.server_bench import fmt as f, targets_markdown
 
     lines = ["| scenario | robots | p50 ms | p99 ms | max ms | replies | errors | cross-talk | offenders: replies / errors |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
@@ -403,11 +402,7 @@ def markdown_table(result: dict[str, Any]) -> str:
     if inv:
         lines += ["", f"batch-invariant: {inv['steps_per_s_on']:.0f} steps/s against {inv['steps_per_s_off']:.0f} "
                       f"({inv['clients']} lock-step robots; ratio {f(inv['on_over_off'])})"]
-    lines += ["", "| target | value | goal | met |", "|---|---:|---|---|"]
-    for k, t in result["targets"].items():
-        mark = {True: "met", False: "**missed**", None: "not measured"}[t["met"]]
-        v = t["value"]
-        lines.append(f"| {k} | {f(v) if isinstance(v, float) else v} | {t['target']} | {mark} |")
+    lines += ["", *targets_markdown(result["targets"])]
     return "\n".join(lines)
 
 

@@ -20,6 +20,7 @@ Mount them with ``app.command("serve")(serve)``, ``bench_app.command("server")(b
 from __future__ import annotations
 
 import ipaddress
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -159,21 +160,11 @@ def bench_server(
                       batch_window_ms=batch_window_ms, route_cache=route_cache)
     quiet_libraries()
     result = run_server_bench(cfg, progress=lambda msg: err_console.print(msg, markup=False, highlight=False))
-    if out is not None:
-        import json
-
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    if json_out:
-        print_json(result)
-        return
-    typer.echo(markdown_table(result))
+    _emit(result, out, json_out, markdown_table)
 
 
 def _bench_fleet(pool: str, regime: str, duration_s: float, robots: int, json_out: bool, out: Path | None,
                  plot: Path | None) -> None:
-    import json
-
     from moira.benchmarks.server_fleet import FleetConfig, markdown_table, plot_latencies, run_fleet_bench
 
     cfg = FleetConfig(pool=pool, regime=regime, duration_s=duration_s, robots=robots)
@@ -183,13 +174,20 @@ def _bench_fleet(pool: str, regime: str, duration_s: float, robots: int, json_ou
         plot_latencies(result, plot)
         err_console.print(f"latency distributions → {plot}", markup=False, highlight=False)
     result.pop("latencies_ms", None)  # drawn, not stored: the JSON keeps the percentiles
+    _emit(result, out, json_out, markdown_table)
+
+
+def _emit(result: dict, out: Path | None, json_out: bool, table: Callable[[dict], str]) -> None:
+    """A benchmark's result: written to ``out`` (JSON) if given, then printed as JSON or as its table."""
+    import json
+
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     if json_out:
         print_json(result)
         return
-    typer.echo(markdown_table(result))
+    typer.echo(table(result))
 
 
 # The options of `moira serve` that mean the same with --ray (RaySettings' fields).
@@ -246,8 +244,6 @@ def bench_ray(
     plot: Annotated[Path | None, typer.Option(help="Write latency against robots to this PNG.")] = None,
 ) -> None:
     """Loopback robots against MoIRA on Ray Serve (1 and 2 expert replicas) beside the single-process server."""
-    import json
-
     from moira.benchmarks.ray_bench import RayBenchConfig, markdown_table, plot_latency, run_ray_bench
     from moira.errors import InputError
 
@@ -263,10 +259,4 @@ def bench_ray(
     if plot is not None:
         plot_latency(result, plot)
         err_console.print(f"latency against robots → {plot}", markup=False, highlight=False)
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    if json_out:
-        print_json(result)
-        return
-    typer.echo(markdown_table(result))
+    _emit(result, out, json_out, markdown_table)

@@ -94,37 +94,19 @@ CACHE_MARKER = "moira-cache.json"
 CACHE_FORMAT = 1
 
 
-def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
 def gguf_cache_folder(gguf: Path) -> Path:
     """Where the converted weights of ``gguf`` live: ``<cache>/lm/<sha256 of the file>``."""
     from moira.assets import cache_dir
 
-    return cache_dir("lm") / file_sha256(gguf)[:32]
+    from moira.provenance import sha256_file
+
+    return cache_dir("lm") / sha256_file(gguf)[:32]
 
 
 def _cache_is_valid(folder: Path) -> bool:
-    import json
+    from moira.verified_cache import folder_is_intact
 
-    try:
-        marker = json.loads((folder / CACHE_MARKER).read_text())
-        if marker.get("format") != CACHE_FORMAT or not marker.get("files"):
-            return False
-        for name, info in marker["files"].items():
-            f = folder / name
-            if f.stat().st_size != info["size"] or file_sha256(f) != info["sha256"]:
-                return False
-        return True
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return False
+    return folder_is_intact(folder, CACHE_MARKER, CACHE_FORMAT)
 
 
 def convert_gguf(gguf: Path) -> tuple[Any, Any]:
@@ -140,7 +122,6 @@ def convert_gguf(gguf: Path) -> tuple[Any, Any]:
 def load_gguf_cached(gguf: Path) -> tuple[Any, Any]:
     """(model, tokenizer) of a GGUF file, through the converted-weights cache (built on first use,
     rebuilt when a file of it is missing or corrupt). ``MOIRA_LM_CACHE=0`` bypasses the cache."""
-    import json
     import os
     import shutil
     import tempfile
@@ -175,9 +156,9 @@ def load_gguf_cached(gguf: Path) -> tuple[Any, Any]:
         type(model.config).from_dict(config).save_pretrained(str(tmp))
         save_model(model, str(tmp / "model.safetensors"))
         tok.save_pretrained(str(tmp))
-        files = {f.name: {"size": f.stat().st_size, "sha256": file_sha256(f)}
-                 for f in sorted(tmp.iterdir()) if f.is_file()}
-        (tmp / CACHE_MARKER).write_text(json.dumps({"format": CACHE_FORMAT, "gguf": str(gguf), "files": files}, indent=1))
+        from moira.verified_cache import write_marker
+
+        write_marker(tmp, CACHE_MARKER, CACHE_FORMAT, gguf=str(gguf))
         if folder.exists():
             shutil.rmtree(folder, ignore_errors=True)
         os.replace(tmp, folder)
