@@ -107,4 +107,7 @@ def test_recalibrating_a_built_in_pool_gives_its_shipped_threshold(name):
     pool = load_pool(name)
     router = make_router(None, pool, calibrated=False)
     shipped = {c.router: c.score_threshold for c in pool.manifest.calibration}[router.name]
+    # Thresholds are written to 4 decimals; the ONNX and PyTorch MiniLM agree within 1e-5 in cosine
+    # (EXPORT_TOLERANCE) and the fused score sums a few cosines, so another CPU's kernels can move the
+    # last digit by one: 2e-4 allows that step, and nothing a changed rule would give.
     assert calibrate_router(router, alpha=0.05)["score_threshold"] == pytest.approx(shipped, abs=2e-4)
